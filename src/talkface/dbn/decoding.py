@@ -1,0 +1,250 @@
+"""Inference over sentence models: scoring, forward-backward, Viterbi, the causal decoder.
+
+These are functions of arrays.  A :class:`SentenceArrays` is a sentence model with numbers in
+it (transition probabilities in predecessor-table form); the emission tables ``la`` (T, Sa) and
+``lv`` (T, Sv) hold the stream-weighted log-likelihoods of the utterance-local chain states.
+Audio-only inference (Eq. 12-13, "incomplete feature inference") is the same computation with
+``lv`` set to zeros, i.e. the visual factor of every joint state equal to one.
+
+Public API
+----------
+SentenceArrays       numeric sentence model (predecessor table, start and final weights)
+sentence_arrays      SentenceModel + (P, n_arcs) arc probabilities -> SentenceArrays
+forward_backward     log p(O), posteriors and E-step statistics (scaled kernel, log fallback)
+viterbi_path         best joint-state path
+causal_path          per-frame argmax of the partial forward probability (Eq. 12)
+FBResult             the output of forward_backward
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from talkface.dbn import kernels
+from talkface.dbn.topology import SentenceModel
+
+
+@dataclass(frozen=True)
+class SentenceArrays:
+    """A sentence model with its transition probabilities in predecessor-table form.
+
+    Attributes
+    ----------
+    sentence : SentenceModel
+    pred_p, pred_lp : ndarray of shape (S, WIDTH)
+        Probability and log probability of each predecessor slot (0 / -inf in empty slots).
+    start_p, start_lp : ndarray of shape (S,)
+        Entry distribution (all mass on the first joint state of the first phone).
+    final_p, final_lp : ndarray of shape (S,)
+        Final weights: the exit probability of the last phone's exit state, 0 / -inf elsewhere
+        (or all ones with ``free_end``).
+    final_arc : int
+        Flat arc index the final weight's count goes to (-1 with ``free_end``).
+    """
+
+    sentence: SentenceModel
+    pred_p: np.ndarray
+    pred_lp: np.ndarray
+    start_p: np.ndarray
+    start_lp: np.ndarray
+    final_p: np.ndarray
+    final_lp: np.ndarray
+    final_arc: int
+
+    @property
+    def n_states(self) -> int:
+        return self.sentence.n_states
+
+
+def sentence_arrays(sentence: SentenceModel, arc_p: np.ndarray, *, free_end: bool = False) -> SentenceArrays:
+    """Fill a sentence structure with the arc probabilities ``arc_p`` (P, n_arcs).
+
+    ``free_end=True`` gives the model hmmlearn computes (end in any state, the last state's
+    exit folded into its self loop): only the speed benchmark and the cross-checks use it.
+    """
+    flat = np.ascontiguousarray(arc_p, dtype=np.float64).reshape(-1)
+    arc = sentence.arc
+    pred_p = np.where(arc >= 0, flat[np.maximum(arc, 0)], 0.0)
+    S = sentence.n_states
+    final_p = np.zeros(S)
+    final_arc = sentence.final_arc
+    if free_end:
+        final_p[:] = 1.0
+        pred_p[S - 1, 0] = 1.0  # the last state absorbs: its row sums to one without the exit
+        final_arc = -1
+    else:
+        final_p[S - 1] = flat[final_arc]
+    start_p = np.zeros(S)
+    start_p[0] = 1.0
+    with np.errstate(divide="ignore"):
+        pred_lp = np.log(pred_p)
+        start_lp = np.log(start_p)
+        final_lp = np.log(final_p)
+    return SentenceArrays(
+        sentence, np.ascontiguousarray(pred_p), pred_lp, start_p, start_lp, final_p, final_lp,
+        final_arc,
+    )
+
+
+@dataclass(frozen=True)
+class FBResult:
+    """Output of :func:`forward_backward`.
+
+    Attributes
+    ----------
+    log_prob : float
+        ``log p(O)`` under the sentence model (``-inf`` if impossible).
+    gamma : ndarray of shape (T, S) or None
+        Joint-state posteriors ``p(q_t = s | O)`` (rows sum to one), if requested.
+    occ_a, occ_v : ndarray of shape (T, Sa), (T, Sv) or None
+        Chain-state posteriors (the marginals of ``gamma``), if accumulated.
+    arc_counts : ndarray of shape (P * n_arcs,) or None
+        Expected number of uses of every (phone, arc), if accumulated.
+    """
+
+    log_prob: float
+    gamma: np.ndarray | None
+    occ_a: np.ndarray | None
+    occ_v: np.ndarray | None
+    arc_counts: np.ndarray | None
+
+
+def forward_backward(
+    sa: SentenceArrays,
+    la: np.ndarray,
+    lv: np.ndarray,
+    *,
+    n_flat_arcs: int = 0,
+    store_gamma: bool = True,
+    accumulate: bool = False,
+    force_log: bool = False,
+) -> FBResult:
+    """Forward-backward over a sentence model.  ``(T, Sa), (T, Sv) -> (T, S)``.
+
+    Parameters
+    ----------
+    sa : SentenceArrays
+    la, lv : ndarray of shape (T, Sa), (T, Sv)
+        Stream-weighted chain-state log-likelihoods (``lv`` zeros for audio-only inference).
+    n_flat_arcs : int
+        Size of the arc-count accumulator (``P * n_arcs``) when ``accumulate``.
+    store_gamma, accumulate : bool
+        Return the joint posteriors / the E-step statistics.
+    force_log : bool
+        Use the log-domain kernel (tests).
+
+    Returns
+    -------
+    FBResult
+        With ``log_prob = -inf`` and no statistics when the utterance is impossible.
+    """
+    la = np.ascontiguousarray(la, dtype=np.float64)
+    lv = np.ascontiguousarray(lv, dtype=np.float64)
+    T = la.shape[0]
+    S = sa.n_states
+    sen = sa.sentence
+    gamma = np.zeros((T, S) if store_gamma else (0, 0))
+    occ_a = np.zeros((T, la.shape[1]) if accumulate else (0, 0))
+    occ_v = np.zeros((T, lv.shape[1]) if accumulate else (0, 0))
+    counts = np.zeros(n_flat_arcs if accumulate else 0)
+    ok = False
+    if not force_log:
+        alpha = np.empty((T, S))
+        B = np.empty((T, S))
+        c = np.empty(T)
+        shift = np.empty(T)
+        ok = kernels.forward_scaled(
+            la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_p, sa.start_p, alpha, B, c,
+            shift,
+        )
+        if ok:
+            log_cf = kernels.backward_accumulate(
+                B, c, alpha, sen.pred, sa.pred_p, sen.arc, sa.final_p, sa.final_arc,
+                sen.audio_col, sen.visual_col, gamma, occ_a, occ_v, counts, store_gamma,
+                accumulate,
+            )
+            ok = np.isfinite(log_cf)
+            if ok:
+                log_prob = float(np.log(c).sum() + shift.sum() + log_cf)
+    if not ok:
+        # Underflow in the scaled domain, or truly impossible: the log kernel decides.
+        gamma[:] = 0.0
+        occ_a[:] = 0.0
+        occ_v[:] = 0.0
+        counts[:] = 0.0
+        log_prob = float(kernels.fb_log(
+            la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_lp, sen.arc, sa.start_lp,
+            sa.final_lp, sa.final_arc, gamma, occ_a, occ_v, counts, store_gamma, accumulate,
+        ))
+        if not np.isfinite(log_prob):
+            return FBResult(-np.inf, None, None, None, None)
+    return FBResult(
+        log_prob,
+        gamma if store_gamma else None,
+        occ_a if accumulate else None,
+        occ_v if accumulate else None,
+        counts if accumulate else None,
+    )
+
+
+def log_likelihood(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> float:
+    """``log p(O)`` only (forward pass; falls back to the log kernel on underflow)."""
+    return forward_backward(sa, la, lv, store_gamma=False).log_prob
+
+
+def viterbi_path(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> tuple[np.ndarray, float]:
+    """Best joint-state path.  ``(T, Sa), (T, Sv) -> (T,)`` sentence joint-state indices.
+
+    Returns ``(path, log_prob)``; ``path`` is all -1 and ``log_prob`` is ``-inf`` if no path
+    of length T exists (fewer frames than the sentence's minimum duration).
+    """
+    la = np.ascontiguousarray(la, dtype=np.float64)
+    lv = np.ascontiguousarray(lv, dtype=np.float64)
+    sen = sa.sentence
+    path = np.empty(la.shape[0], dtype=np.int64)
+    lp = kernels.viterbi(
+        la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_lp, sa.start_lp, sa.final_lp,
+        path,
+    )
+    return path, float(lp)
+
+
+def causal_path(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> tuple[np.ndarray, float]:
+    """Eq. 12 read literally: ``q(t) = argmax_i phi_i(t)``, the partial forward probability.
+
+    A causal decoder: frame t's state depends on frames 1..t only.  The sequence is not
+    necessarily a path of the model (it may jump back or skip states).
+
+    Returns
+    -------
+    path : ndarray of int, shape (T,)
+    log_prob : float
+        ``log p(O)`` (forward).
+    """
+    la = np.ascontiguousarray(la, dtype=np.float64)
+    lv = np.ascontiguousarray(lv, dtype=np.float64)
+    T = la.shape[0]
+    S = sa.n_states
+    sen = sa.sentence
+    alpha = np.empty((T, S))
+    B = np.empty((T, S))
+    c = np.empty(T)
+    shift = np.empty(T)
+    ok = kernels.forward_scaled(
+        la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_p, sa.start_p, alpha, B, c, shift,
+    )
+    if not ok:
+        # Underflow or impossible: the log-domain forward gives the same argmax exactly.
+        lalpha = np.empty((T, S))
+        kernels.forward_log(
+            la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_lp, sa.start_lp, lalpha
+        )
+        fin_l = lalpha[-1] + sa.final_lp
+        m = fin_l.max()
+        lp = float(m + np.log(np.exp(fin_l - m).sum())) if np.isfinite(m) else -np.inf
+        return lalpha.argmax(axis=1).astype(np.int64), lp
+    fin = float((alpha[-1] * sa.final_p).sum())
+    lp = float(np.log(c).sum() + shift.sum() + (np.log(fin) if fin > 0 else -np.inf))
+    return alpha.argmax(axis=1).astype(np.int64), lp

@@ -1,0 +1,129 @@
+"""Per-chain diagonal Gaussians (Eq. 9): log-likelihoods, sufficient statistics, floors.
+
+Emissions are tied across joint states: a phone's audio chain state ``i_a`` has one Gaussian
+shared by every joint state ``(i_a, *)``, and likewise for the visual chain.  So they are
+evaluated per chain state, ``(T, D) -> (T, S_chain)``, with two matrix products (BLAS), and the
+kernels combine the two chains per joint state.
+
+Public API
+----------
+log_gaussian_diag    (T, D) frames x (S, D) means/variances -> (T, S) log densities
+chain_log_likelihoods  stream-weighted log densities of selected chain states of a model set
+accumulate_stats     (T, S) occupancies x (T, D) frames -> occupancy, first and second moments
+gaussian_mstep       moments -> means and floored variances, with a back-off report
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+def log_gaussian_diag(X: np.ndarray, means: np.ndarray, variances: np.ndarray) -> np.ndarray:
+    """Log density of diagonal Gaussians at every frame.  ``(T, D) -> (T, S)``.
+
+    Parameters
+    ----------
+    X : ndarray of shape (T, D)
+    means, variances : ndarray of shape (S, D)
+        Variances must be positive (they are floored at training time).
+
+    Returns
+    -------
+    ndarray of shape (T, S), float64
+        ``log N(X[t]; means[s], diag(variances[s]))``.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    prec = 1.0 / variances
+    const = -0.5 * (
+        X.shape[1] * _LOG_2PI + np.log(variances).sum(axis=1) + (means**2 * prec).sum(axis=1)
+    )
+    # Expanded square: two BLAS products instead of a (T, S, D) temporary.
+    out = X @ (means * prec).T
+    out -= 0.5 * ((X * X) @ prec.T)
+    out += const
+    return out
+
+
+def accumulate_stats(occ: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Zeroth, first and second moments.  ``(T, S), (T, D) -> (S,), (S, D), (S, D)``."""
+    X = np.asarray(X, dtype=np.float64)
+    return occ.sum(axis=0), occ.T @ X, occ.T @ (X * X)
+
+
+def gaussian_mstep(
+    occ: np.ndarray,
+    sum_x: np.ndarray,
+    sum_xx: np.ndarray,
+    *,
+    floor: np.ndarray,
+    fallback_var: np.ndarray,
+    prev_means: np.ndarray,
+    prev_vars: np.ndarray,
+    min_occupancy: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Re-estimate means and variances of chain states from their moments.
+
+    Parameters
+    ----------
+    occ : ndarray of shape (S,)
+    sum_x, sum_xx : ndarray of shape (S, D)
+    floor : ndarray of shape (D,)
+        Variance floor (HTK style: a fraction of the global variance of the stream).
+    fallback_var : ndarray of shape (D,)
+        Variance used for states with too little occupancy for a variance estimate.
+    prev_means, prev_vars : ndarray of shape (S, D)
+        Kept for states with zero occupancy.
+    min_occupancy : float
+        Occupancy (frames) below which the variance is backed off to ``fallback_var``.
+
+    Returns
+    -------
+    means, variances : ndarray of shape (S, D)
+    unvisited : ndarray of bool, shape (S,)
+        States with zero occupancy (previous parameters kept).
+    backed_off : ndarray of bool, shape (S,)
+        States whose variance was backed off.
+    """
+    unvisited = ~(occ > 0.0)
+    low = (~unvisited) & (occ < min_occupancy)
+    safe = np.where(unvisited, 1.0, occ)[:, None]
+    means = np.where(unvisited[:, None], prev_means, sum_x / safe)
+    var = sum_xx / safe - means**2
+    var = np.where(unvisited[:, None], prev_vars, var)
+    var = np.where(low[:, None], np.maximum(fallback_var, floor)[None, :], var)
+    var = np.maximum(var, floor[None, :])
+    return means, var, unvisited, low
+
+
+def chain_log_likelihoods(
+    X: np.ndarray | None,
+    means: np.ndarray,
+    variances: np.ndarray,
+    states: np.ndarray,
+    weight: float,
+    n_frames: int,
+) -> np.ndarray:
+    """Stream-weighted log-likelihoods of selected chain states.  ``(T, D) -> (T, S)``.
+
+    Parameters
+    ----------
+    X : ndarray of shape (T, D) or None
+        The stream; ``None`` (or ``weight == 0``) gives zeros, i.e. an emission factor of one.
+    means, variances : ndarray of shape (P, N, D)
+        Gaussians of every phone's chain states.
+    states : ndarray of int, shape (S,)
+        Flat chain-state indices ``phone * N + i`` to evaluate.
+    weight : float
+        Stream weight (exponent of the emission factor).
+    n_frames : int
+        ``T`` (needed when ``X`` is None).
+    """
+    if X is None or weight == 0.0:
+        return np.zeros((n_frames, states.size))
+    D = means.shape[-1]
+    out = log_gaussian_diag(X, means.reshape(-1, D)[states], variances.reshape(-1, D)[states])
+    if weight != 1.0:
+        out *= weight
+    return out

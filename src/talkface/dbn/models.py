@@ -1,0 +1,597 @@
+"""The three DBN kinds: parameters, transition constraints (Eq. 6-8, 10-11), a trained model set.
+
+All kinds share the joint-state structure of :class:`~talkface.dbn.topology.Topology` and the
+tied per-chain Gaussians of Eq. 9; they differ in how the joint transition probabilities
+``a(i | j)`` on the allowed arcs (the exit arc included) are parameterised:
+
+``phmm`` (Eq. 8)
+    free: one probability per allowed arc, rows summing to one.
+``chmm`` (Eq. 7, 11)
+    each chain's step is conditioned on the previous *joint* state:
+    ``a(i | j) = a^a(d_a | j) a^v(d_v | j) / Z_j`` where ``d_s in {0, 1}`` is whether chain s
+    advances, and ``Z_j`` renormalises over the allowed arcs of ``j`` (the band and the exit,
+    which is both chains advancing past their last states, remove some of the four combinations).
+``ihmm`` (Eq. 6, 10)
+    each chain's step depends on its own previous state only: an audio HMM and a visual HMM,
+    with ``a^s(d_s | j_s)`` taken from the chain HMMs; the joint matrix is their Kronecker
+    product restricted to the allowed joint states and renormalised the same way.
+
+Public API
+----------
+DBNConfig          the hyperparameters (frozen; saved in the model file)
+PhoneDBNSet        trained phone models: scoring, decoding, posteriors, save
+load_model         read a PhoneDBNSet written by PhoneDBNSet.save
+DecodeResult, PosteriorResult
+factored_arc_probs, chain_step_probs, free_arc_probs   transition parameterisations (M-step)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from talkface.dbn import decoding
+from talkface.dbn.emissions import chain_log_likelihoods
+from talkface.dbn.topology import SentenceModel, Topology, build_sentence
+from talkface.errors import DataError, ModelFormatError, ParameterError
+from talkface.io import load_artifact, save_artifact
+
+log = logging.getLogger(__name__)
+
+KINDS = ("ihmm", "chmm", "phmm")
+MODEL_KIND = "dbn-model"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DBNConfig:
+    """Hyperparameters of a phone DBN set and of its training.
+
+    Parameters
+    ----------
+    kind : {"ihmm", "chmm", "phmm"}
+    n_states : (int, int)
+        ``(N_a, N_v)`` states of the audio and visual chains.
+    max_async : int
+        Maximum inter-chain state asynchrony ``|i_a - i_v|``.
+    var_floor : float
+        Variance floor as a fraction of the global variance of each stream (HTK's ``-f``).
+    stream_weights : (float, float)
+        Exponents of the audio and visual emission factors (``log b = w_a log b_a + w_v log b_v``).
+    n_iter_init, n_iter_isolated, n_iter_embedded : int
+        Iteration caps of Viterbi initialisation (HInit), isolated (HRest) and embedded
+        (HERest) re-estimation; 0 skips a stage.
+    tol : float
+        Convergence: stop a stage when the log-likelihood per frame changes by less than
+        ``tol`` relative.
+    trans_floor : float
+        Lower bound of every allowed transition probability (an exact constrained M-step).
+    min_occupancy : float
+        Expected frames a chain state needs for its own variance; below it the variance backs
+        off to the global (floored) variance of the stream.
+    min_tokens : int
+        Phones with fewer training tokens are reported as under-trained.
+    min_trans_count : float
+        P-HMM rows (source joint states) with fewer expected visits are tied to the factored
+        (C-HMM) estimate from the same counts, which has 2 instead of up to 3 free parameters.
+    """
+
+    kind: str = "chmm"
+    n_states: tuple[int, int] = (3, 3)
+    max_async: int = 1
+    var_floor: float = 0.01
+    stream_weights: tuple[float, float] = (1.0, 1.0)
+    n_iter_init: int = 10
+    n_iter_isolated: int = 10
+    n_iter_embedded: int = 5
+    tol: float = 1e-4
+    trans_floor: float = 1e-5
+    min_occupancy: float = 3.0
+    min_tokens: int = 3
+    min_trans_count: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ParameterError(f"kind must be one of {', '.join(KINDS)}; got {self.kind!r}")
+        object.__setattr__(self, "n_states", tuple(int(n) for n in self.n_states))
+        object.__setattr__(self, "stream_weights", tuple(float(w) for w in self.stream_weights))
+        if len(self.n_states) != 2:
+            raise ParameterError(f"n_states must be (N_a, N_v); got {self.n_states!r}")
+        Topology(self.n_states[0], self.n_states[1], self.max_async)  # validates
+        if not 0.0 < self.var_floor < 1.0:
+            raise ParameterError(f"var_floor must be in (0, 1); got {self.var_floor!r}")
+        if len(self.stream_weights) != 2 or min(self.stream_weights) < 0:
+            raise ParameterError(
+                f"stream_weights must be two non-negative numbers; got {self.stream_weights!r}"
+            )
+        for name in ("n_iter_init", "n_iter_isolated", "n_iter_embedded", "min_tokens"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ParameterError(f"{name} must be an integer >= 0; got {v!r}")
+        if not self.tol > 0:
+            raise ParameterError(f"tol must be > 0; got {self.tol!r}")
+        if not 0.0 <= self.trans_floor < 0.25:
+            raise ParameterError(f"trans_floor must be in [0, 0.25); got {self.trans_floor!r}")
+        for name in ("min_occupancy", "min_trans_count"):
+            if not getattr(self, name) >= 0:
+                raise ParameterError(f"{name} must be >= 0; got {getattr(self, name)!r}")
+
+    @property
+    def topology(self) -> Topology:
+        return Topology(self.n_states[0], self.n_states[1], self.max_async)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["n_states"] = list(self.n_states)
+        d["stream_weights"] = list(self.stream_weights)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DBNConfig:
+        return cls(**{**d, "n_states": tuple(d["n_states"]),
+                      "stream_weights": tuple(d["stream_weights"])})
+
+
+# ---------------------------------------------------------------------------------------------
+# Transition parameterisations
+# ---------------------------------------------------------------------------------------------
+
+
+def floored_normalise(counts: np.ndarray, groups: np.ndarray, n_groups: int, floor: float) -> np.ndarray:
+    """Exact M-step of a categorical with every probability >= ``floor``.
+
+    Maximises ``sum_i c_i log p_i`` per group subject to ``sum p = 1`` and ``p_i >= floor``:
+    the KKT solution is ``p_i = max(floor, c_i / mu)`` with ``mu`` set so the group sums to
+    one (found by fixing the floored set and iterating; at most group-size rounds).
+    Groups with zero total count are returned uniform.
+    """
+    counts = np.maximum(np.asarray(counts, dtype=np.float64), 0.0)
+    size = np.bincount(groups, minlength=n_groups).astype(np.float64)
+    tot = np.bincount(groups, weights=counts, minlength=n_groups)
+    p = np.where(tot[groups] > 0, counts / np.where(tot[groups] > 0, tot[groups], 1.0),
+                 1.0 / size[groups])
+    if floor <= 0:
+        return p
+    fixed = np.zeros(counts.shape, dtype=bool)
+    for _ in range(int(size.max()) + 1):
+        new_fixed = fixed | (p < floor)
+        if np.array_equal(new_fixed, fixed) and np.all(p >= floor * (1 - 1e-12)):
+            break
+        fixed = new_fixed
+        free_mass = 1.0 - floor * np.bincount(groups, weights=fixed.astype(float),
+                                              minlength=n_groups)
+        free_cnt = np.bincount(groups, weights=np.where(fixed, 0.0, counts), minlength=n_groups)
+        free_size = size - np.bincount(groups, weights=fixed.astype(float), minlength=n_groups)
+        share = np.where(
+            free_cnt[groups] > 0,
+            counts / np.where(free_cnt[groups] > 0, free_cnt[groups], 1.0),
+            1.0 / np.maximum(free_size[groups], 1.0),
+        )
+        p = np.where(fixed, floor, free_mass[groups] * share)
+    return p
+
+
+def free_arc_probs(topology: Topology, counts: np.ndarray, floor: float) -> np.ndarray:
+    """P-HMM M-step (Eq. 8): ``(P, n_arcs)`` expected counts -> arc probabilities per source."""
+    counts = np.atleast_2d(counts)
+    P, n = counts.shape
+    src = topology.arcs[:, 0]
+    K = topology.n_states
+    groups = (np.arange(P)[:, None] * K + src[None, :]).reshape(-1)
+    return floored_normalise(counts.reshape(-1), groups, P * K, floor).reshape(P, n)
+
+
+def chain_step_probs(topology: Topology, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Marginal step probabilities of each chain given the previous joint state.
+
+    ``(P, n_arcs)`` expected joint counts -> ``pa, pv, total`` of shape (P, K): the probability
+    that the audio (visual) chain advances out of joint state ``j``, from the marginals of the
+    joint counts (the C-HMM M-step, Eq. 11), and the expected visits of ``j``.  Rows with zero
+    total are returned as NaN (the caller keeps its previous values).
+    """
+    counts = np.atleast_2d(counts)
+    P = counts.shape[0]
+    K = topology.n_states
+    src = topology.arcs[:, 0]
+    steps = topology.arc_steps
+    total = np.zeros((P, K))
+    adv_a = np.zeros((P, K))
+    adv_v = np.zeros((P, K))
+    for p in range(P):
+        total[p] = np.bincount(src, weights=counts[p], minlength=K)
+        adv_a[p] = np.bincount(src, weights=counts[p] * steps[:, 0], minlength=K)
+        adv_v[p] = np.bincount(src, weights=counts[p] * steps[:, 1], minlength=K)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pa = np.where(total > 0, adv_a / np.where(total > 0, total, 1.0), np.nan)
+        pv = np.where(total > 0, adv_v / np.where(total > 0, total, 1.0), np.nan)
+    return pa, pv, total
+
+
+def factored_arc_probs(topology: Topology, pa: np.ndarray, pv: np.ndarray, floor: float = 0.0) -> np.ndarray:
+    """Joint arc probabilities of a factored kind (C-HMM Eq. 7, I-HMM Eq. 6/10).
+
+    ``a(i | j) = f_a(d_a) f_v(d_v) / Z_j`` with ``f_s(1) = p_s[j]``, ``f_s(0) = 1 - p_s[j]`` and
+    ``Z_j`` the sum over the allowed arcs of ``j``.  ``pa``, ``pv`` of shape (P, K) are clipped
+    to ``[floor, 1 - floor]`` first so that no allowed arc gets probability zero.
+
+    Returns
+    -------
+    ndarray of shape (P, n_arcs)
+    """
+    pa = np.clip(np.atleast_2d(pa), floor, 1.0 - floor)
+    pv = np.clip(np.atleast_2d(pv), floor, 1.0 - floor)
+    src = topology.arcs[:, 0]
+    da, dv = topology.arc_steps[:, 0], topology.arc_steps[:, 1]
+    raw = np.where(da == 1, pa[:, src], 1.0 - pa[:, src]) * np.where(dv == 1, pv[:, src],
+                                                                     1.0 - pv[:, src])
+    K = topology.n_states
+    Z = np.stack([np.bincount(src, weights=r, minlength=K) for r in raw])
+    return raw / Z[:, src]
+
+
+def kron_step_probs(topology: Topology, chain_a: np.ndarray, chain_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """I-HMM: per-joint-state step probabilities from the chain HMMs (Eq. 6).
+
+    ``chain_a`` (P, N_a) is the audio HMM's advance (exit, for the last state) probability per
+    chain state; likewise ``chain_v``.  Returns ``pa, pv`` of shape (P, K) for
+    :func:`factored_arc_probs`, which then gives the restricted, renormalised ``A^a (x) A^v``.
+    """
+    st = topology.states
+    return np.atleast_2d(chain_a)[:, st[:, 0]], np.atleast_2d(chain_v)[:, st[:, 1]]
+
+
+# ---------------------------------------------------------------------------------------------
+# Results
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DecodeResult:
+    """A decoded joint-state sequence.
+
+    Attributes
+    ----------
+    joint_state : ndarray of int, shape (T,)
+        Sentence joint-state index per frame (``position * K + k``).
+    phone_index : ndarray of int, shape (T,)
+        Position in the phone sequence per frame.
+    audio_state, visual_state : ndarray of int, shape (T,)
+        Chain states ``i_a``, ``i_v`` within the phone per frame.
+    log_prob : float
+        Log probability of the path (Viterbi) or of the observation (causal decoder).
+    phones : tuple of str
+        The phone sequence decoded against.
+    """
+
+    joint_state: np.ndarray
+    phone_index: np.ndarray
+    audio_state: np.ndarray
+    visual_state: np.ndarray
+    log_prob: float
+    phones: tuple[str, ...]
+
+    def segments(self) -> list[tuple[str, int, int]]:
+        """``(phone, start, end_exclusive)`` runs of :attr:`phone_index`."""
+        pi = self.phone_index
+        cuts = np.flatnonzero(np.diff(pi)) + 1
+        starts = np.concatenate([[0], cuts])
+        ends = np.concatenate([cuts, [pi.size]])
+        return [(self.phones[pi[s]], int(s), int(e)) for s, e in zip(starts, ends, strict=True)]
+
+
+@dataclass(frozen=True)
+class PosteriorResult:
+    """Joint-state posteriors of an utterance.
+
+    Attributes
+    ----------
+    gamma : ndarray of shape (T, S)
+        ``p(q_t = s | O)``; rows sum to one.
+    log_prob : float
+        ``log p(O)`` of the observations used (audio only or audio + visual).
+    phone_index, audio_state, visual_state : ndarray of int, shape (S,)
+        What each sentence joint state is.
+    visual_means : ndarray of shape (S, D_v)
+        Visual Gaussian mean of each sentence joint state; ``gamma @ visual_means`` is the
+        posterior-mean visual trajectory ``E[mu_v(q_t) | O]`` (T, D_v).
+    """
+
+    gamma: np.ndarray
+    log_prob: float
+    phone_index: np.ndarray
+    audio_state: np.ndarray
+    visual_state: np.ndarray
+    visual_means: np.ndarray
+
+    def visual_mean_trajectory(self) -> np.ndarray:
+        """``E[mu_v(q_t) | O]`` of shape (T, D_v)."""
+        return self.gamma @ self.visual_means
+
+
+# ---------------------------------------------------------------------------------------------
+# The trained model set
+# ---------------------------------------------------------------------------------------------
+
+
+def _as_frames(name: str, X: Any, dim: int) -> np.ndarray:
+    X = np.asarray(X)
+    if X.ndim != 2 or X.shape[1] != dim:
+        raise ParameterError(f"{name} must have shape (T, {dim}); got {X.shape}")
+    if not np.issubdtype(X.dtype, np.floating) and not np.issubdtype(X.dtype, np.integer):
+        raise ParameterError(f"{name} must be numeric; got dtype {X.dtype}")
+    X = X.astype(np.float64, copy=False)
+    if not np.all(np.isfinite(X)):
+        raise ParameterError(f"{name} contains NaN or infinite values")
+    return X
+
+
+@dataclass(eq=False)
+class PhoneDBNSet:
+    """A set of trained phone DBNs of one kind (the result of :func:`~talkface.dbn.fit_dbn`).
+
+    Attributes
+    ----------
+    config : DBNConfig
+    phones : tuple of str
+        The model's phone set; index ``p`` in every array.
+    means_a, vars_a : ndarray of shape (P, N_a, D_a)
+        Audio chain Gaussians.
+    means_v, vars_v : ndarray of shape (P, N_v, D_v)
+        Visual chain Gaussians.
+    arc_p : ndarray of shape (P, n_arcs)
+        Joint transition probability of every allowed arc (``topology.arcs``), exit included.
+    step_a, step_v : ndarray of shape (P, K)
+        Factored kinds: the per-chain advance probabilities given the previous joint state
+        (NaN for ``phmm``).
+    chain_a, chain_v : ndarray of shape (P, N_a), (P, N_v)
+        ``ihmm``: advance / exit probabilities of the separately trained chain HMMs (NaN else).
+    meta : dict
+        Training report: back-off records, tokens per phone, log-likelihood history.
+    """
+
+    config: DBNConfig
+    phones: tuple[str, ...]
+    means_a: np.ndarray
+    vars_a: np.ndarray
+    means_v: np.ndarray
+    vars_v: np.ndarray
+    arc_p: np.ndarray
+    step_a: np.ndarray
+    step_v: np.ndarray
+    chain_a: np.ndarray
+    chain_v: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.phones = tuple(self.phones)
+        self._index = {p: i for i, p in enumerate(self.phones)}
+        self._cache: dict[tuple[int, ...], SentenceModel] = {}
+        self._arcs_cache: dict[tuple[tuple[int, ...], bool], decoding.SentenceArrays] = {}
+
+    # -- structure ---------------------------------------------------------------------------
+    @property
+    def kind(self) -> str:
+        return self.config.kind
+
+    @property
+    def topology(self) -> Topology:
+        return self.config.topology
+
+    @property
+    def dims(self) -> tuple[int, int]:
+        """``(D_a, D_v)``."""
+        return int(self.means_a.shape[2]), int(self.means_v.shape[2])
+
+    def phone_ids(self, phones: Sequence[str]) -> np.ndarray:
+        """Model indices of ``phones``.
+
+        Raises
+        ------
+        ParameterError
+            Listing every label not in the model's phone set (and the phone set).
+        """
+        if isinstance(phones, str) or len(phones) == 0:
+            raise ParameterError("phones must be a non-empty sequence of phone labels")
+        unknown = sorted({p for p in phones if p not in self._index})
+        if unknown:
+            raise ParameterError(
+                f"unknown phone label(s) {', '.join(map(repr, unknown))}; the model's phone set"
+                f" is {' '.join(self.phones)}"
+            )
+        return np.array([self._index[p] for p in phones], dtype=np.int64)
+
+    def sentence(self, phones: Sequence[str]) -> SentenceModel:
+        """The sentence model (structure) of a phone sequence."""
+        ids = self.phone_ids(phones)
+        key = tuple(int(i) for i in ids)
+        if key not in self._cache:
+            if len(self._cache) > 256:
+                self._cache.clear()
+            self._cache[key] = build_sentence(self.topology, ids)
+        return self._cache[key]
+
+    def sentence_arrays(self, phones: Sequence[str], *, free_end: bool = False) -> decoding.SentenceArrays:
+        sen = self.sentence(phones)
+        key = (tuple(int(i) for i in sen.phone_ids), free_end)
+        if key not in self._arcs_cache:
+            if len(self._arcs_cache) > 256:
+                self._arcs_cache.clear()
+            self._arcs_cache[key] = decoding.sentence_arrays(sen, self.arc_p, free_end=free_end)
+        return self._arcs_cache[key]
+
+    def emission_tables(
+        self, sen: SentenceModel, audio: np.ndarray | None, visual: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Stream-weighted chain-state log-likelihoods ``(T, Sa), (T, Sv)`` of an utterance.
+
+        A missing stream (``None``) or a zero stream weight contributes a factor of one (zeros).
+        """
+        Da, Dv = self.dims
+        wa, wv = self.config.stream_weights
+        T = None
+        if audio is not None:
+            audio = _as_frames("audio", audio, Da)
+            T = audio.shape[0]
+        if visual is not None:
+            visual = _as_frames("visual", visual, Dv)
+            if T is not None and visual.shape[0] != T:
+                raise ParameterError(
+                    f"audio and visual must have the same number of frames; got {T} and"
+                    f" {visual.shape[0]}"
+                )
+            T = visual.shape[0]
+        if T is None:
+            raise ParameterError("at least one of audio and visual is needed")
+        if T == 0:
+            raise ParameterError("the utterance has no frames")
+        la = chain_log_likelihoods(audio, self.means_a, self.vars_a, sen.audio_states, wa, T)
+        lv = chain_log_likelihoods(visual, self.means_v, self.vars_v, sen.visual_states, wv, T)
+        return la, lv
+
+    def _check_feasible(self, sen: SentenceModel, T: int) -> None:
+        if T < sen.min_duration:
+            raise ParameterError(
+                f"the utterance has {T} frames but its {sen.phone_ids.size} phones need at least"
+                f" {sen.min_duration} ({self.topology.min_duration} per phone)"
+            )
+
+    def _result(self, sen: SentenceModel, path: np.ndarray, lp: float, phones: Sequence[str]) -> DecodeResult:
+        K = self.topology.n_states
+        st = self.topology.states
+        local = path % K
+        return DecodeResult(
+            joint_state=path, phone_index=path // K, audio_state=st[local, 0],
+            visual_state=st[local, 1], log_prob=lp, phones=tuple(phones),
+        )
+
+    # -- inference ---------------------------------------------------------------------------
+    def decode_audio_only(self, audio: np.ndarray, phones: Sequence[str]) -> DecodeResult:
+        """Viterbi over the sentence model's joint states with the audio factor only (Eq. 12-13).
+
+        Parameters
+        ----------
+        audio : ndarray of shape (T, D_a)
+        phones : sequence of str
+            The utterance's phone sequence (pauses included as their own labels).
+
+        Returns
+        -------
+        DecodeResult
+            The joint path, hence the visual state path (``visual_state``) per frame.
+        """
+        return self.decode(audio, phones, visual=None)
+
+    def decode(self, audio: np.ndarray | None, phones: Sequence[str], visual: np.ndarray | None = None) -> DecodeResult:
+        """Viterbi path using the streams given (audio + visual when ``visual`` is passed)."""
+        sen = self.sentence(phones)
+        sa = self.sentence_arrays(phones)
+        la, lv = self.emission_tables(sen, audio, visual)
+        self._check_feasible(sen, la.shape[0])
+        path, lp = decoding.viterbi_path(sa, la, lv)
+        return self._result(sen, path, lp, phones)
+
+    def decode_causal(self, audio: np.ndarray, phones: Sequence[str]) -> DecodeResult:
+        """Eq. 12 literally: per frame, the argmax of the partial (audio-only) forward probability.
+
+        The state sequence is causal but need not be a path of the model.  ``log_prob`` is the
+        audio-only log-likelihood.
+        """
+        sen = self.sentence(phones)
+        sa = self.sentence_arrays(phones)
+        la, lv = self.emission_tables(sen, audio, None)
+        self._check_feasible(sen, la.shape[0])
+        path, lp = decoding.causal_path(sa, la, lv)
+        return self._result(sen, path, lp, phones)
+
+    def posteriors(self, audio: np.ndarray | None, phones: Sequence[str], visual: np.ndarray | None = None) -> PosteriorResult:
+        """Forward-backward joint-state posteriors ``(T, S)``; audio only unless ``visual`` given."""
+        sen = self.sentence(phones)
+        sa = self.sentence_arrays(phones)
+        la, lv = self.emission_tables(sen, audio, visual)
+        self._check_feasible(sen, la.shape[0])
+        res = decoding.forward_backward(sa, la, lv, store_gamma=True)
+        if res.gamma is None:
+            raise DataError(None, "the utterance has probability zero under its sentence model")
+        st = sen.local_states()
+        Dv = self.dims[1]
+        vm = self.means_v.reshape(-1, Dv)[sen.phone_ids[sen.position] * self.topology.n_visual
+                                          + st[:, 1]]
+        return PosteriorResult(res.gamma, res.log_prob, sen.position, st[:, 0], st[:, 1], vm)
+
+    def log_likelihood(self, audio: np.ndarray | None, phones: Sequence[str], visual: np.ndarray | None = None) -> float:
+        """``log p(O)`` of an utterance under its sentence model (audio only unless ``visual``)."""
+        sen = self.sentence(phones)
+        sa = self.sentence_arrays(phones)
+        la, lv = self.emission_tables(sen, audio, visual)
+        if la.shape[0] < sen.min_duration:
+            return -np.inf
+        return decoding.log_likelihood(sa, la, lv)
+
+    def forced_align(self, audio: np.ndarray, phones: Sequence[str]) -> list[tuple[str, int, int]]:
+        """Phone boundaries from audio alone: ``[(phone, start, end_exclusive), ...]``."""
+        return self.decode_audio_only(audio, phones).segments()
+
+    def visual_means(self, phone: str) -> np.ndarray:
+        """Visual chain state means of ``phone``, shape (N_v, D_v)."""
+        return self.means_v[self.phone_ids([phone])[0]].copy()
+
+    def audio_means(self, phone: str) -> np.ndarray:
+        """Audio chain state means of ``phone``, shape (N_a, D_a)."""
+        return self.means_a[self.phone_ids([phone])[0]].copy()
+
+    def transition_matrix(self, phone: str) -> np.ndarray:
+        """Dense joint transition matrix of ``phone``, shape (K, K + 1) (last column: exit)."""
+        p = self.phone_ids([phone])[0]
+        K = self.topology.n_states
+        A = np.zeros((K, K + 1))
+        A[self.topology.arcs[:, 0], self.topology.arcs[:, 1]] = self.arc_p[p]
+        return A
+
+    # -- persistence -------------------------------------------------------------------------
+    _ARRAYS = ("means_a", "vars_a", "means_v", "vars_v", "arc_p", "step_a", "step_v",
+               "chain_a", "chain_v")
+
+    def save(self, path: str | Path) -> Path:
+        """Write the model set (npz + versioned JSON header; no pickle)."""
+        meta = {"config": self.config.to_dict(), "phones": list(self.phones), "training": self.meta}
+        return save_artifact(path, kind=MODEL_KIND, version=FORMAT_VERSION,
+                             arrays={n: getattr(self, n) for n in self._ARRAYS}, meta=meta)
+
+
+def load_model(path: str | Path) -> PhoneDBNSet:
+    """Read a :class:`PhoneDBNSet` written by :meth:`PhoneDBNSet.save`.
+
+    Raises
+    ------
+    ModelFormatError
+        Another format version, a modified or truncated file, or arrays inconsistent with the
+        stored configuration.
+    """
+    arrays, meta = load_artifact(path, kind=MODEL_KIND, versions=FORMAT_VERSION)
+    try:
+        config = DBNConfig.from_dict(meta["config"])
+        phones = tuple(meta["phones"])
+    except (KeyError, TypeError, ParameterError) as exc:
+        raise ModelFormatError(path, f"bad model metadata ({exc})") from None
+    topo = config.topology
+    P = len(phones)
+    missing = set(PhoneDBNSet._ARRAYS) - set(arrays)
+    if missing:
+        raise ModelFormatError(path, f"missing arrays {sorted(missing)}")
+    Na, Nv, K = topo.n_audio, topo.n_visual, topo.n_states
+    Da = arrays["means_a"].shape[-1]
+    Dv = arrays["means_v"].shape[-1]
+    expect = {"means_a": (P, Na, Da), "vars_a": (P, Na, Da), "means_v": (P, Nv, Dv),
+              "vars_v": (P, Nv, Dv), "arc_p": (P, topo.n_arcs), "step_a": (P, K),
+              "step_v": (P, K), "chain_a": (P, Na), "chain_v": (P, Nv)}
+    for n, shp in expect.items():
+        if arrays[n].shape != shp:
+            raise ModelFormatError(path, f"array {n!r} has shape {arrays[n].shape}, expected {shp}")
+    return PhoneDBNSet(config=config, phones=phones, meta=meta.get("training", {}),
+                       **{n: np.asarray(arrays[n], dtype=np.float64) for n in PhoneDBNSet._ARRAYS})

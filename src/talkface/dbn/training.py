@@ -1,0 +1,650 @@
+"""HTK-style training of phone DBNs: HInit, HRest and HERest over joint states (Sec. 2.2).
+
+1. **Viterbi initialisation** (HInit): per phone, from its labelled segments: a uniform
+   segmentation, then alternating Viterbi alignment and re-estimation.
+2. **Isolated re-estimation** (HRest): Baum-Welch on the labelled segments, each a one-phone
+   sentence model.
+3. **Embedded re-estimation** (HERest): Baum-Welch over whole utterances with sentence models
+   (phone models concatenated), so that phone boundaries can move.
+
+Every stage reports the log-likelihood per frame after each E-step (``logging`` at INFO and in
+the model's ``meta["history"]``) and stops when it changes by less than ``config.tol``
+(relative) or after its iteration cap.  Phones are independent in stages 1 and 2, so their
+segments are processed together in one E-step whose statistics are per phone anyway.
+
+The E-step is a sum over utterances (or segments): it runs in chunks on an *executor*, anything
+with ``submit(fn, *args) -> future`` and ``future.result()`` (a
+:class:`concurrent.futures.ProcessPoolExecutor` by default when ``n_jobs > 1``; a
+``dask.distributed.Client`` also fits).
+
+I-HMMs (Eq. 6, 10) train an audio HMM on the audio stream and a visual HMM on the visual
+stream, each through the three stages as a one-chain model, and combine their transitions.
+
+Back-off (recorded in ``meta["backoff"]``, announced with a :class:`BackoffWarning`):
+
+* a phone without usable tokens keeps the global mean and variance of each stream and even
+  step probabilities;
+* a chain state with zero occupancy keeps its previous parameters; with occupancy below
+  ``config.min_occupancy`` its variance backs off to the global variance;
+* every variance is floored at ``config.var_floor`` x the global variance of its stream;
+* a P-HMM source state visited fewer than ``config.min_trans_count`` times (expected) has its
+  row tied to the factored (C-HMM) estimate from the same counts;
+* every allowed transition is floored at ``config.trans_floor`` (exact constrained M-step);
+* segments shorter than the phone's minimum duration, and utterances shorter than their
+  sentence's, are left out of the stage (counted).
+
+Public API
+----------
+fit_dbn          corpus features + phone segments -> PhoneDBNSet
+BackoffWarning   warning category of the back-off report
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field, replace
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+from talkface.dbn import decoding
+from talkface.dbn.emissions import accumulate_stats, chain_log_likelihoods, gaussian_mstep
+from talkface.dbn.models import (
+    DBNConfig,
+    PhoneDBNSet,
+    chain_step_probs,
+    factored_arc_probs,
+    free_arc_probs,
+    kron_step_probs,
+)
+from talkface.dbn.topology import Topology, build_sentence
+from talkface.errors import DataError, ParameterError
+
+log = logging.getLogger(__name__)
+
+Segment = tuple[str, int, int]
+
+
+class BackoffWarning(UserWarning):
+    """Some phone had too little data for its parameters; see the model's ``meta["backoff"]``."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Working parameters and statistics
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Params:
+    """Mutable parameters of one training run (one chain pair, or one chain for I-HMMs)."""
+
+    n_audio: int
+    n_visual: int
+    max_async: int
+    weights: tuple[float, float]
+    means_a: np.ndarray
+    vars_a: np.ndarray
+    means_v: np.ndarray
+    vars_v: np.ndarray
+    arc_p: np.ndarray
+    step_a: np.ndarray
+    step_v: np.ndarray
+
+    @property
+    def topology(self) -> Topology:
+        return _topology(self.n_audio, self.n_visual, self.max_async)
+
+    def payload(self) -> dict[str, Any]:
+        """What a worker needs (plain arrays and numbers: cheap to pickle)."""
+        return {k: getattr(self, k) for k in ("n_audio", "n_visual", "max_async", "weights",
+                                              "means_a", "vars_a", "means_v", "vars_v", "arc_p")}
+
+
+@lru_cache(maxsize=16)
+def _topology(n_audio: int, n_visual: int, max_async: int) -> Topology:
+    return Topology(n_audio, n_visual, max_async)
+
+
+@dataclass
+class _Stats:
+    occ_a: np.ndarray
+    sx_a: np.ndarray
+    sxx_a: np.ndarray
+    occ_v: np.ndarray
+    sx_v: np.ndarray
+    sxx_v: np.ndarray
+    arcs: np.ndarray
+    log_prob: float = 0.0
+    n_frames: int = 0
+    n_items: int = 0
+    failed: list[int] = field(default_factory=list)
+
+    @classmethod
+    def zeros(cls, P: int, Na: int, Nv: int, Da: int, Dv: int, n_arcs: int) -> _Stats:
+        return cls(np.zeros(P * Na), np.zeros((P * Na, Da)), np.zeros((P * Na, Da)),
+                   np.zeros(P * Nv), np.zeros((P * Nv, Dv)), np.zeros((P * Nv, Dv)),
+                   np.zeros(P * n_arcs))
+
+    def add(self, other: _Stats) -> None:
+        for name in ("occ_a", "sx_a", "sxx_a", "occ_v", "sx_v", "sxx_v", "arcs"):
+            getattr(self, name).__iadd__(getattr(other, name))
+        self.log_prob += other.log_prob
+        self.n_frames += other.n_frames
+        self.n_items += other.n_items
+        self.failed.extend(other.failed)
+
+
+@lru_cache(maxsize=4096)
+def _sentence(n_audio: int, n_visual: int, max_async: int, ids: tuple[int, ...]):
+    return build_sentence(_topology(n_audio, n_visual, max_async), np.array(ids, dtype=np.int64))
+
+
+def _uniform_path(topo: Topology, T: int) -> np.ndarray:
+    """HInit's first segmentation: each chain split into equal parts, clipped into the band."""
+    t = np.arange(T)
+    ia = np.minimum(t * topo.n_audio // T, topo.n_audio - 1)
+    iv = np.minimum(t * topo.n_visual // T, topo.n_visual - 1)
+    iv = np.clip(iv, ia - topo.max_async, ia + topo.max_async)
+    return np.array([topo.index[(int(a), int(v))] for a, v in zip(ia, iv, strict=True)])
+
+
+def _hard_counts(sen, sa, path: np.ndarray, n_flat: int) -> tuple[np.ndarray, np.ndarray]:
+    """Arc counts and one-hot occupancy of a fixed joint-state path (Viterbi training)."""
+    counts = np.zeros(n_flat)
+    prev, cur = path[:-1], path[1:]
+    slots = (sen.pred[cur] == prev[:, None]) & (sa.pred_p[cur] > 0)
+    has = slots.any(axis=1)
+    w = slots.argmax(axis=1)
+    np.add.at(counts, sen.arc[cur[has], w[has]], 1.0)
+    if sa.final_p[path[-1]] > 0:
+        counts[sen.final_arc] += 1.0
+    gamma = np.zeros((path.size, sen.n_states))
+    gamma[np.arange(path.size), path] = 1.0
+    return counts, gamma
+
+
+def estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> _Stats:
+    """E-step statistics of a chunk of items ``(index, audio, visual, phone_ids)``.
+
+    ``mode`` is ``"bw"`` (Baum-Welch), ``"viterbi"`` (hard alignment) or ``"uniform"`` (HInit's
+    first pass: one-phone items split uniformly).  Top-level so that worker processes can run it.
+    """
+    Na, Nv, K_async = payload["n_audio"], payload["n_visual"], payload["max_async"]
+    wa, wv = payload["weights"]
+    ma, va, mv, vv = (payload[k] for k in ("means_a", "vars_a", "means_v", "vars_v"))
+    arc_p = payload["arc_p"]
+    P, n_arcs = arc_p.shape
+    Da, Dv = ma.shape[-1], mv.shape[-1]
+    topo = _topology(Na, Nv, K_async)
+    st = _Stats.zeros(P, Na, Nv, Da, Dv, n_arcs)
+    for idx, audio, visual, ids in items:
+        T = audio.shape[0]
+        sen = _sentence(Na, Nv, K_async, tuple(int(i) for i in ids))
+        sa = decoding.sentence_arrays(sen, arc_p)
+        if mode == "uniform":
+            path = _uniform_path(topo, T)
+            counts, _ = _hard_counts(sen, sa, path, P * n_arcs)
+            occ_a = np.zeros((T, sen.audio_states.size))
+            occ_v = np.zeros((T, sen.visual_states.size))
+            np.add.at(occ_a, (np.arange(T), sen.audio_col[path]), 1.0)
+            np.add.at(occ_v, (np.arange(T), sen.visual_col[path]), 1.0)
+            lp = 0.0
+        else:
+            la = chain_log_likelihoods(audio, ma, va, sen.audio_states, wa, T)
+            lv = chain_log_likelihoods(visual, mv, vv, sen.visual_states, wv, T)
+            if mode == "viterbi":
+                path, lp = decoding.viterbi_path(sa, la, lv)
+                if not np.isfinite(lp):
+                    st.failed.append(idx)
+                    continue
+                counts, _ = _hard_counts(sen, sa, path, P * n_arcs)
+                occ_a = np.zeros((T, sen.audio_states.size))
+                occ_v = np.zeros((T, sen.visual_states.size))
+                np.add.at(occ_a, (np.arange(T), sen.audio_col[path]), 1.0)
+                np.add.at(occ_v, (np.arange(T), sen.visual_col[path]), 1.0)
+            else:
+                res = decoding.forward_backward(sa, la, lv, n_flat_arcs=P * n_arcs,
+                                                store_gamma=False, accumulate=True)
+                if not np.isfinite(res.log_prob):
+                    st.failed.append(idx)
+                    continue
+                lp, counts, occ_a, occ_v = res.log_prob, res.arc_counts, res.occ_a, res.occ_v
+        st.arcs += counts
+        if wa != 0.0:
+            o, sx, sxx = accumulate_stats(occ_a, audio)
+            st.occ_a[sen.audio_states] += o
+            st.sx_a[sen.audio_states] += sx
+            st.sxx_a[sen.audio_states] += sxx
+        if wv != 0.0:
+            o, sx, sxx = accumulate_stats(occ_v, visual)
+            st.occ_v[sen.visual_states] += o
+            st.sx_v[sen.visual_states] += sx
+            st.sxx_v[sen.visual_states] += sxx
+        st.log_prob += lp
+        st.n_frames += T
+        st.n_items += 1
+    return st
+
+
+# ---------------------------------------------------------------------------------------------
+# Running E-steps (serial or on an executor)
+# ---------------------------------------------------------------------------------------------
+
+
+class _Runner:
+    """Splits items into chunks and sums the chunk statistics (serially or on an executor)."""
+
+    def __init__(self, executor: Any | None, n_chunks: int, progress: bool) -> None:
+        self.executor = executor
+        self.n_chunks = max(1, n_chunks)
+        self.progress = progress
+
+    def __call__(self, params: _Params, items: list[tuple], mode: str, desc: str) -> _Stats:
+        payload = params.payload()
+        if self.executor is None or len(items) < 2:
+            chunks = [items]
+        else:
+            # Balance by frames: items sorted by length are dealt round-robin.
+            order = sorted(range(len(items)), key=lambda i: -items[i][1].shape[0])
+            n = min(self.n_chunks, len(items))
+            chunks = [[items[i] for i in order[c::n]] for c in range(n)]
+        bar = None
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=len(items), desc=desc, leave=False, unit="utt")
+        P, n_arcs = params.arc_p.shape
+        total = _Stats.zeros(P, params.n_audio, params.n_visual, params.means_a.shape[-1],
+                             params.means_v.shape[-1], n_arcs)
+        try:
+            if self.executor is None or len(chunks) == 1:
+                for ch in chunks:
+                    total.add(estep_chunk(payload, ch, mode))
+                    if bar is not None:
+                        bar.update(len(ch))
+            else:
+                futures = [(self.executor.submit(estep_chunk, payload, ch, mode), len(ch))
+                           for ch in chunks]
+                for fut, n in futures:
+                    total.add(fut.result())
+                    if bar is not None:
+                        bar.update(n)
+        finally:
+            if bar is not None:
+                bar.close()
+        return total
+
+
+# ---------------------------------------------------------------------------------------------
+# M-step
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Context:
+    """What the M-step needs besides statistics: floors, phone names, the back-off log."""
+
+    config: DBNConfig
+    phones: tuple[str, ...]
+    floor_a: np.ndarray
+    floor_v: np.ndarray
+    gvar_a: np.ndarray
+    gvar_v: np.ndarray
+    records: list[dict[str, Any]]
+    seen: set[tuple] = field(default_factory=set)
+    chain: str = "joint"
+
+    def record(self, stage: str, phone: int | None, what: str, detail: Any = None) -> None:
+        """Log one back-off action once per (chain, stage, phone, action)."""
+        key = (self.chain, stage, phone, what)
+        if key in self.seen:
+            return
+        self.seen.add(key)
+        name = "*" if phone is None else self.phones[phone]
+        rec = {"chain": self.chain, "stage": stage, "phone": name, "what": what}
+        if detail is not None:
+            rec["detail"] = detail
+        self.records.append(rec)
+
+
+def _mstep_emissions(params: _Params, st: _Stats, ctx: _Context, stage: str) -> None:
+    cfg = ctx.config
+    for stream, w in (("audio", params.weights[0]), ("visual", params.weights[1])):
+        if w == 0.0:
+            continue
+        sfx = "a" if stream == "audio" else "v"
+        means, vars_ = getattr(params, f"means_{sfx}"), getattr(params, f"vars_{sfx}")
+        P, N, D = means.shape
+        m, v, unvisited, low = gaussian_mstep(
+            getattr(st, f"occ_{sfx}"), getattr(st, f"sx_{sfx}"), getattr(st, f"sxx_{sfx}"),
+            floor=getattr(ctx, f"floor_{sfx}"), fallback_var=getattr(ctx, f"gvar_{sfx}"),
+            prev_means=means.reshape(P * N, D), prev_vars=vars_.reshape(P * N, D),
+            min_occupancy=cfg.min_occupancy,
+        )
+        setattr(params, f"means_{sfx}", m.reshape(P, N, D))
+        setattr(params, f"vars_{sfx}", v.reshape(P, N, D))
+        for flat in np.flatnonzero(unvisited):
+            ctx.record(stage, int(flat // N), f"{stream} state {int(flat % N)} unvisited: "
+                       "previous parameters kept")
+        for flat in np.flatnonzero(low):
+            ctx.record(stage, int(flat // N), f"{stream} state {int(flat % N)} occupancy below "
+                       f"{cfg.min_occupancy:g}: variance backed off to the global variance")
+
+
+def _mstep_transitions(params: _Params, st: _Stats, ctx: _Context, stage: str, kind: str) -> None:
+    cfg = ctx.config
+    topo = params.topology
+    P = params.arc_p.shape[0]
+    counts = st.arcs.reshape(P, topo.n_arcs)
+    pa, pv, total = chain_step_probs(topo, counts)
+    visited = total > 0
+    # Chain step probabilities: keep the previous ones for unvisited source states.
+    params.step_a = np.where(visited, pa, params.step_a)
+    params.step_v = np.where(visited, pv, params.step_v)
+    factored = factored_arc_probs(topo, params.step_a, params.step_v, cfg.trans_floor)
+    if kind == "chmm":
+        params.arc_p = factored
+        return
+    free = free_arc_probs(topo, counts, cfg.trans_floor)
+    src = topo.arcs[:, 0]
+    row_total = total[:, src]
+    sparse = (row_total < cfg.min_trans_count) & (row_total > 0)
+    new = np.where(row_total > 0, free, params.arc_p)
+    new = np.where(sparse, factored, new)
+    params.arc_p = new
+    for p, k in zip(*np.nonzero((total < cfg.min_trans_count) & visited), strict=True):
+        ctx.record(stage, int(p), f"joint state {int(k)} visited {total[p, k]:.3g} times: "
+                   "transition row tied to the factored (C-HMM) estimate")
+
+
+def _converged(history: list[float], tol: float) -> bool:
+    if len(history) < 2:
+        return False
+    a, b = history[-2], history[-1]
+    return abs(b - a) <= tol * max(abs(a), 1e-300)
+
+
+def _run_stage(
+    params: _Params, items: list[tuple], ctx: _Context, runner: _Runner, *, stage: str,
+    mode: str, n_iter: int, kind: str,
+) -> list[float]:
+    history: list[float] = []
+    for it in range(n_iter):
+        this_mode = "uniform" if (mode == "viterbi" and it == 0) else mode
+        st = runner(params, items, this_mode, f"{ctx.chain} {stage} {it + 1}")
+        if st.n_items == 0:
+            raise DataError(None, f"{stage}: no usable training item (all too short or impossible)")
+        if this_mode != "uniform":
+            ll = st.log_prob / st.n_frames
+            history.append(ll)
+            log.info("%s %s iteration %d: log-likelihood per frame %.6f (%d items, %d failed)",
+                     ctx.chain, stage, it + 1, ll, st.n_items, len(st.failed))
+        if st.failed:
+            ctx.record(stage, None, f"{len(st.failed)} items impossible under the model: skipped")
+        _mstep_emissions(params, st, ctx, stage)
+        _mstep_transitions(params, st, ctx, stage, kind)
+        if _converged(history, ctx.config.tol):
+            break
+    return history
+
+
+# ---------------------------------------------------------------------------------------------
+# Entry point
+# ---------------------------------------------------------------------------------------------
+
+
+def _validate(audio_list, visual_list, segments_list) -> tuple[list, list, list]:
+    if not (len(audio_list) == len(visual_list) == len(segments_list)):
+        raise ParameterError(
+            "audio_list, visual_list and segments_list must have the same length; got "
+            f"{len(audio_list)}, {len(visual_list)}, {len(segments_list)}"
+        )
+    if len(audio_list) == 0:
+        raise ParameterError("no training utterances")
+    A, V, S = [], [], []
+    Da = Dv = None
+    for u, (a, v, segs) in enumerate(zip(audio_list, visual_list, segments_list, strict=True)):
+        a = np.asarray(a, dtype=np.float64)
+        v = np.asarray(v, dtype=np.float64)
+        if a.ndim != 2 or v.ndim != 2:
+            raise ParameterError(f"utterance {u}: audio and visual must be 2-D (T, D) arrays")
+        if a.shape[0] != v.shape[0]:
+            raise DataError(None, f"utterance {u}: {a.shape[0]} audio frames but {v.shape[0]} "
+                            "visual frames")
+        Da = a.shape[1] if Da is None else Da
+        Dv = v.shape[1] if Dv is None else Dv
+        if a.shape[1] != Da or v.shape[1] != Dv:
+            raise DataError(None, f"utterance {u}: feature dimensions {a.shape[1]}, {v.shape[1]}"
+                            f" differ from the first utterance's {Da}, {Dv}")
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(v))):
+            raise DataError(None, f"utterance {u}: features contain NaN or infinite values")
+        segs = [(str(p), int(s), int(e)) for p, s, e in segs]
+        if not segs:
+            raise DataError(None, f"utterance {u}: no phone segments")
+        pos = 0
+        for p, s, e in segs:
+            if s != pos or e <= s:
+                raise DataError(None, f"utterance {u}: segment {p!r} [{s}, {e}) does not follow "
+                                f"the previous one (expected start {pos}, positive length)")
+            pos = e
+        if pos != a.shape[0]:
+            raise DataError(None, f"utterance {u}: segments end at frame {pos} but the "
+                            f"utterance has {a.shape[0]} frames")
+        A.append(a)
+        V.append(v)
+        S.append(segs)
+    return A, V, S
+
+
+def _chain_run(
+    A: list, V: list, S: list, index: dict[str, int], topo: Topology, weights: tuple[float, float],
+    init: tuple[np.ndarray, ...], kind: str, ctx: _Context, runner: _Runner,
+    history: dict[str, list[float]],
+) -> _Params:
+    """HInit -> HRest -> HERest for one topology (the joint one, or one chain for I-HMMs)."""
+    cfg = ctx.config
+    P = len(index)
+    gmean_a, gvar_a, gmean_v, gvar_v = init
+    Na, Nv = topo.n_audio, topo.n_visual
+    even = np.full((P, topo.n_states), 0.5)
+    params = _Params(
+        topo.n_audio, topo.n_visual, topo.max_async, weights,
+        means_a=np.broadcast_to(gmean_a, (P, Na, gmean_a.size)).copy(),
+        vars_a=np.broadcast_to(np.maximum(gvar_a, ctx.floor_a), (P, Na, gvar_a.size)).copy(),
+        means_v=np.broadcast_to(gmean_v, (P, Nv, gmean_v.size)).copy(),
+        vars_v=np.broadcast_to(np.maximum(gvar_v, ctx.floor_v), (P, Nv, gvar_v.size)).copy(),
+        arc_p=factored_arc_probs(topo, even, even), step_a=even.copy(), step_v=even.copy(),
+    )
+    min_dur = topo.min_duration
+    seg_items, short = [], 0
+    for u, (a, v, segs) in enumerate(zip(A, V, S, strict=True)):
+        for j, (p, s, e) in enumerate(segs):
+            if e - s < min_dur:
+                short += 1
+                continue
+            seg_items.append(((u, j), a[s:e], v[s:e], (index[p],)))
+    if short:
+        ctx.record("init", None, f"{short} segments shorter than {min_dur} frames left out of "
+                   "isolated training")
+    if seg_items:
+        history[f"{ctx.chain}/init"] = _run_stage(
+            params, seg_items, ctx, runner, stage="init", mode="viterbi",
+            n_iter=cfg.n_iter_init, kind=kind)
+        history[f"{ctx.chain}/isolated"] = _run_stage(
+            params, seg_items, ctx, runner, stage="isolated", mode="bw",
+            n_iter=cfg.n_iter_isolated, kind=kind)
+    utt_items, skipped = [], 0
+    for u, (a, v, segs) in enumerate(zip(A, V, S, strict=True)):
+        ids = tuple(index[p] for p, _, _ in segs)
+        if a.shape[0] < len(ids) * min_dur:
+            skipped += 1
+            continue
+        utt_items.append((u, a, v, ids))
+    if skipped:
+        ctx.record("embedded", None, f"{skipped} utterances shorter than their sentence model's "
+                   "minimum duration left out")
+    if utt_items and cfg.n_iter_embedded > 0:
+        history[f"{ctx.chain}/embedded"] = _run_stage(
+            params, utt_items, ctx, runner, stage="embedded", mode="bw",
+            n_iter=cfg.n_iter_embedded, kind=kind)
+    return params
+
+
+def fit_dbn(
+    audio_list: Sequence[np.ndarray],
+    visual_list: Sequence[np.ndarray],
+    segments_list: Sequence[Sequence[Segment]],
+    config: DBNConfig | None = None,
+    *,
+    phone_set: Sequence[str] | None = None,
+    n_jobs: int = 1,
+    executor: Any | None = None,
+    progress: bool = False,
+) -> PhoneDBNSet:
+    """Train one phone DBN per phone label: HInit, HRest, HERest (Sec. 2.2).
+
+    Parameters
+    ----------
+    audio_list : sequence of ndarray of shape (T_u, D_a)
+        Acoustic features (LPCC) per utterance.
+    visual_list : sequence of ndarray of shape (T_u, D_v)
+        Visual features (V_RPC) per utterance, frame-synchronous with the audio.
+    segments_list : sequence of sequence of (str, int, int)
+        Per utterance, ``(phone, start_frame, end_frame_exclusive)`` segments covering it
+        contiguously.  The pause / silence label is an ordinary phone.
+    config : DBNConfig, optional
+        Kind, topology, floors, iteration caps (default ``DBNConfig()``).
+    phone_set : sequence of str, optional
+        The model's phones (default: the sorted labels of the segments).  Phones listed but
+        absent from the segments are backed off to global statistics.
+    n_jobs : int
+        Worker processes for the E-step (1: in this process).
+    executor : object, optional
+        Anything with ``submit(fn, *args)`` returning futures with ``result()`` (e.g. a
+        ``dask.distributed.Client``); overrides ``n_jobs``.
+    progress : bool
+        Show a tqdm progress bar per E-step.
+
+    Returns
+    -------
+    PhoneDBNSet
+
+    Raises
+    ------
+    ParameterError
+        Inconsistent arguments, or segment labels missing from ``phone_set``.
+    DataError
+        Features and segments that disagree (frame counts, gaps, NaN).
+
+    Warns
+    -----
+    BackoffWarning
+        When some phone had too little data; what was done is in ``model.meta["backoff"]``.
+    """
+    config = DBNConfig() if config is None else config
+    if not isinstance(config, DBNConfig):
+        raise ParameterError(f"config must be a DBNConfig; got {type(config).__name__}")
+    if isinstance(n_jobs, bool) or not isinstance(n_jobs, int) or n_jobs < 1:
+        raise ParameterError(f"n_jobs must be an integer >= 1; got {n_jobs!r}")
+    A, V, S = _validate(audio_list, visual_list, segments_list)
+    labels = sorted({p for segs in S for p, _, _ in segs})
+    if phone_set is None:
+        phones = tuple(labels)
+    else:
+        phones = tuple(dict.fromkeys(str(p) for p in phone_set))
+        missing = sorted(set(labels) - set(phones))
+        if missing:
+            raise ParameterError(f"segment label(s) {', '.join(map(repr, missing))} are not in "
+                                 f"phone_set ({' '.join(phones)})")
+    index = {p: i for i, p in enumerate(phones)}
+    tokens = {p: 0 for p in phones}
+    for segs in S:
+        for p, _, _ in segs:
+            tokens[p] += 1
+
+    Xa = np.concatenate(A)
+    Xv = np.concatenate(V)
+    gmean_a, gvar_a = Xa.mean(axis=0), Xa.var(axis=0)
+    gmean_v, gvar_v = Xv.mean(axis=0), Xv.var(axis=0)
+    # Constant feature dimensions would make the floor zero; fall back to a tiny positive floor.
+    gvar_a = np.where(gvar_a > 0, gvar_a, 1e-6)
+    gvar_v = np.where(gvar_v > 0, gvar_v, 1e-6)
+    records: list[dict[str, Any]] = []
+    ctx = _Context(config, phones, config.var_floor * gvar_a, config.var_floor * gvar_v,
+                   gvar_a, gvar_v, records)
+    for p, n in tokens.items():
+        if n == 0:
+            ctx.record("setup", index[p], "no training tokens: global mean and variance, even "
+                       "step probabilities")
+        elif n < config.min_tokens:
+            ctx.record("setup", index[p], f"only {n} training token(s) (< {config.min_tokens})")
+
+    own_executor = None
+    if executor is None and n_jobs > 1:
+        own_executor = executor = ProcessPoolExecutor(max_workers=n_jobs)
+    runner = _Runner(executor, n_chunks=4 * n_jobs if own_executor else 8, progress=progress)
+    history: dict[str, list[float]] = {}
+    init = (gmean_a, gvar_a, gmean_v, gvar_v)
+    topo = config.topology
+    Na, Nv = config.n_states
+    wa, wv = config.stream_weights
+    P = len(phones)
+    nan_chain = (np.full((P, Na), np.nan), np.full((P, Nv), np.nan))
+    try:
+        if config.kind == "ihmm":
+            chains = []
+            for chain, t, w in (("audio", Topology(Na, 1, Na), (wa, 0.0)),
+                                ("visual", Topology(1, Nv, Nv), (0.0, wv))):
+                cctx = replace(ctx, chain=chain)
+                cctx.seen = ctx.seen
+                chains.append(_chain_run(A, V, S, index, t, w, init, "phmm", cctx, runner,
+                                         history))
+            pa_chain = _chain_advance(chains[0].arc_p, chains[0].topology, axis=0)
+            pv_chain = _chain_advance(chains[1].arc_p, chains[1].topology, axis=1)
+            step_a, step_v = kron_step_probs(topo, pa_chain, pv_chain)
+            arc_p = factored_arc_probs(topo, step_a, step_v, config.trans_floor)
+            model = PhoneDBNSet(
+                config, phones, chains[0].means_a, chains[0].vars_a, chains[1].means_v,
+                chains[1].vars_v, arc_p, step_a, step_v, pa_chain, pv_chain)
+        else:
+            params = _chain_run(A, V, S, index, topo, (wa, wv), init, config.kind, ctx, runner,
+                                history)
+            nan_k = np.full((P, topo.n_states), np.nan)
+            step_a = params.step_a if config.kind == "chmm" else nan_k
+            step_v = params.step_v if config.kind == "chmm" else nan_k
+            model = PhoneDBNSet(
+                config, phones, params.means_a, params.vars_a, params.means_v, params.vars_v,
+                params.arc_p, step_a, step_v, *nan_chain)
+    finally:
+        if own_executor is not None:
+            own_executor.shutdown()
+    model.meta = {"backoff": records, "tokens": tokens, "history": history,
+                  "n_utterances": len(A), "n_frames": int(Xa.shape[0])}
+    _warn_backoff(records)
+    return model
+
+
+def _chain_advance(arc_p: np.ndarray, topo: Topology, axis: int) -> np.ndarray:
+    """Advance (exit, for the last state) probability per state of a one-chain model."""
+    self_arcs = np.flatnonzero(topo.arcs[:, 0] == topo.arcs[:, 1])
+    order = np.argsort(topo.states[topo.arcs[self_arcs, 0], axis])
+    return 1.0 - arc_p[:, self_arcs[order]]
+
+
+def _warn_backoff(records: list[dict[str, Any]]) -> None:
+    serious = [r for r in records if "unvisited" in r["what"] or "token" in r["what"]
+               or "backed off" in r["what"] or "tied" in r["what"] or "left out" in r["what"]
+               or "impossible" in r["what"]]
+    if not serious:
+        return
+    phones = sorted({r["phone"] for r in serious if r["phone"] != "*"})
+    msg = (f"{len(serious)} back-off action(s) for {len(phones)} phone(s) "
+           f"({', '.join(phones[:10])}{', ...' if len(phones) > 10 else ''}); "
+           "see model.meta['backoff']")
+    log.warning(msg)
+    warnings.warn(msg, BackoffWarning, stacklevel=3)
+

@@ -1,0 +1,178 @@
+"""Brute-force references for the DBN engine: every joint-state path of a tiny sentence model.
+
+Nothing here shares code with the kernels: the sentence model is turned into dense
+``(S,)``, ``(S, S)``, ``(S,)`` log start / transition / final tables and the joint emissions
+``(T, S)`` are formed explicitly; then every path with non-zero probability is enumerated
+(depth-first over the allowed successors) and its log probability summed term by term.
+
+Also a sampler (ancestral sampling of utterances from a phone DBN set) for recovery tests.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+from scipy.special import logsumexp
+
+
+def dense_tables(sa) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(log_start (S,), log_trans (S, S), log_final (S,))`` of a SentenceArrays."""
+    S = sa.n_states
+    A = np.zeros((S, S))
+    pred, p = sa.sentence.pred, sa.pred_p
+    for i, w in itertools.product(range(S), range(pred.shape[1])):
+        if p[i, w] > 0:
+            A[pred[i, w], i] += p[i, w]
+    with np.errstate(divide="ignore"):
+        return np.log(sa.start_p), np.log(A), np.log(sa.final_p)
+
+
+def joint_log_emissions(sa, la: np.ndarray, lv: np.ndarray) -> np.ndarray:
+    """``(T, S)`` joint emission log-likelihoods (Eq. 9), formed explicitly."""
+    sen = sa.sentence
+    return la[:, sen.audio_col] + lv[:, sen.visual_col]
+
+
+def all_paths(log_start, log_trans, log_final, log_b, *, final=True):
+    """Yield ``(path, log_prob)`` for every path of length T with non-zero probability.
+
+    With ``final=False`` the final weights are ignored (prefix paths, for the causal decoder).
+    """
+    T, S = log_b.shape
+    succ = [np.flatnonzero(np.isfinite(log_trans[j])) for j in range(S)]
+    out = []
+
+    def rec(path, lp):
+        t = len(path)
+        if t == T:
+            end = lp + (log_final[path[-1]] if final else 0.0)
+            if np.isfinite(end):
+                out.append((tuple(path), end))
+            return
+        j = path[-1]
+        for i in succ[j]:
+            rec(path + [int(i)], lp + log_trans[j, i] + log_b[t, i])
+
+    for s in np.flatnonzero(np.isfinite(log_start)):
+        rec([int(s)], log_start[s] + log_b[0, s])
+    return out
+
+
+def brute_force(sa, la: np.ndarray, lv: np.ndarray) -> dict:
+    """Log-likelihood, best path, posteriors and expected transition counts by enumeration.
+
+    Returns
+    -------
+    dict with ``log_prob``, ``best_path`` (T,), ``best_log_prob``, ``gamma`` (T, S),
+    ``xi`` (S, S) expected transition counts, ``n_paths``, ``partial_argmax`` (T,) the argmax of
+    the partial forward probability (prefix paths), ``final_count`` (expected final exits).
+    """
+    ls, lt, lf = dense_tables(sa)
+    lb = joint_log_emissions(sa, la, lv)
+    T, S = lb.shape
+    paths = all_paths(ls, lt, lf, lb)
+    lps = np.array([lp for _, lp in paths])
+    total = logsumexp(lps)
+    w = np.exp(lps - total)
+    gamma = np.zeros((T, S))
+    xi = np.zeros((S, S))
+    for (path, _), wi in zip(paths, w, strict=True):
+        gamma[np.arange(T), list(path)] += wi
+        for a, b in itertools.pairwise(path):
+            xi[a, b] += wi
+    best = int(np.argmax(lps))
+    partial = np.zeros(T, dtype=int)
+    for t in range(1, T + 1):
+        pref = all_paths(ls, lt, lf, lb[:t], final=False)
+        score = np.full(S, -np.inf)
+        for path, lp in pref:
+            score[path[-1]] = np.logaddexp(score[path[-1]], lp)
+        partial[t - 1] = int(np.argmax(score))
+    return {
+        "log_prob": float(total),
+        "best_path": np.array(paths[best][0]),
+        "best_log_prob": float(lps[best]),
+        "gamma": gamma,
+        "xi": xi,
+        "n_paths": len(paths),
+        "partial_argmax": partial,
+    }
+
+
+def sample_utterance(model, phones, rng: np.random.Generator, *, max_frames: int = 100000):
+    """Ancestral sample of an utterance from a PhoneDBNSet.
+
+    Returns
+    -------
+    audio (T, D_a), visual (T, D_v), path (T,) sentence joint states, segments
+    [(phone, start, end_exclusive)] (the phone boundaries of the sampled path).
+    """
+    sa = model.sentence_arrays(phones)
+    ls, lt, lf = dense_tables(sa)
+    A = np.exp(lt)
+    fin = np.exp(lf)
+    S = A.shape[0]
+    s = 0
+    path = [s]
+    while True:
+        row = np.append(A[s], fin[s])
+        nxt = rng.choice(S + 1, p=row / row.sum())
+        if nxt == S:
+            break
+        s = int(nxt)
+        path.append(s)
+        if len(path) > max_frames:
+            raise RuntimeError("sampling did not terminate")
+    path = np.array(path)
+    sen = sa.sentence
+    st = sen.local_states()
+    pid = sen.phone_ids[sen.position[path]]
+    ia, iv = st[path, 0], st[path, 1]
+    audio = model.means_a[pid, ia] + rng.standard_normal((path.size, model.dims[0])) * np.sqrt(
+        model.vars_a[pid, ia])
+    visual = model.means_v[pid, iv] + rng.standard_normal((path.size, model.dims[1])) * np.sqrt(
+        model.vars_v[pid, iv])
+    pos = sen.position[path]
+    cuts = np.flatnonzero(np.diff(pos)) + 1
+    starts = np.concatenate([[0], cuts])
+    ends = np.concatenate([cuts, [path.size]])
+    segs = [(phones[pos[a]], int(a), int(b)) for a, b in zip(starts, ends, strict=True)]
+    return audio, visual, path, segs
+
+
+def random_model(kind, phones, n_states=(3, 3), max_async=1, dims=(2, 3), rng=None, *,
+                 spread=2.0, var_range=(0.5, 1.5), step_range=(0.2, 0.8)):
+    """A PhoneDBNSet of ``kind`` with random parameters (for oracle and sampling tests)."""
+    from talkface.dbn import DBNConfig, PhoneDBNSet
+    from talkface.dbn.models import factored_arc_probs, free_arc_probs, kron_step_probs
+
+    rng = np.random.default_rng(0) if rng is None else rng
+    cfg = DBNConfig(kind=kind, n_states=n_states, max_async=max_async)
+    topo = cfg.topology
+    P = len(phones)
+    Na, Nv = n_states
+    Da, Dv = dims
+    K = topo.n_states
+    nan_c = (np.full((P, Na), np.nan), np.full((P, Nv), np.nan))
+    nan_k = np.full((P, K), np.nan)
+    if kind == "ihmm":
+        ca = rng.uniform(*step_range, size=(P, Na))
+        cv = rng.uniform(*step_range, size=(P, Nv))
+        sa_, sv_ = kron_step_probs(topo, ca, cv)
+        arc = factored_arc_probs(topo, sa_, sv_)
+        steps, chains = (sa_, sv_), (ca, cv)
+    elif kind == "chmm":
+        sa_ = rng.uniform(*step_range, size=(P, K))
+        sv_ = rng.uniform(*step_range, size=(P, K))
+        arc = factored_arc_probs(topo, sa_, sv_)
+        steps, chains = (sa_, sv_), nan_c
+    else:
+        arc = free_arc_probs(topo, rng.uniform(0.2, 1.0, size=(P, topo.n_arcs)), 0.0)
+        steps, chains = (nan_k, nan_k), nan_c
+    return PhoneDBNSet(
+        cfg, tuple(phones),
+        rng.normal(size=(P, Na, Da)) * spread, rng.uniform(*var_range, size=(P, Na, Da)),
+        rng.normal(size=(P, Nv, Dv)) * spread, rng.uniform(*var_range, size=(P, Nv, Dv)),
+        arc, steps[0], steps[1], chains[0], chains[1],
+    )
