@@ -323,3 +323,22 @@ def test_bad_sr_and_frame_count():
         acoustic_features(np.zeros(10), 0)
     with pytest.raises(ParameterError, match="n_frames"):
         acoustic_features(np.zeros(10), 16000, n_frames=0)
+
+
+def test_root_search_grid_refines_where_roots_crowd(speech_lpc):
+    # 4 cells on (0, pi) hold several LSFs each: only the automatic refinement finds them
+    np.testing.assert_allclose(lpc2lsp(speech_lpc, n_grid=4), lpc2lsp(speech_lpc), atol=1e-12)
+    w = np.concatenate([[0.100, 0.1004, 0.1008], np.linspace(0.3, 3.0, 13)])
+    lsp = np.append(1.0, w)
+    np.testing.assert_allclose(lpc2lsp(lsp2lpc(lsp)), lsp, atol=1e-7)
+
+
+def test_a_singular_frame_falls_back_to_stronger_correction():
+    from talkface.features.acoustic import _lpc_and_lsp
+
+    r = np.vstack([np.ones(17), np.append(1.0, np.zeros(16))])  # DC: rank one, not invertible
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lpc, lsp = _lpc_and_lsp(r)
+    assert np.all(np.isfinite(lpc)) and np.all(np.isfinite(lsp))
+    assert np.all(np.diff(lsp[:, 1:], axis=1) > 0)
+    np.testing.assert_array_equal(lpc[1], np.append(1.0, np.zeros(16)))

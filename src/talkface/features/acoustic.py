@@ -212,7 +212,8 @@ def _analysis_window(name: str, length: int) -> np.ndarray:
 # Autocorrelation and Levinson-Durbin
 
 
-@numba.njit(cache=True, nogil=True)
+# fastmath only reassociates the dot products (SIMD); inputs are checked finite beforehand
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def _autocorrelation_kernel(frames: np.ndarray, order: int) -> np.ndarray:  # pragma: no cover
     n_frames, length = frames.shape
     r = np.zeros((n_frames, order + 1))
@@ -252,7 +253,8 @@ def regularise_autocorrelation(
     return r
 
 
-@numba.njit(cache=True, nogil=True)
+# error_model="numpy": a singular frame yields inf/NaN (caught by the caller), not an exception
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _levinson_kernel(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
     n_frames, p1 = r.shape
     order = p1 - 1
@@ -339,9 +341,8 @@ def _chebyshev(sym: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _cheb_eval(d: np.ndarray, w: float) -> float:  # pragma: no cover
-    # Clenshaw summation of sum_j d_j T_j(x) at x = cos w
-    x = np.cos(w)
+def _cheb_eval_x(d: np.ndarray, x: float) -> float:  # pragma: no cover
+    # Clenshaw summation of sum_j d_j T_j(x), x = cos w
     b1 = 0.0
     b2 = 0.0
     for j in range(d.shape[0] - 1, 0, -1):
@@ -354,7 +355,8 @@ def _cheb_eval(d: np.ndarray, w: float) -> float:  # pragma: no cover
 @numba.njit(cache=True, nogil=True)
 def _refine_root(d: np.ndarray, lo: float, hi: float, f_lo: float,
                  f_hi: float) -> float:  # pragma: no cover
-    # Illinois false position on a bracket [lo, hi] in w; superlinear, never leaves the bracket
+    # Illinois false position on a bracket in x = cos w (no cosine per step; |dw| = |dx| / sin w
+    # stays below 1e-13 rad for w > 0.01); superlinear, never leaves the bracket
     if f_lo == 0.0:
         return lo
     if f_hi == 0.0:
@@ -363,10 +365,10 @@ def _refine_root(d: np.ndarray, lo: float, hi: float, f_lo: float,
     c = lo
     for _ in range(100):
         c_new = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
-        if abs(c_new - c) <= 1e-15 * max(1.0, abs(c_new)) or hi - lo <= 1e-15:
+        if abs(c_new - c) <= 1e-16 or abs(hi - lo) <= 1e-16:
             return c_new
         c = c_new
-        f_c = _cheb_eval(d, c)
+        f_c = _cheb_eval_x(d, c)
         if f_c == 0.0:
             return c
         if (f_c > 0.0) == (f_hi > 0.0):
@@ -383,27 +385,28 @@ def _refine_root(d: np.ndarray, lo: float, hi: float, f_lo: float,
 
 
 @numba.njit(cache=True, nogil=True)
-def _lsf_search(dp: np.ndarray, dq: np.ndarray, n_grid: int,
+def _lsf_search(dp: np.ndarray, dq: np.ndarray, cos_grid: np.ndarray,
                 out: np.ndarray) -> int:  # pragma: no cover
     # Roots of P' and Q' in (0, pi) alternate, starting with P' (Q has the root at w = 0).
     # Scan a uniform grid in w, only the polynomial whose root comes next, and restart the scan
     # at each root found, so two roots of different polynomials in one cell are both found.
     order = out.shape[0]
-    step = np.pi / n_grid
-    lo = 0.0
-    f_lo = _cheb_eval(dp, lo)
+    n_grid = cos_grid.shape[0] - 1
+    lo = 1.0  # x = cos w, scanned from w = 0 (x = 1) down to w = pi (x = -1)
+    f_lo = _cheb_eval_x(dp, lo)
     found = 0
     g = 1
     while found < order and g <= n_grid:
         # even-numbered roots (0-based) belong to P', odd ones to Q'
         cur = dp if found % 2 == 0 else dq
-        hi = g * step if g < n_grid else np.pi
-        f_hi = _cheb_eval(cur, hi)
+        hi = cos_grid[g]
+        f_hi = _cheb_eval_x(cur, hi)
         if (f_lo > 0.0) != (f_hi > 0.0) or f_hi == 0.0:
-            out[found] = _refine_root(cur, lo, hi, f_lo, f_hi)
-            lo = out[found]
+            x = _refine_root(cur, lo, hi, f_lo, f_hi)
+            out[found] = np.arccos(min(1.0, max(-1.0, x)))
+            lo = x
             found += 1
-            f_lo = _cheb_eval(dp if found % 2 == 0 else dq, lo)
+            f_lo = _cheb_eval_x(dp if found % 2 == 0 else dq, lo)
         else:
             lo, f_lo = hi, f_hi
             g += 1
@@ -416,21 +419,20 @@ def _lsf_kernel(dp: np.ndarray, dq: np.ndarray, order: int,
     n_frames = dp.shape[0]
     out = np.full((n_frames, order), np.nan)
     row = np.zeros(order)
+    # the grid's cosines are shared by all frames; finer grids only where roots crowd
+    coarse = np.cos(np.arange(n_grid + 1) * (np.pi / n_grid))
     for t in range(n_frames):
-        found = 0
-        grid = n_grid
-        # a finer grid only when three roots fell into one cell (rare, at high sampling rates)
-        for _ in range(4):
-            found = _lsf_search(dp[t], dq[t], grid, row)
-            if found == order:
-                break
-            grid *= 8
+        found = _lsf_search(dp[t], dq[t], coarse, row)
+        fine = n_grid
+        while found < order and fine < 512 * n_grid:
+            fine *= 8
+            found = _lsf_search(dp[t], dq[t], np.cos(np.arange(fine + 1) * (np.pi / fine)), row)
         if found == order:
             out[t] = row
     return out
 
 
-def lpc2lsp(lpc: np.ndarray, *, n_grid: int = 512) -> np.ndarray:
+def lpc2lsp(lpc: np.ndarray, *, n_grid: int = 256) -> np.ndarray:
     """Line spectral frequencies of an LPC model, in SPTK's layout.
 
     ``(T, p + 1) -> (T, p + 1)``: ``[K, a_1, ..., a_p] -> [K, w_1, ..., w_p]`` with
@@ -455,10 +457,7 @@ def lpc2lsp(lpc: np.ndarray, *, n_grid: int = 512) -> np.ndarray:
     lpc = np.asarray(lpc, dtype=np.float64)
     one = lpc.ndim == 1
     lpc = np.atleast_2d(lpc)
-    order = lpc.shape[1] - 1
-    a = np.concatenate([np.ones((lpc.shape[0], 1)), lpc[:, 1:]], axis=1)
-    dp, dq = _sum_difference_halves(a)
-    lsf = _lsf_kernel(dp, dq, order, int(n_grid))
+    lsf = _lsf_rows(lpc, n_grid)
     bad = np.flatnonzero(np.isnan(lsf).any(axis=1))
     if bad.size:
         raise ParameterError(
@@ -467,6 +466,16 @@ def lpc2lsp(lpc: np.ndarray, *, n_grid: int = 512) -> np.ndarray:
         )
     out = np.concatenate([lpc[:, :1], lsf], axis=1)
     return out[0] if one else out
+
+
+def _lsf_rows(lpc: np.ndarray, n_grid: int = 256) -> np.ndarray:
+    """``(T, p + 1) -> (T, p)`` LSFs, a row of NaN where the search failed."""
+    order = lpc.shape[1] - 1
+    a = np.concatenate([np.ones((lpc.shape[0], 1)), lpc[:, 1:]], axis=1)
+    if not np.all(np.isfinite(a)):
+        a = np.nan_to_num(a, nan=1e300, posinf=1e300, neginf=-1e300)  # such rows fail below
+    dp, dq = _sum_difference_halves(a)
+    return _lsf_kernel(dp, dq, order, int(n_grid))
 
 
 def lsp2lpc(lsp: np.ndarray) -> np.ndarray:
@@ -642,9 +651,36 @@ def acoustic_features(
     """
     raw, frames, window, _ = _prepare(y, sr, n_frames, config)
     r = regularise_autocorrelation(autocorrelation(frames, config.lpc_order), window, config)
+    lpc, lsp = _lpc_and_lsp(r)
+    return _assemble(lpc2lpcc(lpc, config.n_lpcc), lsp, raw, window, config)
+
+
+#: extra white-noise corrections tried, in turn, on a frame whose LSF search failed
+_FALLBACK_CORRECTIONS = (1e-6, 1e-3)
+
+
+def _lpc_and_lsp(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, p + 1)`` regularised autocorrelation -> LPC [K, a] and LSP [K, w], both (T, p + 1).
+
+    With the default regularisation every frame seen so far is well conditioned; should a frame
+    still be too close to singular for the root search (LSFs closer than rounding), it is solved
+    again with a stronger white-noise correction rather than failing the whole utterance.
+    """
     a, err = levinson_durbin(r)
-    lpc = np.concatenate([np.sqrt(err)[:, None], a[:, 1:]], axis=1)
-    return _assemble(lpc2lpcc(lpc, config.n_lpcc), lpc2lsp(lpc), raw, window, config)
+    lpc = np.concatenate([np.sqrt(np.abs(err))[:, None], a[:, 1:]], axis=1)
+    lsf = _lsf_rows(lpc)
+    for boost in _FALLBACK_CORRECTIONS:
+        bad = np.isnan(lsf).any(axis=1) | ~np.isfinite(lpc).all(axis=1)
+        if not bad.any():
+            break
+        rb = r[bad].copy()
+        rb[:, 0] *= 1.0 + boost
+        ab, eb = levinson_durbin(rb)
+        lpc[bad] = np.concatenate([np.sqrt(np.abs(eb))[:, None], ab[:, 1:]], axis=1)
+        lsf[bad] = _lsf_rows(lpc[bad])
+    if np.isnan(lsf).any():  # pragma: no cover (a positive definite r cannot get here)
+        raise ParameterError("autocorrelation is not positive definite even after correction")
+    return lpc, np.concatenate([lpc[:, :1], lsf], axis=1)
 
 
 def acoustic_features_reference(
