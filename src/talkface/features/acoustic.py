@@ -19,6 +19,7 @@ acoustic_features            (N,) signal -> {"lpcc": (T, 15), "lsp": (T, 17), ..
 acoustic_features_reference  the same, frame by frame through pysptk (slow, for checking)
 frame_centres                (T,) sample index of each frame centre
 default_n_frames             number of frames covering a signal
+window_length                odd window length in samples
 frame_signal                 (N,) -> (T, L) frames centred on the frame times
 autocorrelation              (T, L) -> (T, p + 1)
 regularise_autocorrelation   white-noise correction and absolute noise floor
@@ -54,6 +55,7 @@ __all__ = [
     "lpc2lsp",
     "lsp2lpc",
     "regularise_autocorrelation",
+    "window_length",
 ]
 
 
