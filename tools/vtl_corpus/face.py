@@ -48,12 +48,13 @@ _JAW_POINTS = {
 _CHEEKS = {"CKL": (4.3, -0.6, -3.4), "CKR": (4.3, -0.6, 3.4)}
 _RIGID = {
     "EBL": (5.6, 6.8, -2.7), "EBR": (5.6, 6.8, 2.7),
-    "NR": (6.9, 4.5, 0.0), "FH": (6.0, 9.5, 0.0), "ZYL": (3.6, 2.8, -5.6), "ZYR": (3.6, 2.8, 5.6),
+    "NR": (6.9, 4.5, 0.0), "FH": (6.0, 9.5, 0.0),
+    "ZYL": (3.6, 2.8, -5.6), "ZYR": (3.6, 2.8, 5.6),
 }
 
 
 def jaw_transform(points: np.ndarray, ja_deg: float, jx_cm: float) -> np.ndarray:
-    """VTL's jaw motion of points given at JA = JX = 0: shift by JX, rotate by JA about the pivot."""
+    """VTL jaw motion of points given at JA = JX = 0: shift by JX, rotate by JA about the pivot."""
     th = np.deg2rad(ja_deg)
     c, s = np.cos(th), np.sin(th)
     rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

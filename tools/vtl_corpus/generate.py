@@ -231,6 +231,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--snr", type=float, default=20.0)
     ap.add_argument("--name", default="vtl-de")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--only", default="",
+                    help="comma-separated utterance ids to (re)generate, e.g. utt0001,utt0002; "
+                         "the sentences are still planned for the whole corpus, so the files are "
+                         "identical to those of a full run (no corpus.toml is written)")
     args = ap.parse_args(argv)
 
     out: Path = args.out
@@ -259,6 +263,13 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [{"out": str(out), "id": uid, "index": k, "seed": args.seed, "segments": plan[k],
              "timing": timing, "visual": visual, "recording": recording}
             for k, uid in enumerate(ids) if not (out / "truth" / f"{uid}.json").exists()]
+    if args.only:
+        only = set(args.only.split(","))
+        unknown = only - set(ids)
+        if unknown:
+            print(f"error: --only names unknown ids {sorted(unknown)}", file=sys.stderr)
+            return 2
+        jobs = [j for j in jobs if j["id"] in only]
     skipped = len(ids) - len(jobs)
     from tqdm import tqdm
 
@@ -274,6 +285,8 @@ def main(argv: list[str] | None = None) -> int:
                 make_utterance(j)
                 bar.update(1)
     bar.close()
+    if args.only:
+        return 0
     if not (out / "neutral.c3d").exists():
         write_neutral(out, args.seed, recording)
     if args.noise != "none" and not (out / ".noise-done").exists():

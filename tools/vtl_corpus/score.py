@@ -41,7 +41,8 @@ class TimingConfig:
     enabled: bool = True
     lip_shift_sd_s: float = 0.020      # per-utterance lip lead/lag
     lip_jitter_sd_s: float = 0.008     # per-gesture jitter on the lip tier (whole gesture)
-    lip_tc_range: tuple[float, float] = (0.5, 2.5)   # per-gesture time-constant factor (log-uniform)
+    # per-gesture time-constant factor (log-uniform)
+    lip_tc_range: tuple[float, float] = (0.5, 2.5)
     other_jitter_sd_s: float = 0.005
     other_tc_range: tuple[float, float] = (0.8, 1.25)
 

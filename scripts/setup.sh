@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Create or reuse .venv and install talkface with everything the demo, the tests and the
+# corpus generator need. Sourced by ./run.sh and ./test.sh; reinstalls only when
+# pyproject.toml or the generator's requirements change.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+PY=${PYTHON:-}
+if [ -z "$PY" ]; then
+  for cand in python3.11 python3.12 python3.13 python3; do
+    if command -v "$cand" >/dev/null 2>&1 && "$cand" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
+      PY=$cand; break
+    fi
+  done
+fi
+[ -n "$PY" ] || { echo "setup: Python >= 3.11 not found (set PYTHON=...)" >&2; exit 1; }
+
+if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating .venv with $PY" >&2
+  "$PY" -m venv .venv
+fi
+stamp=.venv/.talkface-installed
+want=$(cat pyproject.toml tools/vtl_corpus/requirements.txt | sha256sum | cut -d' ' -f1)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  echo "setup: installing talkface and its dependencies into .venv (first run takes a few minutes)" >&2
+  .venv/bin/python -m pip install --quiet --upgrade pip
+  .venv/bin/python -m pip install --quiet -e ".[render,distributed,dev]" -r tools/vtl_corpus/requirements.txt
+  echo "$want" > "$stamp"
+fi

@@ -1,0 +1,172 @@
+"""talkface command line: one subcommand per pipeline stage.
+
+Thin by design: parse, call the library, write, summarise, set the exit status. Every error a
+user can cause is one line on stderr (``talkface: <file>: <problem>``), never a traceback.
+Exit status: 0 success, 1 failure, 2 usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from talkface import __version__
+from talkface.errors import TalkfaceError
+
+log = logging.getLogger("talkface")
+
+
+def _repo_dir() -> Path:
+    return Path(__file__).resolve().parents[2]
+
+
+def generator_script() -> Path:
+    """The GPL-3.0 corpus generator, a separate program that talkface runs and never imports."""
+    env = os.environ.get("TALKFACE_VTL_GENERATOR")
+    return Path(env) if env else _repo_dir() / "tools" / "vtl_corpus" / "generate.py"
+
+
+# ----------------------------------------------------------------------------------------------
+# corpus
+
+
+def cmd_corpus_check(args: argparse.Namespace) -> int:
+    from talkface.corpus import builtin_corpus_dir, check_corpus
+
+    report = check_corpus(args.dir or builtin_corpus_dir())
+    for p in report.problems:
+        print(p, file=sys.stderr)
+    print(report.format_summary())
+    if report.problems:
+        print(f"corpus check: {len(report.problems)} problem(s)", file=sys.stderr)
+        return 1
+    print("corpus check: ok")
+    return 0
+
+
+def cmd_corpus_build(args: argparse.Namespace) -> int:
+    from talkface.corpus import check_corpus
+
+    script = generator_script()
+    if not script.is_file():
+        raise TalkfaceError(f"{script}: corpus generator not found (it ships in the source "
+                            "checkout under tools/vtl_corpus)")
+    cmd = [sys.executable, str(script), str(args.out), "--sentences", str(args.sentences),
+           "--seed", str(args.seed), "--jobs", str(args.jobs)]
+    for flag in ("no_timing_variation", "no_visual_only", "no_recording"):
+        if getattr(args, flag):
+            cmd.append("--" + flag.replace("_", "-"))
+    if args.noise != "none":
+        cmd += ["--noise", args.noise, "--snr", str(args.snr)]
+    log.info("running %s", " ".join(cmd))
+    rc = subprocess.call(cmd)
+    if rc != 0:
+        raise TalkfaceError(f"{args.out}: corpus generator failed (exit status {rc})")
+    report = check_corpus(args.out)
+    for p in report.problems:
+        print(p, file=sys.stderr)
+    print(report.format_summary())
+    return 0 if report.ok else 1
+
+
+# ----------------------------------------------------------------------------------------------
+# features
+
+
+def cmd_features_extract(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from talkface.audio import load_audio
+    from talkface.features.acoustic import AcousticConfig, acoustic_features
+    from talkface.io import atomic_output
+
+    y, sr = load_audio(args.audio)
+    cfg = AcousticConfig(deltas=args.deltas, log_energy=args.log_energy)
+    feats = acoustic_features(y, sr, config=cfg)
+    with atomic_output(args.output, suffix=".npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **feats, sample_rate=np.array(sr), frame_rate=np.array(cfg.frame_rate))
+    shapes = ", ".join(f"{k} {v.shape}" for k, v in feats.items())
+    print(f"{args.output}: {shapes} at {cfg.frame_rate:g} Hz from {args.audio} ({sr} Hz)")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# demo
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from talkface.corpus import builtin_corpus_dir
+
+    ns = argparse.Namespace(dir=builtin_corpus_dir())
+    return cmd_corpus_check(ns)
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="talkface", description="Speech in, talking 3-D face out.")
+    ap.add_argument("--version", action="version", version=f"talkface {__version__}")
+    ap.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    corpus = sub.add_parser("corpus", help="check or build an audio-visual corpus")
+    csub = corpus.add_subparsers(dest="corpus_command", required=True)
+    chk = csub.add_parser("check", help="validate a corpus folder and print its summary")
+    chk.add_argument("dir", nargs="?", type=Path, help="corpus folder (default: built-in)")
+    chk.set_defaults(func=cmd_corpus_check)
+    bld = csub.add_parser("build", help="generate a corpus by articulatory synthesis (VTL)")
+    bld.add_argument("out", type=Path)
+    bld.add_argument("--sentences", type=int, default=320)
+    bld.add_argument("--seed", type=int, default=1)
+    bld.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    bld.add_argument("--no-timing-variation", action="store_true",
+                     help="plain VTL gesture timing (no lip lead/lag or jitter)")
+    bld.add_argument("--no-visual-only", action="store_true",
+                     help="no smile/jaw-posture/eyebrow motion beyond VTL's geometry")
+    bld.add_argument("--no-recording", action="store_true",
+                     help="no head motion, jitter or gaps: recorded = truth")
+    bld.add_argument("--noise", choices=["none", "white", "pink", "babble"], default="none")
+    bld.add_argument("--snr", type=float, default=20.0, help="SNR in dB for --noise")
+    bld.set_defaults(func=cmd_corpus_build)
+
+    feats = sub.add_parser("features", help="acoustic and optical features")
+    fsub = feats.add_subparsers(dest="features_command", required=True)
+    ext = fsub.add_parser("extract", help="LPCC (T,15) and LSP (T,17) at 120 Hz for one file")
+    ext.add_argument("audio", type=Path)
+    ext.add_argument("-o", "--output", type=Path, required=True)
+    ext.add_argument("--deltas", action="store_true")
+    ext.add_argument("--log-energy", action="store_true")
+    ext.set_defaults(func=cmd_features_extract)
+
+    demo = sub.add_parser("demo", help="the main job on the built-in corpus")
+    demo.add_argument("-o", "--output", type=Path, default=Path("demo-output"))
+    demo.set_defaults(func=cmd_demo)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="talkface: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except TalkfaceError as exc:
+        print(f"talkface: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("talkface: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # output piped into head & co.
+        sys.stderr.close()
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

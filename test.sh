@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The test suite: lint, then pytest (warnings are errors). Extra arguments go to pytest.
+set -euo pipefail
+cd "$(dirname "$0")"
+source scripts/setup.sh
+.venv/bin/ruff check --quiet src tests bench tools
+exec .venv/bin/python -m pytest -q "$@"

@@ -1,0 +1,62 @@
+"""The command line: exit codes, one-line errors, no tracebacks."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from corpus_helpers import mini_corpus
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "talkface.cli", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd)
+
+
+def test_corpus_check_ok(tmp_path):
+    c = mini_corpus(tmp_path / "c")
+    r = run("corpus", "check", c)
+    assert r.returncode == 0, r.stderr
+    assert "utterances  2" in r.stdout and "corpus check: ok" in r.stdout
+
+
+def test_corpus_check_problems_are_one_line_each(tmp_path):
+    c = mini_corpus(tmp_path / "c")
+    flac = sorted(c.glob("*.flac"))[0]
+    flac.write_bytes(flac.read_bytes()[:1000])
+    r = run("corpus", "check", c)
+    assert r.returncode == 1
+    assert "Traceback" not in r.stderr
+    first = r.stderr.splitlines()[0]
+    assert first.startswith(str(flac))
+
+
+def test_missing_corpus_folder(tmp_path):
+    r = run("corpus", "check", tmp_path / "nope")
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == f"talkface: {tmp_path / 'nope'}: corpus folder not found"
+
+
+def test_usage_error_exit_2():
+    r = run("corpus", "frobnicate")
+    assert r.returncode == 2
+
+
+def test_features_extract(tmp_path, fixtures_dir):
+    import numpy as np
+
+    out = tmp_path / "f.npz"
+    r = run("features", "extract", fixtures_dir / "arctic" / "arctic_a0007.wav", "-o", out)
+    assert r.returncode == 0, r.stderr
+    with np.load(out) as z:
+        assert z["lpcc"].shape[1] == 15 and z["lsp"].shape[1] == 17
+        assert z["lpcc"].shape[0] == z["lsp"].shape[0]
+
+
+def test_features_extract_bad_audio(tmp_path):
+    bad = tmp_path / "empty.wav"
+    bad.write_bytes(b"")
+    r = run("features", "extract", bad, "-o", tmp_path / "o.npz")
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert r.stderr.startswith(f"talkface: {bad}")
+    assert not (tmp_path / "o.npz").exists()
