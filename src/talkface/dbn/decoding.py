@@ -10,6 +10,7 @@ Public API
 ----------
 SentenceArrays       numeric sentence model (predecessor table, start and final weights)
 sentence_arrays      SentenceModel + (P, n_arcs) arc probabilities -> SentenceArrays
+Workspace            reusable scratch buffers for loops over utterances
 forward_backward     log p(O), posteriors and E-step statistics (scaled kernel, log fallback)
 viterbi_path         best joint-state path
 causal_path          per-frame argmax of the partial forward probability (Eq. 12)
@@ -19,6 +20,7 @@ FBResult             the output of forward_backward
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -28,64 +30,116 @@ from talkface.dbn.topology import SentenceModel
 
 @dataclass(frozen=True)
 class SentenceArrays:
-    """A sentence model with its transition probabilities in predecessor-table form.
+    """A sentence model with its transition probabilities.
 
     Attributes
     ----------
     sentence : SentenceModel
-    pred_p, pred_lp : ndarray of shape (S, WIDTH)
-        Probability and log probability of each predecessor slot (0 / -inf in empty slots).
-    start_p, start_lp : ndarray of shape (S,)
+    dia_p : ndarray of shape (M, S)
+        Transitions by diagonals, ``a(s - offsets[m] -> s)`` (the fast kernels' form).
+    start_p : ndarray of shape (S,)
         Entry distribution (all mass on the first joint state of the first phone).
-    final_p, final_lp : ndarray of shape (S,)
-        Final weights: the exit probability of the last phone's exit state, 0 / -inf elsewhere
-        (or all ones with ``free_end``).
+    final_p : ndarray of shape (S,)
+        Final weights: the exit probability of the last phone's exit state, 0 elsewhere (or
+        all ones with ``free_end``).
     final_arc : int
         Flat arc index the final weight's count goes to (-1 with ``free_end``).
+    pred_p, pred_lp : ndarray of shape (S, WIDTH)
+        The same transitions as a predecessor table (log-domain kernels, oracles); computed on
+        first use.
+    dia_lp, start_lp, final_lp
+        Logs of the above (``-inf`` for structural zeros); computed on first use.
     """
 
     sentence: SentenceModel
-    pred_p: np.ndarray
-    pred_lp: np.ndarray
+    dia_p: np.ndarray
     start_p: np.ndarray
-    start_lp: np.ndarray
     final_p: np.ndarray
-    final_lp: np.ndarray
     final_arc: int
+    flat: np.ndarray
+    free_end: bool
 
     @property
     def n_states(self) -> int:
         return self.sentence.n_states
 
+    @cached_property
+    def pred_p(self) -> np.ndarray:
+        arc = self.sentence.arc
+        p = np.where(arc >= 0, self.flat[np.maximum(arc, 0)], 0.0)
+        if self.free_end:
+            p[self.n_states - 1, 0] = 1.0
+        return np.ascontiguousarray(p)
 
-def sentence_arrays(sentence: SentenceModel, arc_p: np.ndarray, *, free_end: bool = False) -> SentenceArrays:
+    @cached_property
+    def pred_lp(self) -> np.ndarray:
+        return _log(self.pred_p)
+
+    @cached_property
+    def dia_lp(self) -> np.ndarray:
+        return _log(self.dia_p)
+
+    @cached_property
+    def start_lp(self) -> np.ndarray:
+        return _log(self.start_p)
+
+    @cached_property
+    def final_lp(self) -> np.ndarray:
+        return _log(self.final_p)
+
+
+def _log(x: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        return np.log(x)
+
+
+def sentence_arrays(
+    sentence: SentenceModel, arc_p: np.ndarray, *, free_end: bool = False
+) -> SentenceArrays:
     """Fill a sentence structure with the arc probabilities ``arc_p`` (P, n_arcs).
 
     ``free_end=True`` gives the model hmmlearn computes (end in any state, the last state's
     exit folded into its self loop): only the speed benchmark and the cross-checks use it.
     """
     flat = np.ascontiguousarray(arc_p, dtype=np.float64).reshape(-1)
-    arc = sentence.arc
-    pred_p = np.where(arc >= 0, flat[np.maximum(arc, 0)], 0.0)
     S = sentence.n_states
+    dia_arc = sentence.dia_arc
+    dia_p = np.where(dia_arc >= 0, flat[np.maximum(dia_arc, 0)], 0.0)
     final_p = np.zeros(S)
     final_arc = sentence.final_arc
     if free_end:
         final_p[:] = 1.0
-        pred_p[S - 1, 0] = 1.0  # the last state absorbs: its row sums to one without the exit
         final_arc = -1
+        # The last state absorbs: its row sums to one without the exit.
+        dia_p[int(np.flatnonzero(sentence.offsets == 0)[0]), S - 1] = 1.0
     else:
         final_p[S - 1] = flat[final_arc]
     start_p = np.zeros(S)
     start_p[0] = 1.0
-    with np.errstate(divide="ignore"):
-        pred_lp = np.log(pred_p)
-        start_lp = np.log(start_p)
-        final_lp = np.log(final_p)
-    return SentenceArrays(
-        sentence, np.ascontiguousarray(pred_p), pred_lp, start_p, start_lp, final_p, final_lp,
-        final_arc,
-    )
+    return SentenceArrays(sentence, dia_p, start_p, final_p, final_arc, flat, free_end)
+
+
+class Workspace:
+    """Scratch buffers reused across utterances.
+
+    Fresh multi-megabyte arrays per utterance cost page faults comparable to the recursion
+    itself; arrays handed out by :meth:`get` are views valid until the next request of the
+    same name.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], zero: bool = False) -> np.ndarray:
+        n = int(np.prod(shape))
+        buf = self._buffers.get(name)
+        if buf is None or buf.size < n:
+            buf = np.empty(max(n, 1))
+            self._buffers[name] = buf
+        out = buf[:n].reshape(shape)
+        if zero:
+            out.fill(0.0)
+        return out
 
 
 @dataclass(frozen=True)
@@ -120,6 +174,7 @@ def forward_backward(
     store_gamma: bool = True,
     accumulate: bool = False,
     force_log: bool = False,
+    workspace: Workspace | None = None,
 ) -> FBResult:
     """Forward-backward over a sentence model.  ``(T, Sa), (T, Sv) -> (T, S)``.
 
@@ -134,6 +189,9 @@ def forward_backward(
         Return the joint posteriors / the E-step statistics.
     force_log : bool
         Use the log-domain kernel (tests).
+    workspace : Workspace, optional
+        Scratch buffers to reuse; the returned ``occ_a``, ``occ_v`` then are views into it,
+        valid until the next call with the same workspace.
 
     Returns
     -------
@@ -145,29 +203,37 @@ def forward_backward(
     T = la.shape[0]
     S = sa.n_states
     sen = sa.sentence
+    ws = Workspace() if workspace is None else workspace
     gamma = np.zeros((T, S) if store_gamma else (0, 0))
-    occ_a = np.zeros((T, la.shape[1]) if accumulate else (0, 0))
-    occ_v = np.zeros((T, lv.shape[1]) if accumulate else (0, 0))
+    occ_a = ws.get("occ_a", (T, la.shape[1]) if accumulate else (0, 0))
+    occ_v = ws.get("occ_v", (T, lv.shape[1]) if accumulate else (0, 0))
     counts = np.zeros(n_flat_arcs if accumulate else 0)
     ok = False
     if not force_log:
-        alpha = np.empty((T, S))
-        B = np.empty((T, S))
+        alpha = ws.get("alpha", (T, S))
+        B = ws.get("B", (T, S))
         c = np.empty(T)
         shift = np.empty(T)
+        ea, ev, base = kernels.shifted_tables(la, lv)
         ok = kernels.forward_scaled(
-            la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_p, sa.start_p, alpha, B, c,
-            shift,
+            la, lv, ea, ev, base, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p,
+            sa.start_p, alpha, B, c, shift,
         )
         if ok:
+            dia_counts = np.zeros(sa.dia_p.shape if accumulate else (0, 0))
             log_cf = kernels.backward_accumulate(
-                B, c, alpha, sen.pred, sa.pred_p, sen.arc, sa.final_p, sa.final_arc,
-                sen.audio_col, sen.visual_col, gamma, occ_a, occ_v, counts, store_gamma,
-                accumulate,
+                B, c, alpha, sen.offsets, sa.dia_p, sa.final_p, *sen.column_groups,
+                gamma, occ_a, occ_v, dia_counts, store_gamma, accumulate,
             )
             ok = np.isfinite(log_cf)
             if ok:
                 log_prob = float(np.log(c).sum() + shift.sum() + log_cf)
+                if accumulate:
+                    has = sen.dia_arc >= 0
+                    counts += np.bincount(sen.dia_arc[has], weights=dia_counts[has],
+                                          minlength=n_flat_arcs)
+                    if sa.final_arc >= 0:
+                        counts[sa.final_arc] += 1.0  # every utterance leaves by the final exit
     if not ok:
         # Underflow in the scaled domain, or truly impossible: the log kernel decides.
         gamma[:] = 0.0
@@ -205,7 +271,7 @@ def viterbi_path(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> tuple[np
     sen = sa.sentence
     path = np.empty(la.shape[0], dtype=np.int64)
     lp = kernels.viterbi(
-        la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_lp, sa.start_lp, sa.final_lp,
+        la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_lp, sa.start_lp, sa.final_lp,
         path,
     )
     return path, float(lp)
@@ -232,8 +298,10 @@ def causal_path(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> tuple[np.
     B = np.empty((T, S))
     c = np.empty(T)
     shift = np.empty(T)
+    ea, ev, base = kernels.shifted_tables(la, lv)
     ok = kernels.forward_scaled(
-        la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_p, sa.start_p, alpha, B, c, shift,
+        la, lv, ea, ev, base, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.start_p,
+        alpha, B, c, shift,
     )
     if not ok:
         # Underflow or impossible: the log-domain forward gives the same argmax exactly.

@@ -127,3 +127,40 @@ def chain_log_likelihoods(
     if weight != 1.0:
         out *= weight
     return out
+
+
+def gaussian_table(means: np.ndarray, variances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear form of diagonal Gaussian log densities for :func:`table_log_likelihoods`.
+
+    ``(P, N, D) -> W (2D, P*N), const (P*N,)`` with
+    ``log N(x; mu, diag(var)) = [x*x, x] @ W + const``: one matrix product per utterance
+    instead of several array operations (the E-step evaluates it for every utterance).
+    """
+    D = means.shape[-1]
+    mu = means.reshape(-1, D)
+    prec = 1.0 / variances.reshape(-1, D)
+    W = np.concatenate([-0.5 * prec, mu * prec], axis=1).T.copy()
+    const = -0.5 * (D * _LOG_2PI + np.log(variances.reshape(-1, D)).sum(axis=1)
+                    + (mu**2 * prec).sum(axis=1))
+    return W, const
+
+
+def augment(X: np.ndarray) -> np.ndarray:
+    """``(T, D) -> (T, 2D)``: ``[X * X, X]``, the features :func:`gaussian_table` expects.
+
+    Also what the Gaussian moments are taken of: ``occ.T @ augment(X)`` gives the second and
+    first moments in one product.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    return np.concatenate([X * X, X], axis=1)
+
+
+def table_log_likelihoods(
+    Xaug: np.ndarray, W: np.ndarray, const: np.ndarray, states: np.ndarray, weight: float
+) -> np.ndarray:
+    """``(T, 2D) -> (T, S)`` stream-weighted log densities of the chain states ``states``."""
+    out = Xaug @ W[:, states]
+    out += const[states]
+    if weight != 1.0:
+        out *= weight
+    return out

@@ -1,8 +1,12 @@
 """numba kernels over banded joint-state models: forward-backward, Viterbi, causal decoding.
 
-Every kernel works on a *predecessor table*: joint state ``s`` has at most ``W`` predecessors
-``pred[s, w]`` with transition probability ``pred_p[s, w]`` (``0`` / ``-inf`` in empty slots),
-and emissions are passed *per chain state*: ``la`` (T, Sa) and ``lv`` (T, Sv), the (stream
+The fast kernels store transitions by *diagonals*: in a sentence model every arc goes from
+``s - d`` to ``s`` for one of a handful of offsets ``d`` (self loop 0, visual step, audio step,
+both, the exit into the next phone), so ``dia_p[m, s]`` is the probability of the arc
+``s - offsets[m] -> s`` (0 where there is none).  Each recursion step is then a few contiguous
+multiply-add sweeps, which vectorise, instead of gathers through a predecessor list.  The
+log-domain fallback uses the equivalent *predecessor table* ``pred[s, w]``, ``pred_lp[s, w]``.
+Emissions are passed *per chain state*: ``la`` (T, Sa) and ``lv`` (T, Sv), the (stream
 weighted) log-likelihoods of the audio and visual chain states, with ``acol[s]`` / ``vcol[s]``
 the columns of joint state ``s`` (Eq. 9: ``log b_t(s) = la[t, acol[s]] + lv[t, vcol[s]]``).  The
 joint emission is never materialised in log form: the scaled kernels exponentiate the Sa + Sv
@@ -17,6 +21,7 @@ failure and the caller falls back to :func:`fb_log`, the log-domain implementati
 
 Public API (all arrays float64 / int64, C-contiguous)
 ----------
+shifted_tables        per-frame shifted exp of the chain-state tables (numpy)
 forward_scaled        alpha-hat (T, S), scaled emissions (T, S), normalisers (T,) -> log p(O)
 backward_accumulate   gamma, chain-state occupancies and expected arc counts from forward output
 forward_log           log-domain forward pass (causal decoding fallback)
@@ -32,15 +37,20 @@ import numpy as np
 from numba import njit
 
 _TINY = 1e-200  # below this a frame's normaliser is recomputed from the log values
-_MAX_EXP = 700.0  # exp() argument cap in the recomputed frames (exp(709) overflows)
+_MAX_EXP = 700.0
+_FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal arithmetic)  # exp() argument cap in the recomputed frames (exp(709) overflows)
 
 
-@njit(cache=True, nogil=True)
-def forward_scaled(la, lv, acol, vcol, pred, pred_p, start_p, alpha, B, c, shift):
+@njit(cache=True, nogil=True, error_model="numpy")
+def forward_scaled(la, lv, ea, ev, base, acol, vcol, offsets, dia_p, start_p, alpha, B, c, shift):
     """Scaled forward pass.  ``(T, Sa), (T, Sv) -> alpha-hat (T, S)``.
 
-    Writes ``alpha[t] = p(q_t | O_1..t)`` (rows sum to 1), ``B[t, s]`` the emission of joint state
-    ``s`` divided by ``exp(shift[t])``, and ``c[t]`` the normaliser, so that
+    ``ea = exp(la - max_k la[:, k])`` and ``ev`` likewise are the per-frame shifted chain-state
+    emissions and ``base[t]`` the sum of the two per-frame maxima (see :func:`shifted_tables`;
+    numpy's vectorised exp makes them cheaper outside the kernel).  Transitions are in diagonal
+    form: ``a(s - offsets[m] -> s) = dia_p[m, s]``.  Writes ``alpha[t] = p(q_t | O_1..t)`` (rows
+    sum to 1), ``B[t, s]`` the emission of joint state ``s`` divided by ``exp(shift[t])``, and
+    ``c[t]`` the normaliser, so that
     ``log p(O_1..T, q_T) = sum_t log c[t] + shift[t] + log alpha[T-1]``.
 
     Returns
@@ -50,96 +60,143 @@ def forward_scaled(la, lv, acol, vcol, pred, pred_p, start_p, alpha, B, c, shift
         back to the log-domain kernel, which tells true impossibility from underflow).
     """
     T, S = alpha.shape
-    W = pred.shape[1]
-    Sa = la.shape[1]
-    Sv = lv.shape[1]
-    ea = np.empty(Sa)
-    ev = np.empty(Sv)
+    M = offsets.size
     pre = np.empty(S)
     for t in range(T):
-        ma = -np.inf
-        for k in range(Sa):
-            if la[t, k] > ma:
-                ma = la[t, k]
-        mv = -np.inf
-        for k in range(Sv):
-            if lv[t, k] > mv:
-                mv = lv[t, k]
-        if not (np.isfinite(ma) and np.isfinite(mv)):
+        if not np.isfinite(base[t]):
             return False
-        for k in range(Sa):
-            ea[k] = math.exp(la[t, k] - ma)
-        for k in range(Sv):
-            ev[k] = math.exp(lv[t, k] - mv)
         if t == 0:
             for s in range(S):
                 pre[s] = start_p[s]
         else:
+            prev = alpha[t - 1]
+            # One contiguous multiply-add sweep per diagonal: this is what vectorises.  The
+            # shifted slices keep every index a plain loop counter (``prev[s - d]`` would make
+            # numba emit a negative-index wraparound test per access and stop vectorising).
+            # offsets[0] == 0 (the self loops) initialises the sum.
+            row0 = dia_p[0]
             for s in range(S):
-                acc = 0.0
-                for w in range(W):
-                    acc += alpha[t - 1, pred[s, w]] * pred_p[s, w]
-                pre[s] = acc
+                pre[s] = row0[s] * prev[s]
+            for m in range(1, M):
+                d = offsets[m]
+                dst = pre[d:]
+                row = dia_p[m, d:]
+                src = prev[: S - d]
+                for i in range(S - d):
+                    dst[i] += row[i] * src[i]
+        eat = ea[t]
+        evt = ev[t]
+        Bt = B[t]
+        at = alpha[t]
         tot = 0.0
         for s in range(S):
-            b = ea[acol[s]] * ev[vcol[s]]
-            B[t, s] = b
-            a = b * pre[s]
-            alpha[t, s] = a
-            tot += a
-        sh = ma + mv
+            bb = eat[acol[s]] * evt[vcol[s]]
+            Bt[s] = bb
+            x = bb * pre[s]
+            at[s] = x
+            tot += x
+        sh = base[t]
         if tot < _TINY:
             # Exact recomputation of this frame: shift by the best reachable joint state.
-            m = -np.inf
+            mx = -np.inf
             for s in range(S):
                 if pre[s] > 0.0:
                     v = math.log(pre[s]) + la[t, acol[s]] + lv[t, vcol[s]]
-                    if v > m:
-                        m = v
-            if not np.isfinite(m):
+                    if v > mx:
+                        mx = v
+            if not np.isfinite(mx):
                 return False
             tot = 0.0
             for s in range(S):
                 if pre[s] > 0.0:
-                    e = la[t, acol[s]] + lv[t, vcol[s]] - m
-                    b = math.exp(min(e, _MAX_EXP))
-                    B[t, s] = b
-                    a = b * pre[s]
-                    alpha[t, s] = a
-                    tot += a
+                    e = la[t, acol[s]] + lv[t, vcol[s]] - mx
+                    bb = math.exp(min(e, _MAX_EXP))
+                    Bt[s] = bb
+                    x = bb * pre[s]
+                    at[s] = x
+                    tot += x
                 else:
-                    B[t, s] = 0.0
-                    alpha[t, s] = 0.0
-            sh = m
+                    Bt[s] = 0.0
+                    at[s] = 0.0
+            sh = mx
         inv = 1.0 / tot
         for s in range(S):
-            alpha[t, s] *= inv
+            # Flush mass below _FLUSH to zero: denormal arithmetic is ~100x slower and such
+            # states are decaying out of reach anyway (relative error < 1e-290).
+            x = at[s] * inv
+            at[s] = x if x > _FLUSH else 0.0
         c[t] = tot
         shift[t] = sh
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
+def _shift_rows(x, out, base):
+    """``out[t] = x[t] - max x[t]``; adds the row maxima to ``base`` (-inf rows stay -inf)."""
+    T, S = x.shape
+    for t in range(T):
+        r = x[t]
+        m = -np.inf
+        for k in range(S):
+            v = r[k]
+            m = v if v > m else m
+        o = out[t]
+        if np.isfinite(m):
+            for k in range(S):
+                o[k] = r[k] - m
+        else:
+            for k in range(S):
+                o[k] = 0.0
+        base[t] += m
+
+
+def shifted_tables(la, lv):
+    """``(T, Sa), (T, Sv) -> ea, ev, base``: chain-state emissions shifted by per-frame maxima.
+
+    ``ea[t] = exp(la[t] - max la[t])`` (in (0, 1], the best state is 1), likewise ``ev``, and
+    ``base[t] = max la[t] + max lv[t]``; ``base`` is -inf on frames where a chain has no finite
+    value (the forward kernel then reports failure).  The shift runs in numba (row maxima of
+    short rows are slow in numpy), the exp in numpy (vectorised).
+    """
+    T = la.shape[0]
+    base = np.zeros(T)
+    ea = np.empty_like(la)
+    ev = np.empty_like(lv)
+    _shift_rows(la, ea, base)
+    _shift_rows(lv, ev, base)
+    np.exp(ea, out=ea)
+    np.exp(ev, out=ev)
+    return ea, ev, base
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def backward_accumulate(
-    B, c, alpha, pred, pred_p, parc, final_p, final_arc, acol, vcol,
-    gamma, occ_a, occ_v, arc_counts, store_gamma, accumulate,
+    B, c, alpha, offsets, dia_p, final_p, a_ptr, a_idx, v_ptr, v_idx,
+    gamma, occ_a, occ_v, dia_counts, store_gamma, accumulate,
 ):
     """Scaled backward pass fused with the E-step accumulation.
 
-    Uses the output of :func:`forward_scaled`.  Adds the state posteriors to ``occ_a[t, acol[s]]``
-    and ``occ_v[t, vcol[s]]`` and the expected arc counts ``sum_t xi_t`` to
-    ``arc_counts[parc[s, w]]`` (and the final weight's count to ``arc_counts[final_arc]`` when
-    ``final_arc >= 0``) if ``accumulate``; writes ``gamma`` (T, S) if ``store_gamma``.
+    Uses the output of :func:`forward_scaled`.  If ``accumulate``, writes the chain-state
+    posteriors ``occ_a[t, j] = sum_{s in group j} gamma[t, s]`` (``a_idx[a_ptr[j]:a_ptr[j+1]]``
+    lists the joint states whose audio column is ``j``; likewise for the visual chain) and adds
+    the expected number of uses of every diagonal arc, ``sum_t xi_t(s - offsets[m] -> s)``, to
+    ``dia_counts[m, s]``; writes ``gamma`` (T, S) if ``store_gamma``.
 
     Returns
     -------
     log_cf : float
-        ``log sum_s alpha[T-1, s] final_p[s]``, the final term of ``log p(O)``.
+        ``log sum_s alpha[T-1, s] final_p[s]``, the final term of ``log p(O)`` (the expected
+        final exit count is ``gamma[T-1] * [final_p > 0]``).
     """
     T, S = alpha.shape
-    W = pred.shape[1]
+    M = offsets.size
+    Sa = a_ptr.size - 1
+    Sv = v_ptr.size - 1
     beta = np.empty(S)
     nb = np.empty(S)
+    g = np.empty(S)
+    gm = np.empty(S)
+    xs = np.zeros((M, S)) if accumulate else np.zeros((0, 0))
     cf = 0.0
     for s in range(S):
         cf += alpha[T - 1, s] * final_p[s]
@@ -147,40 +204,66 @@ def backward_accumulate(
         return -np.inf
     for s in range(S):
         beta[s] = final_p[s] / cf
-    if accumulate and final_arc >= 0:
-        fin = 0.0
-        for s in range(S):
-            if final_p[s] > 0.0:
-                fin += alpha[T - 1, s] * beta[s]
-        arc_counts[final_arc] += fin
     for t in range(T - 1, -1, -1):
+        at = alpha[t]
         for s in range(S):
-            g = alpha[t, s] * beta[s]
-            if store_gamma:
-                gamma[t, s] = g
-            if accumulate:
-                occ_a[t, acol[s]] += g
-                occ_v[t, vcol[s]] += g
+            gm[s] = at[s] * beta[s]
+        if store_gamma:
+            gt = gamma[t]
+            for s in range(S):
+                gt[s] = gm[s]
+        if accumulate:
+            # Gather-sums per chain state: no read-modify-write chains on repeated columns.
+            oa = occ_a[t]
+            for j in range(Sa):
+                acc = 0.0
+                for q in range(a_ptr[j], a_ptr[j + 1]):
+                    acc += gm[a_idx[q]]
+                oa[j] = acc
+            ov = occ_v[t]
+            for j in range(Sv):
+                acc = 0.0
+                for q in range(v_ptr[j], v_ptr[j + 1]):
+                    acc += gm[v_idx[q]]
+                ov[j] = acc
         if t == 0:
             break
-        for s in range(S):
-            nb[s] = 0.0
         inv = 1.0 / c[t]
-        for i in range(S):
-            g = B[t, i] * beta[i] * inv
-            if g == 0.0:
-                continue
-            for w in range(W):
-                p = pred_p[i, w]
-                if p == 0.0:
-                    continue
-                j = pred[i, w]
-                term = p * g
-                nb[j] += term
-                if accumulate:
-                    arc_counts[parc[i, w]] += alpha[t - 1, j] * term
+        Bt = B[t]
+        row0 = dia_p[0]
+        for s in range(S):
+            x = Bt[s] * beta[s] * inv
+            x = x if x > _FLUSH else 0.0  # as in the forward pass: no denormals
+            g[s] = x
+            nb[s] = row0[s] * x
+        prev = alpha[t - 1]
+        if accumulate:
+            x0 = xs[0]
+            for s in range(S):
+                x0[s] += prev[s] * g[s]
+        for m in range(1, M):
+            d = offsets[m]
+            n = S - d
+            dst = nb[:n]
+            row = dia_p[m, d:]
+            gs = g[d:]
+            if accumulate:
+                xrow = xs[m, d:]
+                src = prev[:n]
+                for i in range(n):
+                    gi = gs[i]
+                    dst[i] += row[i] * gi
+                    xrow[i] += src[i] * gi
+            else:
+                for i in range(n):
+                    dst[i] += row[i] * gs[i]
         for s in range(S):
             beta[s] = nb[s]
+    if accumulate:
+        # xi needs the transition probability once per arc, not once per frame.
+        for m in range(M):
+            for s in range(S):
+                dia_counts[m, s] += dia_p[m, s] * xs[m, s]
     return math.log(cf)
 
 
@@ -276,11 +359,12 @@ def fb_log(
     return lp
 
 
-@njit(cache=True, nogil=True)
-def viterbi(la, lv, acol, vcol, pred, pred_lp, start_lp, final_lp, path):
+@njit(cache=True, nogil=True, error_model="numpy")
+def viterbi(la, lv, acol, vcol, offsets, dia_lp, start_lp, final_lp, path):
     """Best joint-state path.  ``(T, Sa), (T, Sv) -> path (T,)``.
 
-    Log domain (max-plus needs no scaling); back-pointers are the slot index (int8).
+    Log domain (max-plus needs no scaling), transitions in diagonal form
+    (``log a(s - offsets[m] -> s) = dia_lp[m, s]``); back-pointers are the diagonal (int8).
 
     Returns
     -------
@@ -288,34 +372,41 @@ def viterbi(la, lv, acol, vcol, pred, pred_lp, start_lp, final_lp, path):
         ``max_q log p(O, q)``; ``-inf`` (and ``path`` filled with -1) if no path exists.
     """
     T = la.shape[0]
-    S = pred.shape[0]
-    W = pred.shape[1]
+    S = dia_lp.shape[1]
+    M = offsets.size
     bp = np.zeros((T, S), dtype=np.int8)
     delta = np.empty(S)
-    nd = np.empty(S)
+    best = np.empty(S)
     for s in range(S):
         delta[s] = start_lp[s] + la[0, acol[s]] + lv[0, vcol[s]]
     for t in range(1, T):
+        bpt = bp[t]
         for s in range(S):
-            best = -np.inf
-            arg = 0
-            for w in range(W):
-                v = delta[pred[s, w]] + pred_lp[s, w]
-                if v > best:
-                    best = v
-                    arg = w
-            nd[s] = best + la[t, acol[s]] + lv[t, vcol[s]]
-            bp[t, s] = arg
+            best[s] = -np.inf
+        for m in range(M):
+            d = offsets[m]
+            n = S - d
+            row = dia_lp[m, d:]
+            src = delta[:n]
+            bst = best[d:]
+            bpm = bpt[d:]
+            for i in range(n):
+                v = src[i] + row[i]
+                if v > bst[i]:
+                    bst[i] = v
+                    bpm[i] = m
+        lat = la[t]
+        lvt = lv[t]
         for s in range(S):
-            delta[s] = nd[s]
-    best = -np.inf
+            delta[s] = best[s] + lat[acol[s]] + lvt[vcol[s]]
+    top = -np.inf
     arg = -1
     for s in range(S):
         v = delta[s] + final_lp[s]
-        if v > best:
-            best = v
+        if v > top:
+            top = v
             arg = s
-    if arg < 0 or best == -np.inf:
+    if arg < 0 or top == -np.inf:
         for t in range(T):
             path[t] = -1
         return -np.inf
@@ -323,5 +414,5 @@ def viterbi(la, lv, acol, vcol, pred, pred_lp, start_lp, final_lp, path):
     for t in range(T - 1, -1, -1):
         path[t] = s
         if t > 0:
-            s = pred[s, bp[t, s]]
-    return best
+            s = s - offsets[bp[t, s]]
+    return top

@@ -181,11 +181,25 @@ class Topology:
             arc[d, slot] = n
         return pred, arc
 
+    @cached_property
+    def offsets(self) -> np.ndarray:
+        """Distinct ``s - pred`` offsets of arcs in a sentence model (the diagonals), sorted.
+
+        Within a phone they come from the self loop and the three steps; the exit of one phone
+        into the entry of the next is offset 1 (last state of phone l, first of phone l + 1).
+        """
+        pred, _ = self.template
+        k = np.repeat(np.arange(self.n_states)[:, None], WIDTH, axis=1)
+        d = (k - pred)[pred >= 0]
+        out = np.unique(np.concatenate([d, [0, 1]])).astype(np.int64)
+        out.setflags(write=False)
+        return out
+
     def to_dict(self) -> dict[str, int]:
         return {"n_audio": self.n_audio, "n_visual": self.n_visual, "max_async": self.max_async}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SentenceModel:
     """Index structure of a sentence model (phone models concatenated); no probabilities.
 
@@ -205,6 +219,10 @@ class SentenceModel:
         Flat chain-state index ``phone * N + i`` of each local emission column.
     position : ndarray of int, shape (S,)
         Phone position ``l`` of each joint state.
+    offsets : ndarray of int, shape (M,)
+        Diagonal offsets (see :attr:`Topology.offsets`).
+    dia_arc : ndarray of int, shape (M, S)
+        Flat arc index of the arc ``s - offsets[m] -> s``, -1 where there is none.
     """
 
     topology: Topology
@@ -217,6 +235,8 @@ class SentenceModel:
     audio_states: np.ndarray
     visual_states: np.ndarray
     position: np.ndarray = field(repr=False)
+    offsets: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    dia_arc: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0), np.int64))
 
     @property
     def n_states(self) -> int:
@@ -226,12 +246,30 @@ class SentenceModel:
     def min_duration(self) -> int:
         return int(self.phone_ids.size * self.topology.min_duration)
 
+    @cached_property
+    def column_groups(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """CSR lists of the joint states behind each emission column.
+
+        Returns ``(a_ptr, a_idx, v_ptr, v_idx)``: the joint states whose audio column is ``j``
+        are ``a_idx[a_ptr[j]:a_ptr[j + 1]]`` (likewise visual); the kernels sum posteriors over
+        them to get chain-state occupancies.
+        """
+        out = []
+        for col, n in ((self.audio_col, self.audio_states.size),
+                       (self.visual_col, self.visual_states.size)):
+            order = np.argsort(col, kind="stable").astype(np.int64)
+            ptr = np.concatenate([[0], np.cumsum(np.bincount(col, minlength=n))]).astype(np.int64)
+            out += [ptr, order]
+        return tuple(out)
+
     def local_states(self) -> np.ndarray:
         """``(S, 2)`` chain states ``(i_a, i_v)`` of each sentence joint state."""
         return np.tile(self.topology.states, (self.phone_ids.size, 1))
 
 
-def build_sentence(topology: Topology, phone_ids: np.ndarray, n_arcs: int | None = None) -> SentenceModel:
+def build_sentence(
+    topology: Topology, phone_ids: np.ndarray, n_arcs: int | None = None
+) -> SentenceModel:
     """Concatenate phone models ``phone_ids`` (model phone indices) into a sentence model.
 
     Emission columns are shared by repeated phones (tying), so the per-chain emission tables of
@@ -254,6 +292,12 @@ def build_sentence(topology: Topology, phone_ids: np.ndarray, n_arcs: int | None
     pred = pred.reshape(L * K, WIDTH)
     arc = arc.reshape(L * K, WIDTH)
     empty = pred < 0
+    offsets = topology.offsets
+    S = L * K
+    dia_arc = -np.ones((offsets.size, S), dtype=np.int64)
+    rows = np.repeat(np.arange(S)[:, None], WIDTH, axis=1)
+    m = np.searchsorted(offsets, rows - pred)
+    dia_arc[m[~empty], rows[~empty]] = arc[~empty]
     pred[empty] = 0
     uniq, inv = np.unique(phone_ids, return_inverse=True)
     st = topology.states
@@ -272,4 +316,6 @@ def build_sentence(topology: Topology, phone_ids: np.ndarray, n_arcs: int | None
         audio_states=audio_states.astype(np.int64),
         visual_states=visual_states.astype(np.int64),
         position=np.repeat(np.arange(L), K),
+        offsets=offsets,
+        dia_arc=dia_arc,
     )

@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from talkface.dbn import decoding
-from talkface.dbn.emissions import accumulate_stats, chain_log_likelihoods, gaussian_mstep
+from talkface.dbn.emissions import augment, gaussian_mstep, gaussian_table, table_log_likelihoods
 from talkface.dbn.models import (
     DBNConfig,
     PhoneDBNSet,
@@ -152,19 +152,25 @@ def _uniform_path(topo: Topology, T: int) -> np.ndarray:
     return np.array([topo.index[(int(a), int(v))] for a, v in zip(ia, iv, strict=True)])
 
 
-def _hard_counts(sen, sa, path: np.ndarray, n_flat: int) -> tuple[np.ndarray, np.ndarray]:
-    """Arc counts and one-hot occupancy of a fixed joint-state path (Viterbi training)."""
+def _hard_counts(sen, sa, path: np.ndarray, n_flat: int):
+    """Arc counts and one-hot chain-state occupancies of a fixed joint-state path (Viterbi)."""
+    T = path.size
     counts = np.zeros(n_flat)
     prev, cur = path[:-1], path[1:]
-    slots = (sen.pred[cur] == prev[:, None]) & (sa.pred_p[cur] > 0)
-    has = slots.any(axis=1)
-    w = slots.argmax(axis=1)
-    np.add.at(counts, sen.arc[cur[has], w[has]], 1.0)
+    m = np.searchsorted(sen.offsets, cur - prev)
+    ok = (m < sen.offsets.size)
+    ok[ok] &= sen.offsets[m[ok]] == (cur - prev)[ok]
+    arcs = np.full(cur.shape, -1)
+    arcs[ok] = sen.dia_arc[m[ok], cur[ok]]
+    arcs = arcs[arcs >= 0]  # uniform paths may jump; those frames add no transition count
+    counts += np.bincount(arcs, minlength=n_flat)
     if sa.final_p[path[-1]] > 0:
         counts[sen.final_arc] += 1.0
-    gamma = np.zeros((path.size, sen.n_states))
-    gamma[np.arange(path.size), path] = 1.0
-    return counts, gamma
+    occ_a = np.zeros((T, sen.audio_states.size))
+    occ_v = np.zeros((T, sen.visual_states.size))
+    occ_a[np.arange(T), sen.audio_col[path]] = 1.0
+    occ_v[np.arange(T), sen.visual_col[path]] = 1.0
+    return counts, occ_a, occ_v
 
 
 def estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> _Stats:
@@ -181,49 +187,50 @@ def estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> _
     Da, Dv = ma.shape[-1], mv.shape[-1]
     topo = _topology(Na, Nv, K_async)
     st = _Stats.zeros(P, Na, Nv, Da, Dv, n_arcs)
+    Wa, ca = gaussian_table(ma, va)
+    Wv, cv = gaussian_table(mv, vv)
+    ws = decoding.Workspace()
     for idx, audio, visual, ids in items:
         T = audio.shape[0]
-        sen = _sentence(Na, Nv, K_async, tuple(int(i) for i in ids))
+        key = ids if isinstance(ids, tuple) else tuple(np.asarray(ids).tolist())
+        sen = _sentence(Na, Nv, K_async, key)
         sa = decoding.sentence_arrays(sen, arc_p)
+        xa = augment(audio) if wa != 0.0 else None
+        xv = augment(visual) if wv != 0.0 else None
         if mode == "uniform":
             path = _uniform_path(topo, T)
-            counts, _ = _hard_counts(sen, sa, path, P * n_arcs)
-            occ_a = np.zeros((T, sen.audio_states.size))
-            occ_v = np.zeros((T, sen.visual_states.size))
-            np.add.at(occ_a, (np.arange(T), sen.audio_col[path]), 1.0)
-            np.add.at(occ_v, (np.arange(T), sen.visual_col[path]), 1.0)
+            counts, occ_a, occ_v = _hard_counts(sen, sa, path, P * n_arcs)
             lp = 0.0
         else:
-            la = chain_log_likelihoods(audio, ma, va, sen.audio_states, wa, T)
-            lv = chain_log_likelihoods(visual, mv, vv, sen.visual_states, wv, T)
+            la = (table_log_likelihoods(xa, Wa, ca, sen.audio_states, wa) if xa is not None
+                  else np.zeros((T, sen.audio_states.size)))
+            lv = (table_log_likelihoods(xv, Wv, cv, sen.visual_states, wv) if xv is not None
+                  else np.zeros((T, sen.visual_states.size)))
             if mode == "viterbi":
                 path, lp = decoding.viterbi_path(sa, la, lv)
                 if not np.isfinite(lp):
                     st.failed.append(idx)
                     continue
-                counts, _ = _hard_counts(sen, sa, path, P * n_arcs)
-                occ_a = np.zeros((T, sen.audio_states.size))
-                occ_v = np.zeros((T, sen.visual_states.size))
-                np.add.at(occ_a, (np.arange(T), sen.audio_col[path]), 1.0)
-                np.add.at(occ_v, (np.arange(T), sen.visual_col[path]), 1.0)
+                counts, occ_a, occ_v = _hard_counts(sen, sa, path, P * n_arcs)
             else:
                 res = decoding.forward_backward(sa, la, lv, n_flat_arcs=P * n_arcs,
-                                                store_gamma=False, accumulate=True)
+                                                store_gamma=False, accumulate=True, workspace=ws)
                 if not np.isfinite(res.log_prob):
                     st.failed.append(idx)
                     continue
                 lp, counts, occ_a, occ_v = res.log_prob, res.arc_counts, res.occ_a, res.occ_v
         st.arcs += counts
-        if wa != 0.0:
-            o, sx, sxx = accumulate_stats(occ_a, audio)
-            st.occ_a[sen.audio_states] += o
-            st.sx_a[sen.audio_states] += sx
-            st.sxx_a[sen.audio_states] += sxx
-        if wv != 0.0:
-            o, sx, sxx = accumulate_stats(occ_v, visual)
-            st.occ_v[sen.visual_states] += o
-            st.sx_v[sen.visual_states] += sx
-            st.sxx_v[sen.visual_states] += sxx
+        # Moments of [x*x, x] in one product per stream: second moments first.
+        if xa is not None:
+            mom = occ_a.T @ xa
+            st.occ_a[sen.audio_states] += occ_a.sum(axis=0)
+            st.sxx_a[sen.audio_states] += mom[:, :Da]
+            st.sx_a[sen.audio_states] += mom[:, Da:]
+        if xv is not None:
+            mom = occ_v.T @ xv
+            st.occ_v[sen.visual_states] += occ_v.sum(axis=0)
+            st.sxx_v[sen.visual_states] += mom[:, :Dv]
+            st.sx_v[sen.visual_states] += mom[:, Dv:]
         st.log_prob += lp
         st.n_frames += T
         st.n_items += 1

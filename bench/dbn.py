@@ -1,0 +1,274 @@
+"""Speed of the DBN engine on the paper-scale job, against hmmlearn measured in the same run.
+
+The workload (Sec. 4.1 of the paper): 320 utterances, about 95 k frames at 120 Hz, 30 phones
+per utterance out of 41, [N_a, N_v] = [3, 3] with maximum asynchrony 2 (9 joint states per
+phone, hence 270-state sentence models), 15 audio (LPCC) + 20 visual (V_RPC) dimensions.
+Features are sampled from a random C-HMM phone set along plausible state paths, so posteriors
+are as concentrated as on real data.  ``--quick`` runs a fixed fraction (1/8) of the job and
+scales the times up to the full job.
+
+What is timed (one core: BLAS threads are pinned to 1 before numpy is imported; CPU time of
+this process, ``time.process_time``, so that other jobs on a shared machine do not count; best
+of 3 runs for talkface, of 2 for hmmlearn):
+
+* **E-step**: talkface's training E-step (``talkface.dbn.training.estep_chunk``: emission
+  tables, scaled banded forward-backward, occupancies, expected arc counts, Gaussian moments)
+  over every utterance of the job, against hmmlearn's ``GaussianHMM._do_estep`` with
+  ``implementation="log"`` on the same sentence models written as dense 270 x 270 joint HMMs
+  (Gaussian on the concatenated features; diagonal covariances are the product of Eq. 9).
+  hmmlearn runs on a subset of utterances and its time is scaled by frames to the full job.
+* **Viterbi**: full audio + visual Viterbi, talkface's banded kernel against
+  ``GaussianHMM.decode(algorithm="viterbi")``, same subset / scaling.
+
+Correctness: on the hmmlearn subset, talkface's log-likelihood (same model: free end, the last
+state absorbing, as hmmlearn has no exit state) must agree with ``GaussianHMM.score`` to 1e-9
+relative, and so must the Viterbi log probabilities; the script fails otherwise.
+
+**The arithmetic bound.**  The E-step must at least do its floating-point operations: per frame
+and sentence joint state, the forward pass does one multiply-add per predecessor arc plus the
+emission product, the multiply by it and the normalisation (sum and scale); the backward pass
+one multiply per state for ``b * beta / c``, per arc one multiply and one add for beta and one
+multiply-add for the arc count, plus the posterior product and two occupancy adds per state;
+the emission tables and the Gaussian moments are matrix products (2 flops per multiply-add).
+The bound is that flop count divided by this core's measured peak rate (a single-threaded
+1024 x 1024 matrix product, i.e. vectorised FMA throughput).  Nothing can do the E-step in less;
+the reported ratio says how far the kernel is from it (dependency chains, gathers through the
+predecessor table and memory traffic keep the recursions from running at matmul speed).
+
+Output ends with exactly the four lines the team's checks read (numbers measured)::
+
+    E-step speedup vs hmmlearn: 312.4x
+    Viterbi speedup vs hmmlearn: 41.0x
+    E-step seconds for the full job: 0.61
+    E-step ratio to the arithmetic bound: 5.2x
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from talkface.dbn import DBNConfig, PhoneDBNSet  # noqa: E402
+from talkface.dbn import decoding  # noqa: E402
+from talkface.dbn.models import factored_arc_probs  # noqa: E402
+from talkface.dbn.training import estep_chunk  # noqa: E402
+
+N_UTT, N_FRAMES, PHONES_PER_UTT, N_PHONES = 320, 95_000, 30, 41
+D_A, D_V = 15, 20
+REPEATS = 3  # talkface timings: best of 3 (CPU time of this process)
+HMMLEARN_REPEATS = 2  # hmmlearn: best of 2 per utterance
+
+
+def build_model(rng: np.random.Generator) -> PhoneDBNSet:
+    cfg = DBNConfig(kind="chmm", n_states=(3, 3), max_async=2)
+    topo = cfg.topology
+    P, K = N_PHONES, topo.n_states
+    step_a = rng.uniform(0.2, 0.6, size=(P, K))
+    step_v = rng.uniform(0.2, 0.6, size=(P, K))
+    nan = (np.full((P, 3), np.nan), np.full((P, 3), np.nan))
+    return PhoneDBNSet(
+        cfg, tuple(f"p{i:02d}" for i in range(P)),
+        rng.normal(size=(P, 3, D_A)), rng.uniform(0.3, 1.0, size=(P, 3, D_A)),
+        rng.normal(size=(P, 3, D_V)), rng.uniform(0.3, 1.0, size=(P, 3, D_V)),
+        factored_arc_probs(topo, step_a, step_v), step_a, step_v, *nan,
+    )
+
+
+def build_corpus(model: PhoneDBNSet, n_utt: int, rng: np.random.Generator):
+    """Utterances of about N_FRAMES / N_UTT frames, features sampled along a state path."""
+    utts = []
+    per_utt = N_FRAMES / N_UTT
+    for _ in range(n_utt):
+        ids = rng.integers(0, N_PHONES, size=PHONES_PER_UTT)
+        T = int(rng.integers(int(per_utt * 0.8), int(per_utt * 1.2) + 1))
+        # Phone durations >= 3 frames summing to T; inside a phone the audio chain is split
+        # uniformly and the visual chain leads it by a frame or two (within the band).
+        extra = rng.multinomial(T - 3 * PHONES_PER_UTT, np.full(PHONES_PER_UTT, 1 / PHONES_PER_UTT))
+        dur = 3 + extra
+        pid, ia, iv = [], [], []
+        for p, d in zip(ids, dur, strict=True):
+            t = np.arange(d)
+            a = np.minimum(t * 3 // d, 2)
+            v = np.minimum((t + 1) * 3 // d, 2)
+            pid.append(np.full(d, p))
+            ia.append(a)
+            iv.append(np.clip(v, a - 2, a + 2))
+        pid, ia, iv = np.concatenate(pid), np.concatenate(ia), np.concatenate(iv)
+        audio = model.means_a[pid, ia] + rng.standard_normal((T, D_A)) * np.sqrt(
+            model.vars_a[pid, ia])
+        visual = model.means_v[pid, iv] + rng.standard_normal((T, D_V)) * np.sqrt(
+            model.vars_v[pid, iv])
+        utts.append((audio, visual, [model.phones[i] for i in ids], ids))
+    return utts
+
+
+def payload(model: PhoneDBNSet) -> dict:
+    topo = model.topology
+    return {"n_audio": topo.n_audio, "n_visual": topo.n_visual, "max_async": topo.max_async,
+            "weights": model.config.stream_weights, "means_a": model.means_a,
+            "vars_a": model.vars_a, "means_v": model.means_v, "vars_v": model.vars_v,
+            "arc_p": model.arc_p}
+
+
+def talkface_estep(model: PhoneDBNSet, utts) -> tuple[float, float]:
+    items = [(i, a, v, ids) for i, (a, v, _, ids) in enumerate(utts)]
+    pl = payload(model)
+    estep_chunk(pl, items[:2], "bw")  # compile / warm caches
+    best = np.inf
+    for _ in range(REPEATS):
+        t0 = time.process_time()
+        st = estep_chunk(pl, items, "bw")
+        best = min(best, time.process_time() - t0)
+    return best, st.log_prob
+
+
+def talkface_viterbi(model: PhoneDBNSet, utts) -> float:
+    for a, v, ph, _ in utts[:2]:
+        model.decode(a, ph, v)
+    best = np.inf
+    for _ in range(REPEATS):
+        t0 = time.process_time()
+        for a, v, ph, _ in utts:
+            model.decode(a, ph, v)
+        best = min(best, time.process_time() - t0)
+    return best
+
+
+def dense_hmm(model: PhoneDBNSet, phones):
+    """The sentence model as an hmmlearn GaussianHMM (free end, like talkface's free_end)."""
+    from hmmlearn.hmm import GaussianHMM
+
+    sa = model.sentence_arrays(phones, free_end=True)
+    sen = sa.sentence
+    S = sen.n_states
+    A = np.zeros((S, S))
+    for w in range(sen.pred.shape[1]):
+        np.add.at(A, (sen.pred[:, w], np.arange(S)), sa.pred_p[:, w])
+    st = sen.local_states()
+    pid = sen.phone_ids[sen.position]
+    h = GaussianHMM(n_components=S, covariance_type="diag", implementation="log",
+                    init_params="", params="stmc")
+    h.n_features = D_A + D_V
+    h.startprob_ = sa.start_p
+    h.transmat_ = A
+    h.means_ = np.hstack([model.means_a[pid, st[:, 0]], model.means_v[pid, st[:, 1]]])
+    h.covars_ = np.hstack([model.vars_a[pid, st[:, 0]], model.vars_v[pid, st[:, 1]]])
+    return h, sa
+
+
+def check_and_time_hmmlearn(model: PhoneDBNSet, subset):
+    worst = 0.0
+    worst_vit = 0.0
+    t_e = t_v = 0.0
+    for a, v, ph, _ in subset:
+        h, sa = dense_hmm(model, ph)
+        X = np.hstack([a, v])
+        la, lv = model.emission_tables(sa.sentence, a, v)
+        ours = decoding.forward_backward(sa, la, lv, store_gamma=False).log_prob
+        path, ours_vit = decoding.viterbi_path(sa, la, lv)
+        with warnings.catch_warnings(), np.errstate(divide="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            theirs = h.score(X)
+            be = bv = np.inf
+            for _ in range(HMMLEARN_REPEATS):
+                t0 = time.process_time()
+                h._do_estep(X, None)
+                be = min(be, time.process_time() - t0)
+                t0 = time.process_time()
+                theirs_vit, _ = h.decode(X, algorithm="viterbi")
+                bv = min(bv, time.process_time() - t0)
+            t_e += be
+            t_v += bv
+        worst = max(worst, abs(ours - theirs) / abs(theirs))
+        worst_vit = max(worst_vit, abs(ours_vit - theirs_vit) / abs(theirs_vit))
+    return worst, worst_vit, t_e, t_v
+
+
+def peak_flops() -> float:
+    n = 1024
+    a = np.random.default_rng(0).random((n, n))
+    a @ a
+    best = np.inf
+    for _ in range(3):
+        t0 = time.process_time()
+        a @ a
+        best = min(best, time.process_time() - t0)
+    return 2 * n**3 / best
+
+
+def estep_flops(model: PhoneDBNSet, utts) -> float:
+    total = 0.0
+    for a, _, ph, _ in utts:
+        sen = model.sentence(ph)
+        sa = model.sentence_arrays(ph)
+        T, S = a.shape[0], sen.n_states
+        arcs = int((sa.pred_p > 0).sum())
+        per_frame = (2 * arcs + 4 * S) + (1 * S + 4 * arcs + 3 * S)
+        sa_u, sv_u = sen.audio_states.size, sen.visual_states.size
+        blas = 2 * T * (2 * sa_u * D_A + 2 * sv_u * D_V)  # emission tables
+        blas += 2 * T * (2 * sa_u * D_A + 2 * sv_u * D_V)  # first and second moments
+        total += T * per_frame + blas
+    return total
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="1/8 of the job, times scaled up")
+    ap.add_argument("--hmmlearn-utterances", type=int, default=None,
+                    help="utterances hmmlearn runs on (default 2 quick, 6 full)")
+    ap.add_argument("--seed", type=int, default=2006)
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    fraction = 1 / 8 if args.quick else 1.0
+    n_utt = int(round(N_UTT * fraction))
+    model = build_model(rng)
+    utts = build_corpus(model, n_utt, rng)
+    frames = sum(u[0].shape[0] for u in utts)
+    scale_full = N_FRAMES / frames
+    print(f"workload: {n_utt} utterances, {frames} frames, {PHONES_PER_UTT} phones each, "
+          f"[3,3] async 2 -> {model.sentence(utts[0][2]).n_states}-state sentence models, "
+          f"{D_A}+{D_V} dims; times scaled x{scale_full:.3f} to the full job "
+          f"({N_UTT} utterances, {N_FRAMES} frames)")
+
+    t_estep, _ = talkface_estep(model, utts)
+    t_estep_full = t_estep * scale_full
+    t_vit_full = talkface_viterbi(model, utts) * scale_full
+    print(f"talkface E-step: {t_estep:.3f} s for {frames} frames -> {t_estep_full:.3f} s full job")
+    print(f"talkface Viterbi: {t_vit_full:.3f} s full job")
+
+    n_h = args.hmmlearn_utterances or (2 if args.quick else 6)
+    subset = utts[:n_h]
+    h_frames = sum(u[0].shape[0] for u in subset)
+    worst, worst_vit, t_e, t_v = check_and_time_hmmlearn(model, subset)
+    print(f"log-likelihood vs hmmlearn (log): worst relative difference {worst:.2e} over "
+          f"{n_h} utterances; Viterbi log-probability {worst_vit:.2e}")
+    if not (worst <= 1e-9 and worst_vit <= 1e-9):
+        print("FAIL: talkface and hmmlearn disagree beyond 1e-9 relative", file=sys.stderr)
+        return 1
+    h_estep_full = t_e * N_FRAMES / h_frames
+    h_vit_full = t_v * N_FRAMES / h_frames
+    print(f"hmmlearn E-step: {t_e:.2f} s for {h_frames} frames -> {h_estep_full:.1f} s full job")
+    print(f"hmmlearn Viterbi: {t_v:.2f} s for {h_frames} frames -> {h_vit_full:.1f} s full job")
+
+    peak = peak_flops()
+    bound = estep_flops(model, utts) * scale_full / peak
+    print(f"arithmetic bound: {estep_flops(model, utts) * scale_full / 1e9:.2f} GFLOP at "
+          f"{peak / 1e9:.1f} GFLOP/s (1-thread matmul) = {bound:.3f} s")
+    print(f"E-step speedup vs hmmlearn: {h_estep_full / t_estep_full:.1f}x")
+    print(f"Viterbi speedup vs hmmlearn: {h_vit_full / t_vit_full:.1f}x")
+    print(f"E-step seconds for the full job: {t_estep_full:.2f}")
+    print(f"E-step ratio to the arithmetic bound: {t_estep_full / bound:.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
