@@ -176,3 +176,27 @@ def random_model(kind, phones, n_states=(3, 3), max_async=1, dims=(2, 3), rng=No
         rng.normal(size=(P, Nv, Dv)) * spread, rng.uniform(*var_range, size=(P, Nv, Dv)),
         arc, steps[0], steps[1], chains[0], chains[1],
     )
+
+
+def restricted_kron(topo, chain_a, chain_v):
+    """Kronecker product of the two chain HMMs (with exit as an absorbing extra state),
+    restricted to the allowed joint states and arcs, rows renormalised (the I-HMM rule)."""
+    def chain_matrix(adv):
+        n = adv.size
+        A = np.zeros((n, n + 1))
+        A[np.arange(n), np.arange(n)] = 1 - adv
+        A[np.arange(n), np.arange(1, n + 1)] = adv
+        return A
+
+    Aa, Av = chain_matrix(chain_a), chain_matrix(chain_v)
+    Na, Nv = chain_a.size, chain_v.size
+    full = np.kron(Aa, Av)  # rows (j_a, j_v) over Na*Nv, cols over (Na+1)*(Nv+1)
+    K = topo.n_states
+    out = np.zeros((K, K + 1))
+    for k, (a, v) in enumerate(topo.states):
+        row = full[a * Nv + v]
+        for k2, (a2, v2) in enumerate(topo.states):
+            out[k, k2] = row[a2 * (Nv + 1) + v2]
+        out[k, K] = row[Na * (Nv + 1) + Nv]  # both chains past their last state: the exit
+    out *= topo.allowed_transitions
+    return out / out.sum(axis=1, keepdims=True)

@@ -88,9 +88,9 @@ class DBNConfig:
     var_floor: float = 0.01
     stream_weights: tuple[float, float] = (1.0, 1.0)
     n_iter_init: int = 10
-    n_iter_isolated: int = 10
-    n_iter_embedded: int = 5
-    tol: float = 1e-4
+    n_iter_isolated: int = 20
+    n_iter_embedded: int = 10
+    tol: float = 1e-5
     trans_floor: float = 1e-5
     min_occupancy: float = 3.0
     min_tokens: int = 3

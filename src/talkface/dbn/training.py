@@ -190,11 +190,16 @@ def estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> _
     Wa, ca = gaussian_table(ma, va)
     Wv, cv = gaussian_table(mv, vv)
     ws = decoding.Workspace()
+    arrays_cache: dict[tuple[int, ...], decoding.SentenceArrays] = {}
     for idx, audio, visual, ids in items:
         T = audio.shape[0]
         key = ids if isinstance(ids, tuple) else tuple(np.asarray(ids).tolist())
-        sen = _sentence(Na, Nv, K_async, key)
-        sa = decoding.sentence_arrays(sen, arc_p)
+        sa = arrays_cache.get(key)
+        if sa is None:  # one-phone segments of the same phone share their arrays
+            sa = decoding.sentence_arrays(_sentence(Na, Nv, K_async, key), arc_p)
+            if len(key) == 1:
+                arrays_cache[key] = sa
+        sen = sa.sentence
         xa = augment(audio) if wa != 0.0 else None
         xv = augment(visual) if wv != 0.0 else None
         if mode == "uniform":

@@ -1,0 +1,79 @@
+"""Joint-state topology and sentence-model structure."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from talkface.dbn import Topology, build_sentence
+from talkface.errors import ParameterError
+
+
+@pytest.mark.parametrize(
+    ("n", "k", "count"), [((3, 3), 1, 7), ((3, 3), 2, 9), ((4, 4), 1, 10), ((4, 4), 2, 14),
+                          ((4, 4), 3, 16)],
+)
+def test_joint_state_counts_match_table3(n, k, count):
+    topo = Topology(*n, k)
+    assert topo.n_states == count
+    assert np.all(np.abs(topo.states[:, 0] - topo.states[:, 1]) <= k)
+    assert tuple(topo.states[0]) == (0, 0)
+    assert tuple(topo.states[-1]) == (n[0] - 1, n[1] - 1)
+
+
+@pytest.mark.parametrize(("n", "k"), [((3, 3), 1), ((3, 3), 2), ((4, 4), 3), ((2, 3), 1)])
+def test_arcs_are_left_to_right_single_steps_with_one_exit(n, k):
+    topo = Topology(*n, k)
+    K = topo.n_states
+    allowed = topo.allowed_transitions
+    assert allowed.shape == (K, K + 1)
+    assert np.all(np.diag(allowed[:, :K]))  # every state has its self loop
+    assert allowed[:, K].sum() == 1 and allowed[K - 1, K]  # exit only from the last state
+    inner = topo.arcs[topo.arcs[:, 1] < K]
+    step = topo.states[inner[:, 1]] - topo.states[inner[:, 0]]
+    assert set(map(tuple, step)) <= {(0, 0), (0, 1), (1, 0), (1, 1)}
+    assert np.all(allowed.sum(axis=1) <= 4)
+
+
+@pytest.mark.parametrize(("n", "k"), [((3, 3), 1), ((3, 3), 2), ((4, 4), 2)])
+def test_sentence_models_stay_banded(n, k):
+    topo = Topology(*n, k)
+    K = topo.n_states
+    sen = build_sentence(topo, np.array([0, 1, 0, 2]))
+    S = sen.n_states
+    assert S == 4 * K
+    # Successors per state (self loop and exit included) and predecessors: at most 4 each.
+    succ = np.zeros(S, dtype=int)
+    real = sen.arc >= 0
+    np.add.at(succ, sen.pred[real], 1)
+    succ[-1] += 1  # the final exit
+    assert succ.max() <= 4
+    assert real.sum(axis=1).max() <= 4
+    # The exit of phone l enters phone l + 1 at its entry state only.
+    cross = (sen.pred // K != np.arange(S)[:, None] // K) & real
+    rows, cols = np.nonzero(cross)
+    assert set(rows % K) == {0}
+    assert np.all(sen.pred[rows, cols] % K == K - 1)
+    # Diagonal form: every arc s - d -> s has one of the topology's offsets.
+    assert np.count_nonzero(sen.dia_arc >= 0) == real.sum()
+    assert sen.min_duration == 4 * max(n)
+
+
+def test_tied_emission_columns_for_repeated_phones():
+    topo = Topology(3, 3, 1)
+    sen = build_sentence(topo, np.array([2, 0, 2]))
+    assert sen.audio_states.size == 2 * 3  # phones 0 and 2, three audio states each
+    K = topo.n_states
+    np.testing.assert_array_equal(sen.audio_col[:K], sen.audio_col[2 * K:])
+    a_ptr, a_idx, v_ptr, v_idx = sen.column_groups
+    assert a_ptr[-1] == sen.n_states and v_ptr[-1] == sen.n_states
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [((0, 3, 1), "n_audio"), ((3, 3, -1), "max_async"), ((2, 4, 1), "exit state"),
+     ((3.0, 3, 1), "n_audio")],
+)
+def test_bad_topology_raises(args, match):
+    with pytest.raises(ParameterError, match=match):
+        Topology(*args)

@@ -1,0 +1,179 @@
+"""HInit / HRest / HERest training: EM properties, constraints, recovery, back-off, parallelism."""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+from oracles import random_model, restricted_kron, sample_utterance
+
+from talkface.dbn import BackoffWarning, DBNConfig, fit_dbn
+from talkface.dbn import training as training_mod
+from talkface.dbn.models import factored_arc_probs
+from talkface.errors import DataError, ParameterError
+
+PHONES = ("a", "b", "c")
+
+
+def _corpus(gen, n_utt, rng, n_phones=5):
+    A, V, S, P = [], [], [], []
+    for _ in range(n_utt):
+        seq = list(rng.choice(gen.phones, size=n_phones))
+        a, v, p, segs = sample_utterance(gen, seq, rng)
+        A.append(a)
+        V.append(v)
+        S.append(segs)
+        P.append(p)
+    return A, V, S, P
+
+
+def _lead_model(rng):
+    """A C-HMM whose visual chain tends to move first (a visual lead of up to one state)."""
+    gen = random_model("chmm", PHONES, (3, 3), 1, dims=(3, 4), rng=rng, spread=3.0)
+    topo = gen.topology
+    st = topo.states
+    pv = np.where(st[:, 1] <= st[:, 0], 0.6, 0.15)[None].repeat(len(PHONES), 0)
+    pa = np.where(st[:, 0] < st[:, 1], 0.5, 0.12)[None].repeat(len(PHONES), 0)
+    gen.step_a[:] = pa
+    gen.step_v[:] = pv
+    gen.arc_p[:] = factored_arc_probs(topo, pa, pv)
+    return gen
+
+
+def _per_frame(model, A, V, S):
+    total = sum(model.log_likelihood(a, [p for p, _, _ in s], v) for a, v, s in zip(A, V, S))
+    return total / sum(a.shape[0] for a in A)
+
+
+@pytest.fixture(scope="module")
+def corpus():
+    rng = np.random.default_rng(11)
+    gen = random_model("chmm", PHONES, (3, 3), 1, dims=(2, 3), rng=rng, spread=2.5)
+    return gen, _corpus(gen, 30, rng)
+
+
+def test_phmm_em_never_lowers_the_training_likelihood(corpus):
+    _, (A, V, S, _) = corpus
+    cfg = DBNConfig(kind="phmm", n_iter_init=3, n_iter_isolated=8, n_iter_embedded=8,
+                    tol=1e-14, min_trans_count=0.0, min_occupancy=0.0)
+    model = fit_dbn(A, V, S, cfg)
+    for stage in ("joint/isolated", "joint/embedded"):
+        h = np.array(model.meta["history"][stage])
+        assert h.size >= 3
+        assert np.all(np.diff(h) >= -1e-9 * np.abs(h[:-1])), (stage, np.diff(h))
+
+
+def test_chmm_transitions_factorise_after_every_mstep(corpus, monkeypatch):
+    _, (A, V, S, _) = corpus
+    original = training_mod._mstep_transitions
+    checked = []
+
+    def checking(params, st, ctx, stage, kind):
+        original(params, st, ctx, stage, kind)
+        topo = params.topology
+        expect = factored_arc_probs(topo, params.step_a, params.step_v, ctx.config.trans_floor)
+        np.testing.assert_allclose(params.arc_p, expect, rtol=0, atol=0)
+        sums = np.stack([np.bincount(topo.arcs[:, 0], weights=r, minlength=topo.n_states)
+                         for r in params.arc_p])
+        np.testing.assert_allclose(sums, 1.0, atol=1e-12)
+        checked.append(stage)
+
+    monkeypatch.setattr(training_mod, "_mstep_transitions", checking)
+    cfg = DBNConfig(kind="chmm", n_iter_init=2, n_iter_isolated=3, n_iter_embedded=3, tol=1e-14)
+    model = fit_dbn(A, V, S, cfg)
+    assert set(checked) == {"init", "isolated", "embedded"} and len(checked) == 8
+    expect = factored_arc_probs(model.topology, model.step_a, model.step_v, cfg.trans_floor)
+    np.testing.assert_allclose(model.arc_p, expect, rtol=0, atol=0)
+
+
+def test_ihmm_transitions_are_the_restricted_kronecker_product(corpus):
+    _, (A, V, S, _) = corpus
+    cfg = DBNConfig(kind="ihmm", n_iter_init=2, n_iter_isolated=3, n_iter_embedded=2)
+    model = fit_dbn(A, V, S, cfg)
+    topo = model.topology
+    for p, phone in enumerate(model.phones):
+        dense = model.transition_matrix(phone)
+        np.testing.assert_allclose(dense, restricted_kron(topo, model.chain_a[p],
+                                                          model.chain_v[p]), atol=1e-14)
+    # The chains were trained on their own streams: two separate histories.
+    assert {"audio/embedded", "visual/embedded"} <= set(model.meta["history"])
+
+
+def test_recovers_a_chmm_with_a_visual_lead():
+    rng = np.random.default_rng(5)
+    gen = _lead_model(rng)
+    A, V, S, _ = _corpus(gen, 60, rng)
+    At, Vt, St, Pt = _corpus(gen, 30, rng)
+    cfg = DBNConfig(kind="chmm", n_iter_isolated=40, n_iter_embedded=40, tol=1e-8)
+    model = fit_dbn(A, V, S, cfg)
+    ll_fit, ll_gen = _per_frame(model, At, Vt, St), _per_frame(gen, At, Vt, St)
+    assert abs(ll_fit - ll_gen) <= 0.01 * abs(ll_gen), (ll_fit, ll_gen)
+    st = gen.topology.states
+    true_lead = np.mean(np.concatenate([st[p % 7, 1] - st[p % 7, 0] for p in Pt]))
+    dec = [model.decode(a, [p for p, _, _ in s], v) for a, v, s in zip(At, Vt, St)]
+    lead = np.concatenate([d.visual_state - d.audio_state for d in dec])
+    assert true_lead > 0.15
+    assert lead.mean() > 0.6 * true_lead
+    assert (lead > 0).mean() > 5 * (lead < 0).mean()
+    # The audio-only decoder (synthesis) also puts the visual chain ahead.
+    dec_a = [model.decode_audio_only(a, [p for p, _, _ in s]) for a, s in zip(At, St)]
+    assert np.mean(np.concatenate([d.visual_state - d.audio_state for d in dec_a])) > 0.1
+
+
+@pytest.mark.parametrize("kind", ["ihmm", "chmm", "phmm"])
+def test_few_token_phone_backs_off_without_nan(corpus, kind):
+    gen, (A, V, S, _) = corpus
+    rng = np.random.default_rng(2)
+    # One extra utterance holds the only token of "z" (4 frames); "q" has no token at all.
+    a = np.vstack([A[0], rng.normal(size=(4, 2)) + 5.0])
+    v = np.vstack([V[0], rng.normal(size=(4, 3)) - 5.0])
+    segs = list(S[0]) + [("z", A[0].shape[0], A[0].shape[0] + 4)]
+    cfg = DBNConfig(kind=kind, n_iter_init=2, n_iter_isolated=3, n_iter_embedded=2)
+    with pytest.warns(BackoffWarning, match="back-off"):
+        model = fit_dbn(A[1:] + [a], V[1:] + [v], S[1:] + [segs], cfg,
+                        phone_set=list(PHONES) + ["z", "q"])
+    for name in model._ARRAYS:
+        arr = getattr(model, name)
+        assert np.all(np.isfinite(arr) | np.isnan(arr) & (name in ("step_a", "step_v",
+                                                                    "chain_a", "chain_v")))
+    assert np.all(np.isfinite(model.arc_p)) and np.all(model.vars_a > 0)
+    recs = model.meta["backoff"]
+    assert any(r["phone"] == "z" and "token" in r["what"] for r in recs)
+    assert any(r["phone"] == "q" and "no training tokens" in r["what"] for r in recs)
+    assert model.meta["tokens"]["q"] == 0 and model.meta["tokens"]["z"] == 1
+    # The backed-off phones still decode to finite scores.
+    audio = rng.normal(size=(12, 2))
+    assert np.isfinite(model.log_likelihood(audio, ["q", "z"]))
+
+
+def test_parallel_and_plugged_executors_match_serial(corpus):
+    _, (A, V, S, _) = corpus
+    cfg = DBNConfig(kind="phmm", n_iter_init=2, n_iter_isolated=2, n_iter_embedded=2,
+                    min_trans_count=0.0)
+    serial = fit_dbn(A, V, S, cfg)
+    parallel = fit_dbn(A, V, S, cfg, n_jobs=2)
+    with ThreadPoolExecutor(2) as ex:  # anything with submit()/result(), e.g. a dask Client
+        plugged = fit_dbn(A, V, S, cfg, executor=ex, progress=False)
+    for other in (parallel, plugged):
+        for name in serial._ARRAYS:
+            np.testing.assert_allclose(getattr(other, name), getattr(serial, name), rtol=1e-10,
+                                       atol=1e-12, equal_nan=True)
+
+
+def test_fit_rejects_inconsistent_input(corpus):
+    _, (A, V, S, _) = corpus
+    with pytest.raises(ParameterError, match="same length"):
+        fit_dbn(A, V[:-1], S)
+    with pytest.raises(DataError, match="does not follow"):
+        fit_dbn([A[0]], [V[0]], [[(S[0][0][0], 1, A[0].shape[0])]])
+    with pytest.raises(DataError, match="segments end"):
+        fit_dbn([A[0]], [V[0]], [S[0][:-1]])
+    with pytest.raises(DataError, match="visual frames"):
+        fit_dbn([A[0]], [V[0][:-1]], [S[0]])
+    with pytest.raises(ParameterError, match="not in phone_set"):
+        fit_dbn(A, V, S, phone_set=["a"])
+    with pytest.raises(ParameterError, match="n_jobs"):
+        fit_dbn(A, V, S, n_jobs=0)
+    with pytest.raises(ParameterError, match="kind"):
+        DBNConfig(kind="hmm")
