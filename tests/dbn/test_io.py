@@ -1,0 +1,71 @@
+"""Saving and loading phone DBN sets: npz + versioned JSON header, no pickle."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+from oracles import random_model
+
+from talkface.dbn import load_model
+from talkface.errors import ModelFormatError
+from talkface.io import load_artifact, save_artifact
+
+
+@pytest.mark.parametrize("kind", ["ihmm", "chmm", "phmm"])
+def test_roundtrip(tmp_path, rng, kind):
+    model = random_model(kind, ("sil", "a", "b"), (3, 3), 2, rng=rng)
+    model.meta = {"backoff": [{"phone": "a", "what": "x"}], "tokens": {"a": 1}}
+    path = model.save(tmp_path / "m.npz")
+    back = load_model(path)
+    assert back.phones == model.phones and back.config == model.config
+    assert back.meta == model.meta
+    for name in model._ARRAYS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(model, name))
+    audio = rng.normal(size=(20, 2))
+    assert back.log_likelihood(audio, ["sil", "a", "sil"]) == model.log_likelihood(
+        audio, ["sil", "a", "sil"])
+    with zipfile.ZipFile(path) as z:  # data only: every member is a plain .npy
+        assert all(n.endswith(".npy") for n in z.namelist())
+
+
+def test_changed_byte_is_detected(tmp_path, rng):
+    path = random_model("chmm", ("a", "b"), rng=rng).save(tmp_path / "m.npz")
+    arrays, meta = load_artifact(path, kind="dbn-model", versions=1)
+    # Rewrite one array with a changed value but the old header: the checksum catches it.
+    with np.load(path) as z:
+        members = {n: z[n] for n in z.files}
+    members["means_a"] = members["means_a"].copy()
+    members["means_a"].flat[3] += 1e-9
+    np.savez(tmp_path / "bad.npz", **members)
+    with pytest.raises(ModelFormatError, match="checksum"):
+        load_model(tmp_path / "bad.npz")
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (tmp_path / "flip.npz").write_bytes(bytes(raw))
+    with pytest.raises(ModelFormatError):
+        load_model(tmp_path / "flip.npz")
+
+
+def test_other_version_or_kind_is_refused(tmp_path, rng):
+    model = random_model("phmm", ("a", "b"), rng=rng)
+    arrays = {n: getattr(model, n) for n in model._ARRAYS}
+    meta = {"config": model.config.to_dict(), "phones": list(model.phones), "training": {}}
+    save_artifact(tmp_path / "v2.npz", kind="dbn-model", version=2, arrays=arrays, meta=meta)
+    with pytest.raises(ModelFormatError, match="version 2"):
+        load_model(tmp_path / "v2.npz")
+    save_artifact(tmp_path / "k.npz", kind="optical-transform", version=1, arrays=arrays,
+                  meta=meta)
+    with pytest.raises(ModelFormatError, match="expected a 'dbn-model'"):
+        load_model(tmp_path / "k.npz")
+    bad = dict(arrays, arc_p=arrays["arc_p"][:, :-1])
+    save_artifact(tmp_path / "s.npz", kind="dbn-model", version=1, arrays=bad, meta=meta)
+    with pytest.raises(ModelFormatError, match="arc_p"):
+        load_model(tmp_path / "s.npz")
+    meta_bad = json.loads(json.dumps(meta))
+    meta_bad["config"]["kind"] = "hmm"
+    save_artifact(tmp_path / "c.npz", kind="dbn-model", version=1, arrays=arrays, meta=meta_bad)
+    with pytest.raises(ModelFormatError, match="metadata"):
+        load_model(tmp_path / "c.npz")

@@ -1,0 +1,78 @@
+"""Long utterances and extreme log-likelihoods: finite, normalised, equal to the log domain."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from oracles import random_model, sample_utterance
+
+from talkface.dbn import decoding
+
+
+@pytest.mark.parametrize("kind", ["chmm", "phmm"])
+def test_long_utterance_with_extreme_log_likelihoods(kind):
+    rng = np.random.default_rng(17)
+    model = random_model(kind, ("a", "b", "c"), (3, 3), 2, rng=rng)
+    phones = list(rng.choice(model.phones, size=300))
+    sen = model.sentence(phones)
+    sa = model.sentence_arrays(phones)
+    _, _, path, _ = sample_utterance(model, phones, rng)
+    T = path.size
+    assert T > 2000
+    # Huge magnitudes (-1e6 nats per frame) and spreads of up to 3000 nats between chain
+    # states, temporally coherent as with sharp models on real data: the sampled path's
+    # chain states are the best ones, the others up to 3000 (audio) / 2000 nats worse.
+    la = -1e6 + rng.uniform(-3000.0, 0.0, size=(T, sen.audio_states.size))
+    lv = -5e5 + rng.uniform(-2000.0, 0.0, size=(T, sen.visual_states.size))
+    la[np.arange(T), sen.audio_col[path]] = -1e6 + 1.0
+    lv[np.arange(T), sen.visual_col[path]] = -5e5 + 1.0
+    n_flat = model.arc_p.size
+    fast = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True)
+    slow = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True,
+                                     force_log=True)
+    assert np.isfinite(fast.log_prob)
+    np.testing.assert_allclose(fast.log_prob, slow.log_prob, rtol=1e-13)
+    assert np.all(np.isfinite(fast.gamma))
+    np.testing.assert_allclose(fast.gamma.sum(axis=1), 1.0, atol=1e-9)
+    # The log-domain reference itself is only good to ~|log p| * eps ~ 1e-6 here (its
+    # log-probabilities are ~1e10), while the scaled posteriors sum to one within 1e-12.
+    np.testing.assert_allclose(fast.gamma, slow.gamma, atol=1e-4)
+    np.testing.assert_allclose(fast.arc_counts, slow.arc_counts, rtol=1e-4, atol=1e-4)
+    path, lp = decoding.viterbi_path(sa, la, lv)
+    assert np.isfinite(lp) and np.all(path >= 0)
+    assert np.all(np.diff(path) >= 0)  # left to right
+    causal, lpc = decoding.causal_path(sa, la, lv)
+    np.testing.assert_allclose(lpc, slow.log_prob, rtol=1e-13)
+
+
+def test_beyond_the_scaled_dynamic_range_results_stay_finite_and_normalised():
+    """Spreads of thousands of nats per frame: competing paths more than ~e^667 apart at a
+    frame are dropped by the scaled recursion (documented); the result must still be finite,
+    normalised and a lower bound of the exact (log-domain) likelihood."""
+    rng = np.random.default_rng(3)
+    model = random_model("chmm", ("a", "b"), (3, 3), 2, rng=rng)
+    phones = list(rng.choice(model.phones, size=60))
+    sen = model.sentence(phones)
+    sa = model.sentence_arrays(phones)
+    T = 2000
+    la = -1e6 + rng.uniform(-3000.0, 0.0, size=(T, sen.audio_states.size))
+    lv = rng.uniform(-2000.0, 0.0, size=(T, sen.visual_states.size))
+    fast = decoding.forward_backward(sa, la, lv)
+    exact = decoding.forward_backward(sa, la, lv, force_log=True)
+    assert np.isfinite(fast.log_prob) and np.all(np.isfinite(fast.gamma))
+    np.testing.assert_allclose(fast.gamma.sum(axis=1), 1.0, atol=1e-9)
+    assert fast.log_prob <= exact.log_prob + 1e-9 * abs(exact.log_prob)
+    _, lp_vit = decoding.viterbi_path(sa, la, lv)
+    assert lp_vit <= exact.log_prob
+
+
+def test_impossible_utterance_is_reported_not_nan(rng):
+    model = random_model("chmm", ("a", "b"), (3, 3), 1, rng=rng)
+    sa = model.sentence_arrays(["a", "b"])
+    sen = sa.sentence
+    la = rng.normal(size=(5, sen.audio_states.size))  # 5 frames < the 6 two phones need
+    lv = np.zeros((5, sen.visual_states.size))
+    res = decoding.forward_backward(sa, la, lv)
+    assert res.log_prob == -np.inf and res.gamma is None
+    path, lp = decoding.viterbi_path(sa, la, lv)
+    assert lp == -np.inf and np.all(path == -1)
