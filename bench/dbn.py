@@ -57,8 +57,11 @@ import warnings  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from talkface.dbn import DBNConfig, PhoneDBNSet  # noqa: E402
-from talkface.dbn import decoding  # noqa: E402
+from talkface.dbn import (  # noqa: E402
+    DBNConfig,
+    PhoneDBNSet,
+    decoding,  # noqa: E402
+)
 from talkface.dbn.models import factored_arc_probs  # noqa: E402
 from talkface.dbn.training import estep_chunk  # noqa: E402
 

@@ -42,7 +42,8 @@ def _lead_model(rng):
 
 
 def _per_frame(model, A, V, S):
-    total = sum(model.log_likelihood(a, [p for p, _, _ in s], v) for a, v, s in zip(A, V, S))
+    total = sum(model.log_likelihood(a, [p for p, _, _ in s], v)
+                for a, v, s in zip(A, V, S, strict=True))
     return total / sum(a.shape[0] for a in A)
 
 
@@ -111,13 +112,13 @@ def test_recovers_a_chmm_with_a_visual_lead():
     assert abs(ll_fit - ll_gen) <= 0.01 * abs(ll_gen), (ll_fit, ll_gen)
     st = gen.topology.states
     true_lead = np.mean(np.concatenate([st[p % 7, 1] - st[p % 7, 0] for p in Pt]))
-    dec = [model.decode(a, [p for p, _, _ in s], v) for a, v, s in zip(At, Vt, St)]
+    dec = [model.decode(a, [p for p, _, _ in s], v) for a, v, s in zip(At, Vt, St, strict=True)]
     lead = np.concatenate([d.visual_state - d.audio_state for d in dec])
     assert true_lead > 0.15
     assert lead.mean() > 0.6 * true_lead
     assert (lead > 0).mean() > 5 * (lead < 0).mean()
     # The audio-only decoder (synthesis) also puts the visual chain ahead.
-    dec_a = [model.decode_audio_only(a, [p for p, _, _ in s]) for a, s in zip(At, St)]
+    dec_a = [model.decode_audio_only(a, [p for p, _, _ in s]) for a, s in zip(At, St, strict=True)]
     assert np.mean(np.concatenate([d.visual_state - d.audio_state for d in dec_a])) > 0.1
 
 

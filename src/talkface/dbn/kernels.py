@@ -37,8 +37,8 @@ import numpy as np
 from numba import njit
 
 _TINY = 1e-200  # below this a frame's normaliser is recomputed from the log values
-_MAX_EXP = 700.0
-_FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal arithmetic)  # exp() argument cap in the recomputed frames (exp(709) overflows)
+_MAX_EXP = 700.0  # exp() argument cap in recomputed frames (exp(709) overflows)
+_FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal arithmetic)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -143,7 +143,9 @@ class DBNConfig:
 # ---------------------------------------------------------------------------------------------
 
 
-def floored_normalise(counts: np.ndarray, groups: np.ndarray, n_groups: int, floor: float) -> np.ndarray:
+def floored_normalise(
+    counts: np.ndarray, groups: np.ndarray, n_groups: int, floor: float
+) -> np.ndarray:
     """Exact M-step of a categorical with every probability >= ``floor``.
 
     Maximises ``sum_i c_i log p_i`` per group subject to ``sum p = 1`` and ``p_i >= floor``:
@@ -187,7 +189,9 @@ def free_arc_probs(topology: Topology, counts: np.ndarray, floor: float) -> np.n
     return floored_normalise(counts.reshape(-1), groups, P * K, floor).reshape(P, n)
 
 
-def chain_step_probs(topology: Topology, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def chain_step_probs(
+    topology: Topology, counts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Marginal step probabilities of each chain given the previous joint state.
 
     ``(P, n_arcs)`` expected joint counts -> ``pa, pv, total`` of shape (P, K): the probability
@@ -213,7 +217,9 @@ def chain_step_probs(topology: Topology, counts: np.ndarray) -> tuple[np.ndarray
     return pa, pv, total
 
 
-def factored_arc_probs(topology: Topology, pa: np.ndarray, pv: np.ndarray, floor: float = 0.0) -> np.ndarray:
+def factored_arc_probs(
+    topology: Topology, pa: np.ndarray, pv: np.ndarray, floor: float = 0.0
+) -> np.ndarray:
     """Joint arc probabilities of a factored kind (C-HMM Eq. 7, I-HMM Eq. 6/10).
 
     ``a(i | j) = f_a(d_a) f_v(d_v) / Z_j`` with ``f_s(1) = p_s[j]``, ``f_s(0) = 1 - p_s[j]`` and
@@ -235,7 +241,9 @@ def factored_arc_probs(topology: Topology, pa: np.ndarray, pv: np.ndarray, floor
     return raw / Z[:, src]
 
 
-def kron_step_probs(topology: Topology, chain_a: np.ndarray, chain_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def kron_step_probs(
+    topology: Topology, chain_a: np.ndarray, chain_v: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """I-HMM: per-joint-state step probabilities from the chain HMMs (Eq. 6).
 
     ``chain_a`` (P, N_a) is the audio HMM's advance (exit, for the last state) probability per
@@ -416,7 +424,10 @@ class PhoneDBNSet:
             self._cache[key] = build_sentence(self.topology, ids)
         return self._cache[key]
 
-    def sentence_arrays(self, phones: Sequence[str], *, free_end: bool = False) -> decoding.SentenceArrays:
+    def sentence_arrays(
+        self, phones: Sequence[str], *, free_end: bool = False
+    ) -> decoding.SentenceArrays:
+        """Numeric sentence model of a phone sequence (cached)."""
         sen = self.sentence(phones)
         key = (tuple(int(i) for i in sen.phone_ids), free_end)
         if key not in self._arcs_cache:
@@ -461,7 +472,9 @@ class PhoneDBNSet:
                 f" {sen.min_duration} ({self.topology.min_duration} per phone)"
             )
 
-    def _result(self, sen: SentenceModel, path: np.ndarray, lp: float, phones: Sequence[str]) -> DecodeResult:
+    def _result(
+        self, sen: SentenceModel, path: np.ndarray, lp: float, phones: Sequence[str]
+    ) -> DecodeResult:
         K = self.topology.n_states
         st = self.topology.states
         local = path % K
@@ -487,7 +500,9 @@ class PhoneDBNSet:
         """
         return self.decode(audio, phones, visual=None)
 
-    def decode(self, audio: np.ndarray | None, phones: Sequence[str], visual: np.ndarray | None = None) -> DecodeResult:
+    def decode(
+        self, audio: np.ndarray | None, phones: Sequence[str], visual: np.ndarray | None = None
+    ) -> DecodeResult:
         """Viterbi path using the streams given (audio + visual when ``visual`` is passed)."""
         sen = self.sentence(phones)
         sa = self.sentence_arrays(phones)
@@ -509,8 +524,10 @@ class PhoneDBNSet:
         path, lp = decoding.causal_path(sa, la, lv)
         return self._result(sen, path, lp, phones)
 
-    def posteriors(self, audio: np.ndarray | None, phones: Sequence[str], visual: np.ndarray | None = None) -> PosteriorResult:
-        """Forward-backward joint-state posteriors ``(T, S)``; audio only unless ``visual`` given."""
+    def posteriors(
+        self, audio: np.ndarray | None, phones: Sequence[str], visual: np.ndarray | None = None
+    ) -> PosteriorResult:
+        """Forward-backward joint-state posteriors ``(T, S)``; audio only unless ``visual``."""
         sen = self.sentence(phones)
         sa = self.sentence_arrays(phones)
         la, lv = self.emission_tables(sen, audio, visual)
@@ -524,7 +541,9 @@ class PhoneDBNSet:
                                           + st[:, 1]]
         return PosteriorResult(res.gamma, res.log_prob, sen.position, st[:, 0], st[:, 1], vm)
 
-    def log_likelihood(self, audio: np.ndarray | None, phones: Sequence[str], visual: np.ndarray | None = None) -> float:
+    def log_likelihood(
+        self, audio: np.ndarray | None, phones: Sequence[str], visual: np.ndarray | None = None
+    ) -> float:
         """``log p(O)`` of an utterance under its sentence model (audio only unless ``visual``)."""
         sen = self.sentence(phones)
         sa = self.sentence_arrays(phones)
