@@ -20,6 +20,10 @@ from talkface.errors import TalkfaceError
 log = logging.getLogger("talkface")
 
 
+class UsageError(TalkfaceError):
+    """A command line that parses but makes no sense; exit status 2."""
+
+
 def _repo_dir() -> Path:
     return Path(__file__).resolve().parents[2]
 
@@ -75,6 +79,41 @@ def cmd_corpus_build(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------------------------
 # features
+
+
+def cmd_features(args: argparse.Namespace) -> int:
+    if args.target[0] == "extract":
+        if len(args.target) != 2 or args.output is None:
+            raise UsageError("usage: talkface features extract AUDIO -o OUT.npz")
+        args.audio = Path(args.target[1])
+        return cmd_features_extract(args)
+    if len(args.target) != 1:
+        raise UsageError("usage: talkface features CORPUS [--jobs J]")
+    return cmd_features_corpus(args)
+
+
+def cmd_features_corpus(args: argparse.Namespace) -> int:
+    from talkface.corpus import load_corpus
+    from talkface.features.pipeline import corpus_features
+
+    corpus = load_corpus(args.target[0])
+    feats, failures, n_cached = corpus_features(
+        corpus, n_jobs=args.jobs, cache_dir=args.cache_dir, use_cache=not args.no_cache,
+        progress=sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS")))
+    for msg in failures.values():
+        print(msg, file=sys.stderr)
+    frames = sum(f.n_frames for f in feats.values())
+    filled = sum(int(f.filled.sum()) for f in feats.values())
+    samples = sum(f.filled.size for f in feats.values())
+    dims = next(iter(feats.values())).vdisp.shape[1] if feats else 0
+    print(f"features: {len(feats)} utterances, {frames} frames ({frames / 120 / 60:.1f} min), "
+          f"lpcc 15 + lsp 17 dims, V_disp {dims} dims; {n_cached} from the cache")
+    if samples:
+        print(f"gap fill: {filled} of {samples} marker samples reconstructed "
+              f"({100 * filled / samples:.2f} %)")
+    total = len(corpus.utterances)
+    print(f"done {len(feats)} of {total}")
+    return 0 if len(feats) == total else 1
 
 
 def cmd_features_extract(args: argparse.Namespace) -> int:
@@ -135,14 +174,18 @@ def build_parser() -> argparse.ArgumentParser:
     bld.add_argument("--snr", type=float, default=20.0, help="SNR in dB for --noise")
     bld.set_defaults(func=cmd_corpus_build)
 
-    feats = sub.add_parser("features", help="acoustic and optical features")
-    fsub = feats.add_subparsers(dest="features_command", required=True)
-    ext = fsub.add_parser("extract", help="LPCC (T,15) and LSP (T,17) at 120 Hz for one file")
-    ext.add_argument("audio", type=Path)
-    ext.add_argument("-o", "--output", type=Path, required=True)
-    ext.add_argument("--deltas", action="store_true")
-    ext.add_argument("--log-energy", action="store_true")
-    ext.set_defaults(func=cmd_features_extract)
+    feats = sub.add_parser(
+        "features", help="acoustic and optical features",
+        usage="talkface features CORPUS [--jobs J] [--no-cache]\n"
+              "       talkface features extract AUDIO -o OUT.npz [--deltas] [--log-energy]")
+    feats.add_argument("target", nargs="+", metavar="CORPUS | extract AUDIO")
+    feats.add_argument("-o", "--output", type=Path, help="output .npz (extract)")
+    feats.add_argument("--deltas", action="store_true", help="also LPCC deltas (extract)")
+    feats.add_argument("--log-energy", action="store_true", help="also log energy (extract)")
+    feats.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    feats.add_argument("--no-cache", action="store_true", help="recompute everything")
+    feats.add_argument("--cache-dir", type=Path, default=None)
+    feats.set_defaults(func=cmd_features)
 
     demo = sub.add_parser("demo", help="the main job on the built-in corpus")
     demo.add_argument("-o", "--output", type=Path, default=Path("demo-output"))
@@ -157,6 +200,9 @@ def main(argv: list[str] | None = None) -> int:
                         format="talkface: %(message)s")
     try:
         return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"talkface: {exc}", file=sys.stderr)
+        return 2
     except TalkfaceError as exc:
         print(f"talkface: {exc}", file=sys.stderr)
         return 1

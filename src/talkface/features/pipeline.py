@@ -1,0 +1,270 @@
+"""All features of a corpus, computed once and cached by file content.
+
+``corpus_features(corpus)`` gives, per utterance, the acoustic features (lpcc, lsp), the
+cleaned markers and their displacements V_disp, and the phone segments in frames. Results are
+cached as talkface artefacts (npz + versioned JSON header) under a key that hashes the bytes
+of the utterance's audio, C3D and label files, the neutral face, the marker roles, both
+configurations and the feature format version: editing any of them recomputes that utterance
+and nothing else. The transforms fitted on training data (W_lms, PCA) are not cached here:
+they depend on the training split.
+
+Public API
+----------
+UtteranceFeatures, FeatureConfig, utterance_features, corpus_features, frame_segments,
+default_cache_dir
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from talkface.corpus.formats import MarkerData, Segment
+from talkface.corpus.layout import Corpus, Utterance
+from talkface.errors import DataError
+from talkface.features.acoustic import AcousticConfig, acoustic_features
+from talkface.features.optical import MarkerRoles, OpticalConfig, clean_markers, displacements
+from talkface.io import load_artifact, save_artifact
+
+log = logging.getLogger(__name__)
+
+FEATURES_KIND = "utterance-features"
+FEATURES_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    acoustic: AcousticConfig = field(default_factory=AcousticConfig)
+    optical: OpticalConfig = field(default_factory=OpticalConfig)
+
+    def to_dict(self) -> dict:
+        return {"acoustic": asdict(self.acoustic), "optical": asdict(self.optical)}
+
+
+@dataclass
+class UtteranceFeatures:
+    """Features of one utterance, all at the marker frame rate.
+
+    Attributes
+    ----------
+    lpcc : ndarray of shape (T, 15)
+    lsp : ndarray of shape (T, 17)
+    markers : ndarray of shape (T, M', 3)
+        Cleaned markers (mm, neutral head frame), M' = speech markers.
+    neutral : ndarray of shape (M', 3)
+    vdisp : ndarray of shape (T, 3M')
+        Displacements from the neutral face, marker-major.
+    filled : ndarray of shape (T, M') bool
+        Samples reconstructed by the gap fill.
+    labels : list of str, length M'
+    segments : list of (phone, start_frame, end_frame)
+        Contiguous, covering frames 0..T (end exclusive).
+    """
+
+    id: str
+    lpcc: np.ndarray
+    lsp: np.ndarray
+    markers: np.ndarray
+    neutral: np.ndarray
+    vdisp: np.ndarray
+    filled: np.ndarray
+    labels: list[str]
+    segments: list[tuple[str, int, int]]
+    audio_path: str = ""
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.lpcc.shape[0])
+
+    @property
+    def phones(self) -> list[str]:
+        return [p for p, _, _ in self.segments]
+
+
+def frame_segments(segments: Sequence[Segment], n_frames: int,
+                   frame_rate: float = 120.0) -> list[tuple[str, int, int]]:
+    """Segments in seconds -> (phone, start_frame, end_frame) covering 0..n_frames.
+
+    Frame k (centred at k / frame_rate) belongs to the segment that contains its centre, so a
+    boundary at time b falls at frame ceil(b * frame_rate). Segments shorter than one frame
+    vanish (their frames go to the neighbour); the first starts at 0 and the last ends at T.
+    """
+    bounds = [int(np.ceil(s.start * frame_rate - 1e-9)) for s in segments] + [n_frames]
+    bounds[0] = 0
+    bounds = [min(max(b, 0), n_frames) for b in bounds]
+    for i in range(1, len(bounds)):
+        bounds[i] = max(bounds[i], bounds[i - 1])
+    out: list[tuple[str, int, int]] = []
+    for s, a, b in zip(segments, bounds[:-1], bounds[1:], strict=True):
+        if b <= a:
+            continue
+        if out and out[-1][0] == s.label:  # two silences in a row, say
+            out[-1] = (s.label, out[-1][1], b)
+        else:
+            out.append((s.label, a, b))
+    return out
+
+
+def _hash_files(paths: Sequence[Path], extra: dict) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(p.name.encode())
+        with open(p, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    h.update(json.dumps(extra, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def _roles_for(corpus: Corpus) -> MarkerRoles:
+    spec = corpus.spec
+    mapping = dict(spec.roles)
+    return MarkerRoles.from_mapping(mapping, labels=spec.markers,
+                                    source=corpus.root / "corpus.toml")
+
+
+def utterance_features(utt: Utterance, neutral: MarkerData, roles: MarkerRoles,
+                       config: FeatureConfig = FeatureConfig()) -> UtteranceFeatures:  # noqa: B008
+    """Compute the features of one utterance (no cache)."""
+    from talkface.audio import load_audio
+
+    y, sr = load_audio(utt.audio)
+    rec = utt.markers()
+    missing = [lab for lab in roles.labels if lab not in rec.labels]
+    if missing:
+        raise DataError(utt.c3d, f"markers missing from the file: {', '.join(missing)}")
+    if abs(rec.rate - config.optical.frame_rate) > 1e-6:
+        raise DataError(utt.c3d, f"marker rate {rec.rate:g} Hz; the features use "
+                                 f"{config.optical.frame_rate:g} Hz")
+    pts = rec.select(list(roles.labels))
+    clean = clean_markers(pts, neutral.select(list(roles.labels)), roles, config.optical,
+                          source=utt.c3d)
+    T = clean.markers.shape[0]
+    ac = acoustic_features(y, sr, n_frames=T, config=config.acoustic)
+    segs = frame_segments(utt.segments(), T, config.optical.frame_rate)
+    return UtteranceFeatures(
+        id=utt.id, lpcc=ac["lpcc"], lsp=ac["lsp"], markers=clean.markers,
+        neutral=clean.neutral, vdisp=displacements(clean.markers, clean.neutral),
+        filled=clean.filled, labels=list(clean.labels), segments=segs,
+        audio_path=str(utt.audio),
+    )
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("TALKFACE_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache")
+    return Path(base) / "talkface" / "features"
+
+
+def _save(path: Path, f: UtteranceFeatures, key: str) -> None:
+    seg_frames = np.array([[a, b] for _, a, b in f.segments], dtype=np.int64).reshape(-1, 2)
+    save_artifact(path, kind=FEATURES_KIND, version=FEATURES_VERSION, arrays={
+        "lpcc": f.lpcc, "lsp": f.lsp, "markers": f.markers, "neutral": f.neutral,
+        "filled": f.filled, "segment_frames": seg_frames,
+    }, meta={"id": f.id, "key": key, "labels": f.labels, "phones": f.phones,
+             "audio_path": f.audio_path})
+
+
+def _load(path: Path, key: str) -> UtteranceFeatures | None:
+    try:
+        a, meta = load_artifact(path, kind=FEATURES_KIND, versions=FEATURES_VERSION)
+    except DataError:
+        return None
+    if meta.get("key") != key:
+        return None
+    segs = [(p, int(s), int(e)) for p, (s, e) in zip(meta["phones"], a["segment_frames"],
+                                                     strict=True)]
+    return UtteranceFeatures(
+        id=meta["id"], lpcc=a["lpcc"], lsp=a["lsp"], markers=a["markers"],
+        neutral=a["neutral"], vdisp=displacements(a["markers"], a["neutral"]),
+        filled=a["filled"], labels=list(meta["labels"]), segments=segs,
+        audio_path=meta.get("audio_path", ""),
+    )
+
+
+def _job(args) -> tuple[str, UtteranceFeatures | str]:
+    utt, neutral, roles, config, path, key = args
+    try:
+        f = utterance_features(utt, neutral, roles, config)
+    except DataError as exc:
+        return utt.id, str(exc)
+    if path is not None:
+        _save(path, f, key)
+    return utt.id, f
+
+
+def corpus_features(
+    corpus: Corpus,
+    config: FeatureConfig = FeatureConfig(),  # noqa: B008
+    *,
+    ids: Sequence[str] | None = None,
+    n_jobs: int = 1,
+    cache_dir: str | Path | None = None,
+    use_cache: bool = True,
+    progress: bool = False,
+) -> tuple[dict[str, UtteranceFeatures], dict[str, str], int]:
+    """Features of the corpus's utterances, from the cache where it holds them.
+
+    Returns
+    -------
+    features : dict of id to UtteranceFeatures
+    failures : dict of id to one-line error
+        Utterances that could not be processed (bad files); the others are still returned.
+    n_cached : int
+        How many came from the cache.
+    """
+    from tqdm import tqdm
+
+    roles = _roles_for(corpus)
+    neutral = corpus.neutral()
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    utts = [u for u in corpus.utterances if ids is None or u.id in set(ids)]
+    neutral_path = corpus.spec.neutral_file
+    extra = {"config": config.to_dict(), "roles": asdict(roles), "version": FEATURES_VERSION}
+    out: dict[str, UtteranceFeatures] = {}
+    todo = []
+    for u in utts:
+        files = [u.audio, u.c3d, u.labels] + ([neutral_path] if neutral_path else [])
+        key = _hash_files(files, {**extra, "phone_map": corpus.spec.phone_map,
+                                  "silence": corpus.spec.silence})
+        path = cache / f"{u.id}-{key[:20]}.npz" if use_cache else None
+        cached = _load(path, key) if path is not None and path.is_file() else None
+        if cached is not None:
+            out[u.id] = cached
+        else:
+            todo.append((u, neutral, roles, config, path, key))
+    n_cached = len(out)
+    failures: dict[str, str] = {}
+    bar = tqdm(total=len(utts), initial=n_cached, desc="features", unit="utt",
+               disable=not progress)
+    if n_jobs > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(min(n_jobs, len(todo))) as ex:
+            for uid, res in ex.map(_job, todo, chunksize=4):
+                _collect(uid, res, out, failures)
+                bar.update(1)
+    else:
+        for job in todo:
+            uid, res = _job(job)
+            _collect(uid, res, out, failures)
+            bar.update(1)
+    bar.close()
+    ordered = {u.id: out[u.id] for u in utts if u.id in out}
+    return ordered, failures, n_cached
+
+
+def _collect(uid, res, out, failures) -> None:
+    if isinstance(res, str):
+        failures[uid] = res
+        log.warning("%s", res)
+    else:
+        out[uid] = res
