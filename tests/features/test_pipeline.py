@@ -1,0 +1,65 @@
+"""The corpus feature pipeline: frame segmentation, alignment, cache keyed by content."""
+
+from __future__ import annotations
+
+import numpy as np
+from corpus_helpers import mini_corpus
+
+from talkface.corpus import load_corpus
+from talkface.corpus.formats import Segment, read_textgrid, write_textgrid
+from talkface.features.pipeline import corpus_features, frame_segments
+
+
+def test_frame_segments_cover_all_frames():
+    segs = [Segment("sil", 0.0, 0.10), Segment("a", 0.10, 0.104), Segment("b", 0.104, 0.30),
+            Segment("sil", 0.30, 0.5)]
+    out = frame_segments(segs, n_frames=61)
+    assert out[0][1] == 0 and out[-1][2] == 61
+    assert all(a[2] == b[1] for a, b in zip(out[:-1], out[1:], strict=True))
+    # "a" lasts 4 ms, shorter than a frame: its frames (none) go to the neighbour
+    assert [p for p, _, _ in out] == ["sil", "b", "sil"]
+    # frame k belongs to the segment containing k / 120 s
+    assert out[1] == ("b", 12, 36)
+
+
+def test_frame_segments_merge_repeated_labels():
+    segs = [Segment("sil", 0, 0.1), Segment("sil", 0.1, 0.2), Segment("a", 0.2, 0.3)]
+    assert frame_segments(segs, 36) == [("sil", 0, 24), ("a", 24, 36)]
+
+
+def test_corpus_features_shapes_and_cache(tmp_path):
+    c = mini_corpus(tmp_path / "c", n=2)
+    corpus = load_corpus(c)
+    cache = tmp_path / "cache"
+    feats, failures, n_cached = corpus_features(corpus, cache_dir=cache)
+    assert not failures and n_cached == 0 and len(feats) == 2
+    for f in feats.values():
+        T = f.n_frames
+        assert f.lpcc.shape == (T, 15) and f.lsp.shape == (T, 17)
+        assert f.vdisp.shape == (T, 3 * len(f.labels))
+        assert "NR" not in f.labels and "EBL" not in f.labels
+        assert f.segments[0][1] == 0 and f.segments[-1][2] == T
+        assert np.isfinite(f.vdisp).all() and np.isfinite(f.lpcc).all()
+    again, _, n_cached = corpus_features(corpus, cache_dir=cache)
+    assert n_cached == 2
+    for uid in feats:
+        np.testing.assert_array_equal(again[uid].vdisp, feats[uid].vdisp)
+    # editing one label file recomputes that utterance only
+    tg = corpus.utterances[0].labels
+    segs = read_textgrid(tg)
+    segs[1] = Segment(segs[1].label, segs[1].start + 0.01, segs[1].end)
+    segs[0] = Segment(segs[0].label, segs[0].start, segs[0].end + 0.01)
+    write_textgrid(tg, segs)
+    _, _, n_cached = corpus_features(load_corpus(c), cache_dir=cache)
+    assert n_cached == 1
+
+
+def test_bad_utterance_is_reported_not_fatal(tmp_path):
+    c = mini_corpus(tmp_path / "c", n=2)
+    corpus = load_corpus(c)
+    bad = corpus.utterances[1].audio
+    bad.write_bytes(bad.read_bytes()[:500])
+    feats, failures, _ = corpus_features(corpus, use_cache=False)
+    assert list(failures) == [corpus.utterances[1].id]
+    assert failures[corpus.utterances[1].id].startswith(str(bad))
+    assert list(feats) == [corpus.utterances[0].id]

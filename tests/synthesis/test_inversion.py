@@ -1,0 +1,117 @@
+"""Trajectory generators: midpoint spline, MLPG, posterior-weighted statistics, Eq. 2."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from talkface.errors import ParameterError
+from talkface.synthesis.inversion import (
+    DELTA_WINDOWS,
+    apply_windows,
+    interpolate_knots,
+    midpoint_spline,
+    mlpg,
+    mlpg_dense,
+    posterior_stats,
+    segment_knots,
+    visual_segments,
+)
+
+
+def _path():
+    # phone 0: visual states 0,0,1,1,1,2 ; phone 1: 0,1,1,2,2,2,2
+    pi = np.array([0] * 6 + [1] * 7)
+    vs = np.array([0, 0, 1, 1, 1, 2, 0, 1, 1, 2, 2, 2, 2])
+    return pi, vs
+
+
+def test_knots_sit_at_segment_midpoints_and_curve_passes_through():
+    pi, vs = _path()
+    means = np.array([[10.0 * p + s, -s] for p, s in zip(pi, vs, strict=True)])
+    assert visual_segments(pi, vs) == [(0, 2), (2, 5), (5, 6), (6, 7), (7, 9), (9, 13)]
+    t, v = segment_knots(pi, vs, means)
+    np.testing.assert_allclose(t, [0.5, 3.0, 5.0, 6.0, 7.5, 10.5])
+    np.testing.assert_allclose(v[:, 0], [0, 1, 2, 10, 11, 12])
+    res = SimpleNamespace(phone_index=pi, visual_state=vs)
+    for kind in ("natural", "pchip"):
+        curve = midpoint_spline(res, means, kind=kind)
+        assert curve.shape == (13, 2)
+        # integer knots are frames: the curve passes through them exactly
+        for tk, vk in zip(t, v, strict=True):
+            if tk == int(tk):
+                np.testing.assert_allclose(curve[int(tk)], vk, atol=1e-12)
+        # flat beyond the first and last knots
+        np.testing.assert_allclose(curve[0], v[0])
+        np.testing.assert_allclose(curve[11:], np.repeat(v[-1:], 2, axis=0))
+
+
+def test_spline_through_half_frame_knots():
+    t = np.array([0.5, 3.0, 7.5])
+    v = np.array([[0.0], [2.0], [1.0]])
+    from scipy.interpolate import CubicSpline
+
+    curve = interpolate_knots(t, v, 10)
+    ref = CubicSpline(t, v, bc_type="natural", axis=0)(np.clip(np.arange(10.0), 0.5, 7.5))
+    np.testing.assert_allclose(curve, ref)
+
+
+def test_one_and_two_knots():
+    np.testing.assert_allclose(interpolate_knots(np.array([4.0]), np.array([[3.0]]), 6),
+                               np.full((6, 1), 3.0))
+    two = interpolate_knots(np.array([1.0, 3.0]), np.array([[0.0], [2.0]]), 5)
+    np.testing.assert_allclose(two[:, 0], [0.0, 0.0, 1.0, 2.0, 2.0])  # a straight line
+    with pytest.raises(ParameterError):
+        interpolate_knots(np.array([]), np.zeros((0, 1)), 3)
+
+
+def test_mlpg_equals_dense_least_squares(rng):
+    T, K = 40, 3
+    means = rng.normal(size=(T, 3 * K))
+    prec = rng.uniform(0.2, 5.0, size=(T, 3 * K))
+    np.testing.assert_allclose(mlpg(means, prec), mlpg_dense(means, prec), rtol=1e-9, atol=1e-9)
+
+
+def test_mlpg_reproduces_a_consistent_trajectory(rng):
+    """If statics and deltas are those of one trajectory, MLPG returns that trajectory."""
+    T = 60
+    c = np.cumsum(rng.normal(size=(T, 2)), axis=0)
+    o = apply_windows(c, DELTA_WINDOWS)
+    prec = rng.uniform(0.5, 2.0, size=o.shape)
+    np.testing.assert_allclose(mlpg(o, prec), c, atol=1e-8)
+
+
+def test_mlpg_smooths_a_step():
+    """With zero-mean deltas and weak statics, MLPG turns a step into a smooth ramp."""
+    T = 30
+    static = np.r_[np.zeros(15), np.ones(15)][:, None]
+    means = np.hstack([static, np.zeros((T, 2))])
+    prec = np.hstack([np.full((T, 1), 0.1), np.full((T, 2), 10.0)])
+    c = mlpg(means, prec)[:, 0]
+    assert np.all(np.diff(c[2:-2]) > -1e-9) and np.abs(np.diff(c)).max() < 0.5
+
+
+def test_posterior_stats_weighting(rng):
+    gamma = rng.dirichlet(np.ones(4), size=7)
+    mu = rng.normal(size=(4, 3))
+    var = rng.uniform(0.5, 2, size=(4, 3))
+    m, p = posterior_stats(gamma, mu, var)
+    for t in range(7):
+        pt = (gamma[t][:, None] / var).sum(0)
+        np.testing.assert_allclose(p[t], pt)
+        np.testing.assert_allclose(m[t], (gamma[t][:, None] * mu / var).sum(0) / pt)
+    # a one-hot posterior gives that state's statistics
+    one = np.zeros((1, 4))
+    one[0, 2] = 1.0
+    m1, p1 = posterior_stats(one, mu, var)
+    np.testing.assert_allclose(m1[0], mu[2])
+    np.testing.assert_allclose(p1[0], 1 / var[2])
+
+
+def test_mlpg_bad_shapes():
+    with pytest.raises(ParameterError):
+        mlpg(np.zeros((5, 4)), np.ones((5, 4)))
+    with pytest.raises(ParameterError):
+        mlpg(np.zeros((5, 3)), -np.ones((5, 3)))
