@@ -220,7 +220,10 @@ def posterior_stats(gamma: np.ndarray, state_means: np.ndarray,
 
 def markers_from_vrpc(transform, lsp: np.ndarray, vrpc: np.ndarray,
                       neutral: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 2 and the neutral face: ``(T, 17), (T, K), (M, 3) -> V_disp (T, 3M), markers (T, M, 3)``."""
+    """Eq. 2 plus the neutral face.
+
+    ``(T, 17), (T, K), (M, 3) -> V_disp (T, 3M), markers (T, M, 3)``.
+    """
     vdisp = transform.inverse(lsp, vrpc)
     M = neutral.shape[0]
     if vdisp.shape[1] != 3 * M:
