@@ -30,10 +30,14 @@ emission product, the multiply by it and the normalisation (sum and scale); the 
 one multiply per state for ``b * beta / c``, per arc one multiply and one add for beta and one
 multiply-add for the arc count, plus the posterior product and two occupancy adds per state;
 the emission tables and the Gaussian moments are matrix products (2 flops per multiply-add).
-The bound is that flop count divided by this core's measured peak rate (a single-threaded
-1024 x 1024 matrix product, i.e. vectorised FMA throughput).  Nothing can do the E-step in less;
-the reported ratio says how far the kernel is from it (dependency chains, gathers through the
-predecessor table and memory traffic keep the recursions from running at matmul speed).
+The bound is that flop count, over *every* joint state of every frame (the banded recursion
+as defined), divided by this core's measured peak rate (a single-threaded 1024 x 1024 matrix
+product, i.e. vectorised FMA throughput).  The reported ratio says how far the kernel is from
+it.  The kernel itself only visits each frame's *active window* (the joint states whose scaled
+forward mass is above 1e-290; in a left-to-right sentence model a few phones wide: the script
+prints the share), which is how it gets within a small factor of a bound it would otherwise
+exceed by an order of magnitude (per-state gathers of the tied emissions, dependency chains and
+memory traffic keep a recursion far from matmul speed).
 
 Output ends with exactly the four lines the team's checks read (numbers measured)::
 
@@ -201,7 +205,7 @@ def peak_flops() -> float:
     a = np.random.default_rng(0).random((n, n))
     a @ a
     best = np.inf
-    for _ in range(3):
+    for _ in range(7):
         t0 = time.process_time()
         a @ a
         best = min(best, time.process_time() - t0)
@@ -221,6 +225,26 @@ def estep_flops(model: PhoneDBNSet, utts) -> float:
         blas += 2 * T * (2 * sa_u * D_A + 2 * sv_u * D_V)  # first and second moments
         total += T * per_frame + blas
     return total
+
+
+def active_fraction(model: PhoneDBNSet, utts) -> float:
+    """Share of (frame, joint state) pairs inside the forward pass's active windows."""
+    from talkface.dbn import kernels
+
+    inside = total = 0
+    for a, v, ph, _ in utts:
+        sen = model.sentence(ph)
+        sa = model.sentence_arrays(ph)
+        la, lv = model.emission_tables(sen, a, v)
+        T, S = a.shape[0], sen.n_states
+        lo, hi = np.empty(T, dtype=np.int64), np.empty(T, dtype=np.int64)
+        kernels.forward_scaled(
+            la, lv, *kernels.shifted_tables(la, lv), sen.audio_col, sen.visual_col, sen.offsets,
+            sa.dia_p, sa.start_p, np.empty((T, S)), np.empty((T, S)), np.empty(T), np.empty(T),
+            lo, hi)
+        inside += int((hi - lo + 1).sum())
+        total += T * S
+    return inside / total
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -263,9 +287,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"hmmlearn Viterbi: {t_v:.2f} s for {h_frames} frames -> {h_vit_full:.1f} s full job")
 
     peak = peak_flops()
-    bound = estep_flops(model, utts) * scale_full / peak
-    print(f"arithmetic bound: {estep_flops(model, utts) * scale_full / 1e9:.2f} GFLOP at "
-          f"{peak / 1e9:.1f} GFLOP/s (1-thread matmul) = {bound:.3f} s")
+    flops = estep_flops(model, utts) * scale_full
+    bound = flops / peak
+    frac = active_fraction(model, utts[: max(4, len(utts) // 8)])
+    print(f"arithmetic bound: {flops / 1e9:.2f} GFLOP at {peak / 1e9:.1f} GFLOP/s "
+          f"(1-thread matmul) = {bound:.3f} s")
+    print(f"active windows: {100 * frac:.1f}% of (frame, joint state) pairs carry forward mass "
+          f"above 1e-290 (the recursion skips the rest)")
     print(f"E-step speedup vs hmmlearn: {h_estep_full / t_estep_full:.1f}x")
     print(f"Viterbi speedup vs hmmlearn: {h_vit_full / t_vit_full:.1f}x")
     print(f"E-step seconds for the full job: {t_estep_full:.2f}")

@@ -205,8 +205,8 @@ def forward_backward(
     sen = sa.sentence
     ws = Workspace() if workspace is None else workspace
     gamma = np.zeros((T, S) if store_gamma else (0, 0))
-    occ_a = ws.get("occ_a", (T, la.shape[1]) if accumulate else (0, 0))
-    occ_v = ws.get("occ_v", (T, lv.shape[1]) if accumulate else (0, 0))
+    occ_a = ws.get("occ_a", (T, la.shape[1]) if accumulate else (0, 0), zero=True)
+    occ_v = ws.get("occ_v", (T, lv.shape[1]) if accumulate else (0, 0), zero=True)
     counts = np.zeros(n_flat_arcs if accumulate else 0)
     ok = False
     if not force_log:
@@ -214,26 +214,22 @@ def forward_backward(
         B = ws.get("B", (T, S))
         c = np.empty(T)
         shift = np.empty(T)
+        lo = np.empty(T, dtype=np.int64)
+        hi = np.empty(T, dtype=np.int64)
         ea, ev, base = kernels.shifted_tables(la, lv)
         ok = kernels.forward_scaled(
             la, lv, ea, ev, base, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p,
-            sa.start_p, alpha, B, c, shift,
+            sa.start_p, alpha, B, c, shift, lo, hi,
         )
         if ok:
-            dia_counts = np.zeros(sa.dia_p.shape if accumulate else (0, 0))
             log_cf = kernels.backward_accumulate(
-                B, c, alpha, sen.offsets, sa.dia_p, sa.final_p, *sen.column_groups,
-                gamma, occ_a, occ_v, dia_counts, store_gamma, accumulate,
+                B, c, alpha, lo, hi, sen.offsets, sa.dia_p, sa.final_p, sen.audio_col,
+                sen.visual_col, gamma, occ_a, occ_v, sen.dia_arc, sa.final_arc, counts,
+                store_gamma, accumulate,
             )
             ok = np.isfinite(log_cf)
             if ok:
                 log_prob = float(np.log(c).sum() + shift.sum() + log_cf)
-                if accumulate:
-                    has = sen.dia_arc >= 0
-                    counts += np.bincount(sen.dia_arc[has], weights=dia_counts[has],
-                                          minlength=n_flat_arcs)
-                    if sa.final_arc >= 0:
-                        counts[sa.final_arc] += 1.0  # every utterance leaves by the final exit
     if not ok:
         # Underflow in the scaled domain, or truly impossible: the log kernel decides.
         gamma[:] = 0.0
@@ -294,14 +290,16 @@ def causal_path(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> tuple[np.
     T = la.shape[0]
     S = sa.n_states
     sen = sa.sentence
-    alpha = np.empty((T, S))
+    alpha = np.zeros((T, S))  # zeros: the kernel writes only the active windows
     B = np.empty((T, S))
     c = np.empty(T)
     shift = np.empty(T)
+    lo = np.empty(T, dtype=np.int64)
+    hi = np.empty(T, dtype=np.int64)
     ea, ev, base = kernels.shifted_tables(la, lv)
     ok = kernels.forward_scaled(
         la, lv, ea, ev, base, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.start_p,
-        alpha, B, c, shift,
+        alpha, B, c, shift, lo, hi,
     )
     if not ok:
         # Underflow or impossible: the log-domain forward gives the same argmax exactly.

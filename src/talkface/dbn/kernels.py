@@ -42,8 +42,10 @@ _FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal ari
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def forward_scaled(la, lv, ea, ev, base, acol, vcol, offsets, dia_p, start_p, alpha, B, c, shift):
-    """Scaled forward pass.  ``(T, Sa), (T, Sv) -> alpha-hat (T, S)``.
+def forward_scaled(
+    la, lv, ea, ev, base, acol, vcol, offsets, dia_p, start_p, alpha, B, c, shift, lo, hi,
+):
+    """Scaled forward pass over the active window.  ``(T, Sa), (T, Sv) -> alpha-hat (T, S)``.
 
     ``ea = exp(la - max_k la[:, k])`` and ``ev`` likewise are the per-frame shifted chain-state
     emissions and ``base[t]`` the sum of the two per-frame maxima (see :func:`shifted_tables`;
@@ -53,6 +55,11 @@ def forward_scaled(la, lv, ea, ev, base, acol, vcol, offsets, dia_p, start_p, al
     ``c[t]`` the normaliser, so that
     ``log p(O_1..T, q_T) = sum_t log c[t] + shift[t] + log alpha[T-1]``.
 
+    Only the *active window* ``lo[t] <= s <= hi[t]`` (first and last state with non-zero
+    alpha) is computed and valid; ``alpha`` and ``B`` are not written outside it.  In a
+    left-to-right sentence model the window is a few phones wide (states behind decay below
+    ``_FLUSH``, states ahead are not reachable yet), so the work per frame is a fraction of S.
+
     Returns
     -------
     ok : bool
@@ -61,35 +68,46 @@ def forward_scaled(la, lv, ea, ev, base, acol, vcol, offsets, dia_p, start_p, al
     """
     T, S = alpha.shape
     M = offsets.size
-    pre = np.empty(S)
+    dmax = offsets[M - 1]
+    pre = np.zeros(S)
+    plo = S
+    phi = -1
+    for s in range(S):
+        if start_p[s] > 0.0:
+            plo = min(plo, s)
+            phi = max(phi, s)
     for t in range(T):
         if not np.isfinite(base[t]):
             return False
         if t == 0:
-            for s in range(S):
+            wlo, whi = plo, phi
+            for s in range(wlo, whi + 1):
                 pre[s] = start_p[s]
         else:
             prev = alpha[t - 1]
-            # One contiguous multiply-add sweep per diagonal: this is what vectorises.  The
-            # shifted slices keep every index a plain loop counter (``prev[s - d]`` would make
-            # numba emit a negative-index wraparound test per access and stop vectorising).
+            wlo = plo
+            whi = min(S - 1, phi + dmax)
+            # One contiguous multiply-add sweep per diagonal over the window (this vectorises;
+            # plain loop counters as indices keep numba from emitting wraparound tests).
             # offsets[0] == 0 (the self loops) initialises the sum.
             row0 = dia_p[0]
-            for s in range(S):
+            for s in range(wlo, phi + 1):
                 pre[s] = row0[s] * prev[s]
+            for s in range(phi + 1, whi + 1):
+                pre[s] = 0.0
             for m in range(1, M):
                 d = offsets[m]
-                dst = pre[d:]
-                row = dia_p[m, d:]
-                src = prev[: S - d]
-                for i in range(S - d):
-                    dst[i] += row[i] * src[i]
+                s0 = plo + d
+                s1 = min(phi + d, whi)
+                row = dia_p[m]
+                for s in range(s0, s1 + 1):
+                    pre[s] += row[s] * prev[s - d]
         eat = ea[t]
         evt = ev[t]
         Bt = B[t]
         at = alpha[t]
         tot = 0.0
-        for s in range(S):
+        for s in range(wlo, whi + 1):
             bb = eat[acol[s]] * evt[vcol[s]]
             Bt[s] = bb
             x = bb * pre[s]
@@ -99,7 +117,7 @@ def forward_scaled(la, lv, ea, ev, base, acol, vcol, offsets, dia_p, start_p, al
         if tot < _TINY:
             # Exact recomputation of this frame: shift by the best reachable joint state.
             mx = -np.inf
-            for s in range(S):
+            for s in range(wlo, whi + 1):
                 if pre[s] > 0.0:
                     v = math.log(pre[s]) + la[t, acol[s]] + lv[t, vcol[s]]
                     if v > mx:
@@ -107,7 +125,7 @@ def forward_scaled(la, lv, ea, ev, base, acol, vcol, offsets, dia_p, start_p, al
             if not np.isfinite(mx):
                 return False
             tot = 0.0
-            for s in range(S):
+            for s in range(wlo, whi + 1):
                 if pre[s] > 0.0:
                     e = la[t, acol[s]] + lv[t, vcol[s]] - mx
                     bb = math.exp(min(e, _MAX_EXP))
@@ -120,13 +138,26 @@ def forward_scaled(la, lv, ea, ev, base, acol, vcol, offsets, dia_p, start_p, al
                     at[s] = 0.0
             sh = mx
         inv = 1.0 / tot
-        for s in range(S):
+        nlo = S
+        nhi = -1
+        for s in range(wlo, whi + 1):
             # Flush mass below _FLUSH to zero: denormal arithmetic is ~100x slower and such
             # states are decaying out of reach anyway (relative error < 1e-290).
             x = at[s] * inv
-            at[s] = x if x > _FLUSH else 0.0
+            if x > _FLUSH:
+                at[s] = x
+                nhi = s
+            else:
+                at[s] = 0.0
+        for s in range(wlo, whi + 1):
+            if at[s] > 0.0:
+                nlo = s
+                break
         c[t] = tot
         shift[t] = sh
+        lo[t] = nlo
+        hi[t] = nhi
+        plo, phi = nlo, nhi
     return True
 
 
@@ -171,99 +202,100 @@ def shifted_tables(la, lv):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def backward_accumulate(
-    B, c, alpha, offsets, dia_p, final_p, a_ptr, a_idx, v_ptr, v_idx,
-    gamma, occ_a, occ_v, dia_counts, store_gamma, accumulate,
+    B, c, alpha, lo, hi, offsets, dia_p, final_p, acol, vcol,
+    gamma, occ_a, occ_v, dia_arc, final_arc, arc_counts, store_gamma, accumulate,
 ):
-    """Scaled backward pass fused with the E-step accumulation.
+    """Scaled backward pass over the forward's active windows, fused with the E-step sums.
 
-    Uses the output of :func:`forward_scaled`.  If ``accumulate``, writes the chain-state
-    posteriors ``occ_a[t, j] = sum_{s in group j} gamma[t, s]`` (``a_idx[a_ptr[j]:a_ptr[j+1]]``
-    lists the joint states whose audio column is ``j``; likewise for the visual chain) and adds
-    the expected number of uses of every diagonal arc, ``sum_t xi_t(s - offsets[m] -> s)``, to
-    ``dia_counts[m, s]``; writes ``gamma`` (T, S) if ``store_gamma``.
+    Uses the output of :func:`forward_scaled` (``lo``, ``hi``: its windows).  Beta is only
+    needed where alpha is non-zero (the posterior is their product), so the recursion runs over
+    the same windows.  If ``accumulate``, adds the chain-state posteriors to
+    ``occ_a[t, acol[s]]`` and ``occ_v[t, vcol[s]]`` (zeroed by the caller) and the expected
+    number of uses of every arc, ``sum_t xi_t(s - offsets[m] -> s)``, to
+    ``arc_counts[dia_arc[m, s]]`` (and one final exit to ``arc_counts[final_arc]`` if
+    ``final_arc >= 0``); writes ``gamma`` (T, S; zeroed by the caller) if ``store_gamma``.
 
     Returns
     -------
     log_cf : float
-        ``log sum_s alpha[T-1, s] final_p[s]``, the final term of ``log p(O)`` (the expected
-        final exit count is ``gamma[T-1] * [final_p > 0]``).
+        ``log sum_s alpha[T-1, s] final_p[s]``, the final term of ``log p(O)`` (``-inf`` when
+        no final state is active: the caller falls back to the log domain).
     """
     T, S = alpha.shape
     M = offsets.size
-    Sa = a_ptr.size - 1
-    Sv = v_ptr.size - 1
-    beta = np.empty(S)
-    nb = np.empty(S)
-    g = np.empty(S)
-    gm = np.empty(S)
+    beta = np.zeros(S)
+    nb = np.zeros(S)
+    g = np.zeros(S)
     xs = np.zeros((M, S)) if accumulate else np.zeros((0, 0))
     cf = 0.0
-    for s in range(S):
+    wlo, whi = lo[T - 1], hi[T - 1]
+    for s in range(wlo, whi + 1):
         cf += alpha[T - 1, s] * final_p[s]
     if cf <= 0.0:
         return -np.inf
-    for s in range(S):
+    for s in range(wlo, whi + 1):
         beta[s] = final_p[s] / cf
     for t in range(T - 1, -1, -1):
         at = alpha[t]
-        for s in range(S):
-            gm[s] = at[s] * beta[s]
-        if store_gamma:
-            gt = gamma[t]
-            for s in range(S):
-                gt[s] = gm[s]
-        if accumulate:
-            # Gather-sums per chain state: no read-modify-write chains on repeated columns.
-            oa = occ_a[t]
-            for j in range(Sa):
-                acc = 0.0
-                for q in range(a_ptr[j], a_ptr[j + 1]):
-                    acc += gm[a_idx[q]]
-                oa[j] = acc
-            ov = occ_v[t]
-            for j in range(Sv):
-                acc = 0.0
-                for q in range(v_ptr[j], v_ptr[j + 1]):
-                    acc += gm[v_idx[q]]
-                ov[j] = acc
+        wlo, whi = lo[t], hi[t]
+        if store_gamma or accumulate:
+            gt = gamma[t] if store_gamma else g  # g is free at this point
+            oa = occ_a[t] if accumulate else g
+            ov = occ_v[t] if accumulate else g
+            for s in range(wlo, whi + 1):
+                gm = at[s] * beta[s]
+                if store_gamma:
+                    gt[s] = gm
+                if accumulate:
+                    oa[acol[s]] += gm
+                    ov[vcol[s]] += gm
         if t == 0:
             break
         inv = 1.0 / c[t]
         Bt = B[t]
-        row0 = dia_p[0]
-        for s in range(S):
+        plo, phi = lo[t - 1], hi[t - 1]
+        for s in range(wlo, whi + 1):
             x = Bt[s] * beta[s] * inv
-            x = x if x > _FLUSH else 0.0  # as in the forward pass: no denormals
-            g[s] = x
-            nb[s] = row0[s] * x
+            g[s] = x if x > _FLUSH else 0.0  # as in the forward pass: no denormals
+        # beta_{t-1}[j] = sum_m a(j -> j + d_m) g[j + d_m], for j in the window of t - 1 and
+        # j + d_m in the window of t.
+        row0 = dia_p[0]
+        for j in range(plo, phi + 1):
+            nb[j] = 0.0
+        j0 = max(plo, wlo)
+        j1 = min(phi, whi)
+        for j in range(j0, j1 + 1):
+            nb[j] = row0[j] * g[j]
         prev = alpha[t - 1]
         if accumulate:
             x0 = xs[0]
-            for s in range(S):
-                x0[s] += prev[s] * g[s]
+            for j in range(j0, j1 + 1):
+                x0[j] += prev[j] * g[j]
         for m in range(1, M):
             d = offsets[m]
-            n = S - d
-            dst = nb[:n]
-            row = dia_p[m, d:]
-            gs = g[d:]
+            s0 = max(plo + d, wlo)
+            s1 = min(phi + d, whi)
+            row = dia_p[m]
             if accumulate:
-                xrow = xs[m, d:]
-                src = prev[:n]
-                for i in range(n):
-                    gi = gs[i]
-                    dst[i] += row[i] * gi
-                    xrow[i] += src[i] * gi
+                xrow = xs[m]
+                for s in range(s0, s1 + 1):
+                    gi = g[s]
+                    nb[s - d] += row[s] * gi
+                    xrow[s] += prev[s - d] * gi
             else:
-                for i in range(n):
-                    dst[i] += row[i] * gs[i]
-        for s in range(S):
-            beta[s] = nb[s]
+                for s in range(s0, s1 + 1):
+                    nb[s - d] += row[s] * g[s]
+        for j in range(plo, phi + 1):
+            beta[j] = nb[j]
     if accumulate:
         # xi needs the transition probability once per arc, not once per frame.
         for m in range(M):
             for s in range(S):
-                dia_counts[m, s] += dia_p[m, s] * xs[m, s]
+                k = dia_arc[m, s]
+                if k >= 0:
+                    arc_counts[k] += dia_p[m, s] * xs[m, s]
+        if final_arc >= 0:
+            arc_counts[final_arc] += 1.0  # every utterance leaves by its final exit
     return math.log(cf)
 
 
