@@ -1,0 +1,243 @@
+"""Exports for other tools: markers as C3D and CSV, the animated mesh as glTF 2.0 binary.
+
+CSV layout (one header row, comma-separated, '.' decimal point, no index column)::
+
+    frame,time,UL_X,UL_Y,UL_Z,LL_X,...      frame 0-based; time = frame / rate in seconds;
+    0,0.000000,0.0000,-0.5000,64.6000,...   positions in mm (head frame: X to the talker's
+                                            left, Y up, Z anterior); a missing value is empty
+
+glTF (``.glb``): one mesh whose base is the neutral face (positions, normals, uint32 indices)
+with K morph targets, the principal components of the vertex motion (uncentred, so all weights
+0 is the neutral face), and one animation whose LINEAR sampler drives the K weights at
+``sample_rate`` Hz. K is the smallest number of components that explains ``variance`` of the
+motion's energy, at most ``max_targets``; weights are scaled into [-1, 1]. Each target also
+carries a NORMAL delta (the normals of neutral + target minus the neutral normals), a
+first-order approximation that keeps the shading moving in three.js and Blender. Target names
+(``pc00``...) are in ``mesh.extras.targetNames``, which Blender's importer uses for shape keys.
+
+Public API
+----------
+write_markers_c3d    (T, M, 3) mm -> C3D (labelled, 120 Hz by default)
+write_markers_csv    (T, M, 3) mm -> CSV as above
+pca_morph_targets    (T, V, 3) -> targets (K, V, 3), weights (T, K), explained fraction
+write_glb            (T, V, 3) + faces -> .glb with morph targets and a weights animation
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from talkface.corpus.formats import write_c3d
+from talkface.errors import ParameterError
+from talkface.io import atomic_output
+from talkface.synthesis.mesh import vertex_normals
+
+log = logging.getLogger(__name__)
+
+MARKER_RATE = 120.0
+DEFAULT_VARIANCE = 0.999
+MAX_TARGETS = 32
+
+
+def _check_markers(points: np.ndarray, labels) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 3 or points.shape[2] != 3 or points.shape[1] != len(labels):
+        raise ParameterError(f"points: expected shape (T, {len(labels)}, 3), got {points.shape}")
+    if len(set(labels)) != len(labels):
+        raise ParameterError(f"labels: duplicates in {list(labels)}")
+    return points
+
+
+def write_markers_c3d(path: str | Path, points: np.ndarray, labels: list[str], *,
+                      rate: float = MARKER_RATE) -> Path:
+    """Markers (T, M, 3) in mm to a labelled C3D file (written atomically)."""
+    points = _check_markers(points, labels)
+    return write_c3d(path, points, list(labels), rate)
+
+
+def write_markers_csv(path: str | Path, points: np.ndarray, labels: list[str], *,
+                      rate: float = MARKER_RATE) -> Path:
+    """Markers (T, M, 3) in mm to CSV: ``frame,time,<label>_X,<label>_Y,<label>_Z,...``."""
+    points = _check_markers(points, labels)
+    t, m, _ = points.shape
+    header = ["frame", "time"] + [f"{lb}_{ax}" for lb in labels for ax in "XYZ"]
+    flat = points.reshape(t, 3 * m)
+    path = Path(path)
+    with atomic_output(path, suffix=".csv") as tmp, open(tmp, "w", newline="") as fh:
+        fh.write(",".join(header) + "\n")
+        for i in range(t):
+            vals = ("" if not np.isfinite(v) else f"{v:.4f}" for v in flat[i])
+            fh.write(f"{i},{i / rate:.6f}," + ",".join(vals) + "\n")
+    return path
+
+
+def pca_morph_targets(
+    vertices: np.ndarray,
+    neutral: np.ndarray,
+    *,
+    variance: float = DEFAULT_VARIANCE,
+    max_targets: int = MAX_TARGETS,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Principal components of the vertex motion as morph targets.
+
+    (T, V, 3), (V, 3) -> (K, V, 3), (T, K).
+
+    The displacement D = vertices - neutral, flattened to (T, 3V), is approximated by
+    ``weights @ targets``: the leading K terms of its SVD (uncentred), with each weight column
+    scaled to a maximum magnitude of 1.
+
+    Returns
+    -------
+    targets : ndarray of shape (K, V, 3)
+    weights : ndarray of shape (T, K)
+    explained : float
+        Fraction of sum(D^2) the K targets reproduce (1.0 when there is no motion).
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    neutral = np.asarray(neutral, dtype=np.float64)
+    if vertices.ndim != 3 or vertices.shape[1:] != neutral.shape or neutral.shape[-1:] != (3,):
+        raise ParameterError(f"vertices, neutral: expected (T, V, 3) and (V, 3), got "
+                             f"{vertices.shape}, {neutral.shape}")
+    if not 0 < variance <= 1:
+        raise ParameterError(f"variance: expected a fraction in (0, 1], got {variance}")
+    if max_targets < 1:
+        raise ParameterError(f"max_targets: expected >= 1, got {max_targets}")
+    t, v, _ = vertices.shape
+    d = (vertices - neutral).reshape(t, 3 * v)
+    # SVD through the small Gram matrix: LAPACK's SVD of a (T, 3V) matrix took seconds here,
+    # the (T, T) eigenproblem milliseconds; the discarded tail is where precision is lost
+    energy, u = np.linalg.eigh(d @ d.T)
+    energy, u = np.maximum(energy[::-1], 0.0), u[:, ::-1]
+    total = energy.sum()
+    if total <= 0:
+        return np.zeros((1, v, 3)), np.zeros((t, 1)), 1.0
+    cum = np.cumsum(energy) / total
+    k = min(int(np.searchsorted(cum, variance - 1e-12) + 1), max_targets, t)
+    k = max(1, min(k, int((energy > total * 1e-15).sum())))
+    s = np.sqrt(energy[:k])
+    vt = (u[:, :k].T @ d) / s[:, None]
+    w = u[:, :k] * s
+    peak = np.abs(w).max(axis=0)
+    peak = np.where(peak > 0, peak, 1.0)
+    return (vt[:k] * peak[:, None]).reshape(k, v, 3), w / peak, float(cum[k - 1])
+
+
+def write_glb(
+    path: str | Path,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    neutral: np.ndarray | None = None,
+    rate: float = MARKER_RATE,
+    sample_rate: float = 30.0,
+    variance: float = DEFAULT_VARIANCE,
+    max_targets: int = MAX_TARGETS,
+) -> dict:
+    """Write the mesh animation as glTF 2.0 binary with PCA morph targets.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.glb`` file (written atomically).
+    vertices : ndarray of shape (T, V, 3)
+        Animated mesh at ``rate`` Hz, mm. glTF's unit is the metre: positions are written in
+        metres so the face has its real size in Blender and three.js.
+    faces : ndarray of shape (F, 3)
+    neutral : ndarray of shape (V, 3), optional
+        The base mesh; defaults to the first frame.
+    rate : float
+        Rate of ``vertices``.
+    sample_rate : float
+        Rate of the weights animation (30 Hz; pass ``rate`` to keep every frame).
+    variance, max_targets
+        See :func:`pca_morph_targets`.
+
+    Returns
+    -------
+    dict
+        ``{"targets": K, "explained": fraction, "times": (N,) seconds, "weights": (N, K)}``.
+    """
+    import pygltflib as g
+
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    neutral = vertices[0] if neutral is None else np.asarray(neutral, dtype=np.float64)
+    if sample_rate <= 0 or rate <= 0:
+        raise ParameterError(f"rate, sample_rate: expected > 0, got {rate}, {sample_rate}")
+    targets, weights, explained = pca_morph_targets(vertices, neutral, variance=variance,
+                                                    max_targets=max_targets)
+    k = len(targets)
+    n_out = max(1, math.floor((len(vertices) - 1) * sample_rate / rate + 1e-9) + 1)
+    times = np.arange(n_out) / sample_rate
+    # linear interpolation of the weights at the animation's sample times
+    src_t = np.arange(len(vertices)) / rate
+    w_out = np.stack([np.interp(times, src_t, weights[:, j]) for j in range(k)], axis=1)
+    mm = 1e-3
+    base_n = vertex_normals(neutral, faces)
+    target_n = vertex_normals(neutral[None] + targets, faces) - base_n
+
+    blob = bytearray()
+    views: list = []
+    accessors: list = []
+
+    def add(arr: np.ndarray, gl_type: str, comp: int, target: int | None,
+            minmax: bool = False) -> int:
+        data = np.ascontiguousarray(arr).tobytes()
+        while len(blob) % 4:
+            blob.append(0)
+        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data),
+                                  target=target))
+        blob.extend(data)
+        acc = g.Accessor(bufferView=len(views) - 1, componentType=comp,
+                         count=int(arr.shape[0]), type=gl_type)
+        if minmax:
+            a2 = arr.reshape(arr.shape[0], -1)
+            acc.min = [float(x) for x in a2.min(0)]
+            acc.max = [float(x) for x in a2.max(0)]
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    f32 = np.float32
+    pos = add((neutral * mm).astype(f32), g.VEC3, g.FLOAT, g.ARRAY_BUFFER, minmax=True)
+    nrm = add(base_n.astype(f32), g.VEC3, g.FLOAT, g.ARRAY_BUFFER)
+    idx = add(faces.astype(np.uint32).ravel(), g.SCALAR, g.UNSIGNED_INT,
+              g.ELEMENT_ARRAY_BUFFER, minmax=True)
+    morph = []
+    for j in range(k):
+        tp = add((targets[j] * mm).astype(f32), g.VEC3, g.FLOAT, g.ARRAY_BUFFER, minmax=True)
+        tn = add(target_n[j].astype(f32), g.VEC3, g.FLOAT, g.ARRAY_BUFFER)
+        morph.append({"POSITION": tp, "NORMAL": tn})
+    t_acc = add(times.astype(f32), g.SCALAR, g.FLOAT, None, minmax=True)
+    w_acc = add(w_out.astype(f32).ravel(), g.SCALAR, g.FLOAT, None)
+
+    prim = g.Primitive(attributes=g.Attributes(POSITION=pos, NORMAL=nrm), indices=idx,
+                       targets=morph, material=0)
+    names = [f"pc{j:02d}" for j in range(k)]
+    doc = g.GLTF2(
+        asset=g.Asset(version="2.0", generator="talkface"),
+        scene=0,
+        scenes=[g.Scene(nodes=[0])],
+        nodes=[g.Node(mesh=0, name="face")],
+        meshes=[g.Mesh(primitives=[prim], weights=[0.0] * k, name="face",
+                       extras={"targetNames": names})],
+        materials=[g.Material(name="skin", pbrMetallicRoughness=g.PbrMetallicRoughness(
+            baseColorFactor=[0.86, 0.67, 0.56, 1.0], metallicFactor=0.0,
+            roughnessFactor=0.6), doubleSided=True)],
+        animations=[g.Animation(name="speech", samplers=[g.AnimationSampler(
+            input=t_acc, output=w_acc, interpolation="LINEAR")], channels=[g.AnimationChannel(
+                sampler=0, target=g.AnimationChannelTarget(node=0, path="weights"))])],
+        accessors=accessors,
+        bufferViews=views,
+        buffers=[g.Buffer(byteLength=len(blob))],
+    )
+    doc.set_binary_blob(bytes(blob))
+    path = Path(path)
+    with atomic_output(path, suffix=".glb") as tmp:
+        doc.save_binary(str(tmp))
+    log.info("wrote %s: %d morph targets (%.4f of the motion), %d weight samples",
+             path, k, explained, n_out)
+    return {"targets": k, "explained": explained, "times": times, "weights": w_out}

@@ -1,0 +1,115 @@
+"""Exports: C3D and CSV markers, glTF binary with PCA morph targets."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from talkface.errors import ParameterError
+from talkface.synthesis.export import (
+    pca_morph_targets,
+    write_glb,
+    write_markers_c3d,
+    write_markers_csv,
+)
+from talkface.synthesis.mesh import load_face_mesh
+
+LABELS = ["UL", "LL", "LCL", "LCR", "CH"]
+
+
+@pytest.fixture
+def markers(rng):
+    t = np.arange(90) / 120.0
+    base = rng.normal(size=(5, 3)) * 30
+    return base + 5 * np.sin(2 * np.pi * 3 * t)[:, None, None] * rng.normal(size=(1, 5, 3))
+
+
+def test_c3d_reopens_with_ezc3d_and_c3d(tmp_path, markers):
+    import c3d
+    import ezc3d
+
+    path = write_markers_c3d(tmp_path / "m.c3d", markers, LABELS)
+    e = ezc3d.c3d(str(path))
+    pe = np.transpose(e["data"]["points"][:3], (2, 1, 0))
+    assert [s.strip() for s in e["parameters"]["POINT"]["LABELS"]["value"]] == LABELS
+    assert e["parameters"]["POINT"]["RATE"]["value"][0] == 120.0
+    assert e["parameters"]["POINT"]["UNITS"]["value"][0].strip() == "mm"
+    with open(path, "rb") as fh, warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "No analog data", UserWarning)  # markers only
+        reader = c3d.Reader(fh)
+        assert [s.strip() for s in reader.point_labels] == LABELS
+        assert reader.point_rate == 120.0
+        pc = np.stack([pts[:, :3] for _, pts, _ in reader.read_frames()])
+    np.testing.assert_allclose(pe, markers, atol=2e-5)
+    np.testing.assert_allclose(pc, pe, atol=1e-9)
+
+
+def test_csv_layout(tmp_path, markers):
+    path = write_markers_csv(tmp_path / "m.csv", markers, LABELS)
+    header = path.read_text().splitlines()[0].split(",")
+    assert header[:5] == ["frame", "time", "UL_X", "UL_Y", "UL_Z"] and len(header) == 17
+    data = np.loadtxt(path, delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(data[:, 0], np.arange(90))
+    np.testing.assert_allclose(data[:, 1], np.arange(90) / 120.0, atol=1e-6)
+    np.testing.assert_allclose(data[:, 2:].reshape(90, 5, 3), markers, atol=5e-5)
+    with pytest.raises(ParameterError, match="points"):
+        write_markers_csv(tmp_path / "x.csv", markers, LABELS[:4])
+
+
+def motion(rng, t_n=120, rank=6):
+    mesh = load_face_mesh()
+    modes = rng.normal(size=(rank, len(mesh.vertices), 3))
+    coef = np.cumsum(rng.normal(size=(t_n, rank)), axis=0) * 0.2
+    return mesh, mesh.vertices + np.einsum("tk,kvd->tvd", coef, modes)
+
+
+def test_pca_reconstruction_within_the_stated_tolerance(rng):
+    mesh, traj = motion(rng)
+    traj = traj + rng.normal(scale=1e-3, size=traj.shape)  # a small full-rank tail
+    targets, weights, explained = pca_morph_targets(traj, mesh.vertices, variance=0.999)
+    assert explained >= 0.999 and len(targets) <= 32
+    assert np.abs(weights).max() == pytest.approx(1.0)
+    d = traj - mesh.vertices
+    resid = d - np.einsum("tk,kvd->tvd", weights, targets)
+    # the discarded energy is at most 0.1 % of the motion's
+    assert np.sum(resid**2) <= (1 - 0.999) * np.sum(d**2) * (1 + 1e-9)
+    exact, w6, _ = pca_morph_targets(traj, mesh.vertices, variance=1.0, max_targets=200)
+    np.testing.assert_allclose(np.einsum("tk,kvd->tvd", w6, exact), d, atol=1e-9)
+
+
+def test_glb_reopens_with_trimesh_and_pygltflib(tmp_path, rng):
+    import pygltflib
+    import trimesh
+
+    mesh, traj = motion(rng, t_n=121)
+    info = write_glb(tmp_path / "face.glb", traj, mesh.faces, neutral=mesh.vertices,
+                     sample_rate=30.0)
+    scene = trimesh.load(tmp_path / "face.glb")
+    (geom,) = scene.geometry.values()
+    assert len(geom.vertices) == len(mesh.vertices) and len(geom.faces) == len(mesh.faces)
+    np.testing.assert_allclose(np.asarray(geom.vertices) * 1e3, mesh.vertices, atol=1e-3)
+
+    g = pygltflib.GLTF2().load(str(tmp_path / "face.glb"))
+    prim = g.meshes[0].primitives[0]
+    assert len(prim.targets) == info["targets"] == 6
+    sampler = g.animations[0].samplers[0]
+    times = g.accessors[sampler.input]
+    assert times.min == [0.0] and times.max[0] == pytest.approx(1.0, abs=1e-6)  # 120/120 s
+    assert g.animations[0].channels[0].target.path == "weights"
+    blob = g.binary_blob()
+
+    def read(acc_index, dtype, shape):
+        acc = g.accessors[acc_index]
+        view = g.bufferViews[acc.bufferView]
+        raw = blob[view.byteOffset:view.byteOffset + view.byteLength]
+        return np.frombuffer(raw, dtype=dtype).reshape(shape)
+
+    n_t, k, n_v = times.count, len(prim.targets), len(mesh.vertices)
+    w = read(sampler.output, np.float32, (n_t, k))
+    tg = np.stack([read(t["POSITION"], np.float32, (n_v, 3)) for t in prim.targets]) * 1e3
+    base = read(prim.attributes.POSITION, np.float32, (n_v, 3)) * 1e3
+    recon = base + np.einsum("tk,kvd->tvd", w, tg)
+    # every 4th 120 Hz frame is a 30 Hz sample; float32 storage limits the match
+    np.testing.assert_allclose(recon, traj[::4], atol=1e-3 * (1 + np.abs(traj).max() / 1e3))
