@@ -135,6 +135,66 @@ def cmd_features_extract(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------------------------
+# train
+
+
+def _split_ids(corpus, exclude: str, holdout: int) -> tuple[list[str], list[str]]:
+    ids = [u.id for u in corpus.utterances]
+    held = [i for i in exclude.split(",") if i] if exclude else []
+    unknown = sorted(set(held) - set(ids))
+    if unknown:
+        raise UsageError(f"--exclude names utterances not in the corpus: {', '.join(unknown)}")
+    if holdout:
+        if not 0 < holdout < len(ids):
+            raise UsageError(f"--holdout must be between 1 and {len(ids) - 1}")
+        held += [i for i in ids[-holdout:] if i not in held]
+    return [i for i in ids if i not in held], held
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import time
+
+    from talkface.corpus import load_corpus
+    from talkface.dbn import DBNConfig
+    from talkface.features.pipeline import corpus_features
+    from talkface.model import train_model
+
+    corpus = load_corpus(args.corpus)
+    train_ids, held = _split_ids(corpus, args.exclude, args.holdout)
+    progress = sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS"))
+    feats, failures, _ = corpus_features(corpus, ids=train_ids, n_jobs=args.jobs,
+                                         progress=progress)
+    for msg in failures.values():
+        print(msg, file=sys.stderr)
+    if not feats:
+        raise TalkfaceError(f"{corpus.root}: no usable training utterance")
+    config = DBNConfig(kind=args.model, n_states=tuple(args.states), max_async=args.max_async,
+                       n_iter_init=args.iter_init, n_iter_isolated=args.iter_isolated,
+                       n_iter_embedded=args.iter_embedded)
+    t0 = time.perf_counter()
+    model = train_model(list(feats.values()), config, lms_seconds=args.lms_seconds,
+                        n_components=None if args.variance else args.components,
+                        variance=args.variance, visual_deltas=args.visual_deltas,
+                        phone_set=corpus.spec.inventory, n_jobs=args.jobs, progress=progress)
+    model.meta.update({"corpus": corpus.spec.name, "held_out": held,
+                       "train_seconds": round(time.perf_counter() - t0, 2),
+                       "command": " ".join(["talkface", *sys.argv[1:]])})
+    model.save(args.output)
+    hist = model.dbn.meta.get("history", {})
+    last = {k: v[-1] for k, v in hist.items() if v}
+    ll = "; ".join(f"{k} {v:.3f}" for k, v in last.items())
+    print(f"{args.output}: {args.model} [{args.states[0]},{args.states[1]}] async "
+          f"{args.max_async}, {config.topology.n_states} joint states, "
+          f"{len(model.phones)} phones, {len(feats)} utterances "
+          f"({model.meta['n_frames'] / 120 / 60:.1f} min), V_rpc {model.transform.n_components} "
+          f"dims, trained in {model.meta['train_seconds']:.1f} s")
+    if ll:
+        print(f"log-likelihood per frame: {ll}")
+    print(f"done {len(feats)} of {len(train_ids)}")
+    return 0 if len(feats) == len(train_ids) else 1
+
+
+# ----------------------------------------------------------------------------------------------
 # demo
 
 
@@ -186,6 +246,27 @@ def build_parser() -> argparse.ArgumentParser:
     feats.add_argument("--no-cache", action="store_true", help="recompute everything")
     feats.add_argument("--cache-dir", type=Path, default=None)
     feats.set_defaults(func=cmd_features)
+
+    tr = sub.add_parser("train", help="train a talking-face model (DBN + optical transform)")
+    tr.add_argument("corpus", type=Path)
+    tr.add_argument("--model", choices=["ihmm", "chmm", "phmm"], default="chmm")
+    tr.add_argument("--states", type=int, nargs=2, default=[3, 3], metavar=("NA", "NV"))
+    tr.add_argument("--max-async", type=int, default=1)
+    tr.add_argument("-o", "--output", type=Path, required=True, help="model folder to write")
+    tr.add_argument("--components", type=int, default=20, help="PCA dimensions of V_rpc")
+    tr.add_argument("--variance", type=float, default=None,
+                    help="choose the PCA size by variance fraction instead (e.g. 0.99)")
+    tr.add_argument("--lms-seconds", type=float, default=120.0,
+                    help="training speech for W_lms (the paper: 2 minutes)")
+    tr.add_argument("--visual-deltas", action="store_true",
+                    help="train the visual stream with deltas (needed by --trajectory mlpg)")
+    tr.add_argument("--iter-init", type=int, default=10)
+    tr.add_argument("--iter-isolated", type=int, default=20)
+    tr.add_argument("--iter-embedded", type=int, default=10)
+    tr.add_argument("--exclude", default="", help="comma-separated utterance ids to hold out")
+    tr.add_argument("--holdout", type=int, default=0, help="hold out the last N utterances")
+    tr.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    tr.set_defaults(func=cmd_train)
 
     demo = sub.add_parser("demo", help="the main job on the built-in corpus")
     demo.add_argument("-o", "--output", type=Path, default=Path("demo-output"))

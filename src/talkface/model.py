@@ -1,0 +1,287 @@
+"""A trained talking-face model: everything synthesis needs, saved as one folder of data.
+
+``MODEL/`` holds ``model.json`` (format version, the feature configuration, the marker labels
+and neutral face, what was trained on, the SHA-256 of each component) and the components as
+talkface artefacts (npz + versioned JSON header, no pickle): ``dbn.npz`` (the phone DBN set),
+``optical.npz`` (W_lms and the PCA of its residual) and ``baseline.npz`` (the per-phone
+regression). Loading checks every version and checksum: a changed byte in any file, or a
+component swapped in from another model, is a :class:`ModelFormatError`.
+
+Public API
+----------
+TalkingFaceModel, train_model, synthesize, SynthesisResult, METHODS, TRAJECTORIES
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from talkface import __version__
+from talkface.dbn import BackoffWarning, DBNConfig, PhoneDBNSet, fit_dbn, load_model
+from talkface.errors import DataError, ModelFormatError, ParameterError
+from talkface.features.optical import OpticalTransform
+from talkface.synthesis import inversion
+from talkface.synthesis.baseline import PhoneRegression
+
+log = logging.getLogger(__name__)
+
+MODEL_FORMAT = "talkface-model"
+MODEL_VERSION = 1
+METHODS = ("ihmm", "chmm", "phmm", "baseline", "baseline-aligned", "lsp-map")
+TRAJECTORIES = ("spline", "posterior", "mlpg")
+
+
+@dataclass
+class TalkingFaceModel:
+    """The DBN set, the optical transform, the baseline and the face they describe."""
+
+    dbn: PhoneDBNSet
+    transform: OpticalTransform
+    baseline: PhoneRegression
+    labels: list[str]
+    neutral: np.ndarray  # (M', 3) mm
+    visual_deltas: bool = False
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def phones(self) -> tuple[str, ...]:
+        return tuple(self.dbn.phones)
+
+    # -- persistence --------------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        """Write the model folder atomically (a temporary folder renamed into place)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        try:
+            self.dbn.save(tmp / "dbn.npz")
+            self.transform.save(tmp / "optical.npz")
+            self.baseline.save(tmp / "baseline.npz")
+            doc = {
+                "format": MODEL_FORMAT, "version": MODEL_VERSION, "talkface_version": __version__,
+                "labels": list(self.labels), "neutral_mm": np.asarray(self.neutral).tolist(),
+                "visual_deltas": bool(self.visual_deltas), "meta": self.meta,
+                "sha256": {n: _sha256(tmp / n) for n in ("dbn.npz", "optical.npz",
+                                                        "baseline.npz")},
+            }
+            (tmp / "model.json").write_text(json.dumps(doc, indent=1), encoding="utf-8")
+            if path.exists():
+                old = path.with_name(f".{path.name}.old")
+                if old.exists():
+                    shutil.rmtree(old)
+                os.replace(path, old)
+                os.replace(tmp, path)
+                shutil.rmtree(old)
+            else:
+                os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> TalkingFaceModel:
+        path = Path(path)
+        doc_path = path / "model.json"
+        if not doc_path.is_file():
+            raise ModelFormatError(path, "not a talkface model folder (no model.json)")
+        try:
+            doc = json.loads(doc_path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ModelFormatError(doc_path, f"unreadable ({exc})") from None
+        if doc.get("format") != MODEL_FORMAT:
+            raise ModelFormatError(doc_path, "not a talkface model")
+        if doc.get("version") != MODEL_VERSION:
+            raise ModelFormatError(doc_path, f"model format version {doc.get('version')} is not "
+                                             f"supported (this talkface reads {MODEL_VERSION}); "
+                                             "retrain the model")
+        for name, digest in doc.get("sha256", {}).items():
+            if not (path / name).is_file():
+                raise ModelFormatError(path / name, "component missing")
+            if _sha256(path / name) != digest:
+                raise ModelFormatError(path / name, "checksum mismatch: the file was modified, "
+                                                    "corrupted or comes from another model")
+        dbn = load_model(path / "dbn.npz")
+        transform = OpticalTransform.load(path / "optical.npz")
+        baseline = PhoneRegression.load(path / "baseline.npz")
+        neutral = np.asarray(doc["neutral_mm"], dtype=np.float64)
+        labels = list(doc["labels"])
+        if neutral.shape != (len(labels), 3) or transform.components_.shape[1] != 3 * len(labels):
+            raise ModelFormatError(path, "marker labels, neutral face and transform disagree")
+        return cls(dbn, transform, baseline, labels, neutral, bool(doc["visual_deltas"]),
+                   dict(doc.get("meta", {})))
+
+
+def _sha256(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def visual_stream(vrpc: np.ndarray, deltas: bool) -> np.ndarray:
+    """The DBN's visual observations: V_rpc, or [V_rpc, delta, delta-delta] for MLPG."""
+    return inversion.apply_windows(vrpc) if deltas else vrpc
+
+
+def train_model(
+    features: Sequence[Any],
+    config: DBNConfig | None = None,
+    *,
+    lms_seconds: float | None = 120.0,
+    n_components: int | None = 20,
+    variance: float | None = None,
+    visual_deltas: bool = False,
+    ridge: float = 1.0,
+    phone_set: Sequence[str] | None = None,
+    n_jobs: int = 1,
+    executor: Any | None = None,
+    progress: bool = False,
+) -> TalkingFaceModel:
+    """Fit the optical transform, the DBN set and the baseline on training utterances.
+
+    Parameters
+    ----------
+    features : sequence of UtteranceFeatures
+        Training utterances only (nothing of a test utterance may reach any fitted part).
+    config : DBNConfig
+    lms_seconds : float or None
+        Training speech used for W_lms (the paper: 2 minutes); None = all.
+    n_components, variance
+        PCA size: a fixed number (the paper: 20) or a variance fraction (the paper: 99 %).
+    visual_deltas : bool
+        Train the visual stream on [V_rpc, delta, delta-delta] (needed by MLPG).
+    """
+    if not features:
+        raise ParameterError("no training utterances")
+    config = DBNConfig() if config is None else config
+    labels = list(features[0].labels)
+    neutral = features[0].neutral
+    for f in features:
+        if list(f.labels) != labels:
+            raise DataError(f.audio_path or f.id, "marker labels differ between utterances")
+    lsp = [f.lsp for f in features]
+    vdisp = [f.vdisp for f in features]
+    segs = [f.segments for f in features]
+    transform = OpticalTransform(labels=labels).fit(
+        lsp, vdisp, lms_seconds=lms_seconds, n_components=n_components if variance is None
+        else None, variance=variance)
+    visual = [visual_stream(transform.transform(a, v), visual_deltas)
+              for a, v in zip(lsp, vdisp, strict=True)]
+    # fit_dbn logs its back-off actions and also issues them as BackoffWarning; the record in
+    # model.meta["backoff"] is what counts, so the warnings are not raised twice here.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BackoffWarning)
+        dbn = fit_dbn([f.lpcc for f in features], visual, segs, config, phone_set=phone_set,
+                      n_jobs=n_jobs, executor=executor, progress=progress)
+    baseline = PhoneRegression(ridge=ridge).fit(lsp, vdisp, segs)
+    meta = {"training_utterances": [f.id for f in features],
+            "n_frames": int(sum(f.n_frames for f in features)),
+            "lms_seconds": lms_seconds, "n_components": transform.n_components,
+            "explained_variance_lms": transform.explained_variance_lms}
+    return TalkingFaceModel(dbn, transform, baseline, labels, np.asarray(neutral), visual_deltas,
+                            meta)
+
+
+@dataclass
+class SynthesisResult:
+    """Synthesised trajectories of one utterance.
+
+    Attributes
+    ----------
+    vdisp : ndarray of shape (T, 3M)
+    markers : ndarray of shape (T, M, 3) (mm, the model's neutral head frame)
+    vrpc : ndarray of shape (T, K) or None (baselines)
+    decode : DecodeResult or None
+    """
+
+    vdisp: np.ndarray
+    markers: np.ndarray
+    vrpc: np.ndarray | None
+    decode: Any = None
+
+
+def synthesize(
+    model: TalkingFaceModel,
+    lpcc: np.ndarray,
+    lsp: np.ndarray,
+    phones: Sequence[str] | None = None,
+    *,
+    method: str = "dbn",
+    trajectory: str = "spline",
+    segments: Sequence[tuple[str, int, int]] | None = None,
+    decoder: str = "viterbi",
+    spline: str = "natural",
+) -> SynthesisResult:
+    """Speech features to marker trajectories.
+
+    Parameters
+    ----------
+    lpcc : ndarray of shape (T, 15)
+    lsp : ndarray of shape (T, 17)
+    phones : sequence of str
+        The utterance's phone sequence (from its labels); needed by every method but
+        ``lsp-map`` and ``baseline`` with ``segments``.
+    method : {"dbn", "baseline", "baseline-aligned", "lsp-map"}
+        The model's DBN; the per-phone regression with the given true ``segments`` (the
+        paper's baseline) or with boundaries from forced alignment; or W_lms alone.
+    trajectory : {"spline", "posterior", "mlpg"}
+        The paper's midpoint spline, the posterior mean, or MLPG (needs visual_deltas).
+    decoder : {"viterbi", "causal"}
+        Audio-only Viterbi (default) or the literal Eq. 12 causal decoder (spline only).
+    """
+    T = len(lpcc)
+    if len(lsp) != T:
+        raise ParameterError(f"lpcc has {T} frames, lsp {len(lsp)}")
+    if method == "lsp-map":
+        vrpc = np.zeros((T, model.transform.n_components))
+        return _result(model, lsp, vrpc, None)
+    if method in ("baseline", "baseline-aligned"):
+        if method == "baseline-aligned" or segments is None:
+            if phones is None:
+                raise ParameterError("the baseline needs segments or a phone sequence")
+            segments = model.dbn.forced_align(lpcc, list(phones))
+        vdisp = model.baseline.predict(lsp, segments)
+        M = len(model.labels)
+        return SynthesisResult(vdisp, model.neutral[None] + vdisp.reshape(T, M, 3), None, None)
+    if method != "dbn":
+        raise ParameterError(f"method must be dbn, baseline, baseline-aligned or lsp-map; "
+                             f"got {method!r}")
+    if phones is None:
+        raise ParameterError("DBN synthesis needs the utterance's phone sequence")
+    K = model.transform.n_components
+    dbn = model.dbn
+    if trajectory == "spline":
+        dec = (dbn.decode_audio_only(lpcc, phones) if decoder == "viterbi"
+               else dbn.decode_causal(lpcc, phones))
+        pid = dbn.phone_ids(phones)[dec.phone_index]
+        state_means = dbn.means_v[pid, dec.visual_state][:, :K]
+        vrpc = inversion.midpoint_spline(dec, state_means, kind=spline)
+        return _result(model, lsp, vrpc, dec)
+    post = dbn.posteriors(lpcc, phones)
+    if trajectory == "posterior":
+        return _result(model, lsp, post.visual_mean_trajectory()[:, :K], None)
+    if trajectory == "mlpg":
+        if not model.visual_deltas:
+            raise ParameterError("MLPG needs a model trained with visual deltas "
+                                 "(talkface train --visual-deltas)")
+        pid = dbn.phone_ids(phones)[post.phone_index]
+        state_vars = dbn.vars_v[pid, post.visual_state]
+        mean, prec = inversion.posterior_stats(post.gamma, post.visual_means, state_vars)
+        return _result(model, lsp, inversion.mlpg(mean, prec), None)
+    raise ParameterError(f"trajectory must be one of {', '.join(TRAJECTORIES)}; "
+                         f"got {trajectory!r}")
+
+
+def _result(model: TalkingFaceModel, lsp: np.ndarray, vrpc: np.ndarray, dec) -> SynthesisResult:
+    vdisp, markers = inversion.markers_from_vrpc(model.transform, lsp, vrpc, model.neutral)
+    return SynthesisResult(vdisp, markers, vrpc, dec)

@@ -1,0 +1,97 @@
+"""The trained-model bundle: training on features, every synthesis method, save/load checks."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from talkface.dbn import DBNConfig
+from talkface.errors import ModelFormatError, ParameterError
+from talkface.features.pipeline import UtteranceFeatures
+from talkface.model import TalkingFaceModel, synthesize, train_model
+
+M = 4  # markers
+
+
+def _utterance(rng, uid, phones=("sil", "a", "m", "a", "sil")):
+    """Random-walk features whose visual side depends on the phone (a learnable relation)."""
+    segs, t = [], 0
+    for p in phones:
+        n = int(rng.integers(6, 12))
+        segs.append((p, t, t + n))
+        t += n
+    T = t
+    target = {"sil": 0.0, "a": 3.0, "m": -2.0}
+    drive = np.concatenate([np.full(b - a, target[p]) for p, a, b in segs])
+    lpcc = rng.normal(size=(T, 15)) * 0.3 + drive[:, None] * 0.5
+    lsp = np.sort(rng.uniform(0.1, 3.0, size=(T, 17)), axis=1)
+    vdisp = drive[:, None] * rng.uniform(0.5, 1.5, 3 * M)[None] + rng.normal(0, 0.1, (T, 3 * M))
+    neutral = rng.normal(size=(M, 3)) * 30
+    return UtteranceFeatures(uid, lpcc, lsp, neutral + vdisp.reshape(T, M, 3), neutral, vdisp,
+                             np.zeros((T, M), bool), [f"m{i}" for i in range(M)], segs)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    rng = np.random.default_rng(5)
+    feats = [_utterance(rng, f"u{i}") for i in range(8)]
+    cfg = DBNConfig(kind="chmm", n_iter_init=3, n_iter_isolated=3, n_iter_embedded=2)
+    model = train_model(feats[:7], cfg, n_components=4, lms_seconds=None, visual_deltas=True)
+    return model, feats[7]
+
+
+def test_every_method_synthesises(trained):
+    model, test = trained
+    T = test.n_frames
+    for kw in ({"trajectory": "spline"}, {"trajectory": "posterior"}, {"trajectory": "mlpg"},
+               {"trajectory": "spline", "decoder": "causal"}, {"method": "lsp-map"},
+               {"method": "baseline", "segments": test.segments},
+               {"method": "baseline-aligned"}):
+        r = synthesize(model, test.lpcc, test.lsp, test.phones, **kw)
+        assert r.vdisp.shape == (T, 3 * M) and r.markers.shape == (T, M, 3), kw
+        assert np.isfinite(r.markers).all()
+        np.testing.assert_allclose(r.markers, model.neutral[None] + r.vdisp.reshape(T, M, 3))
+    # the DBN has learnt the phone-dependent face: r with the truth is clearly positive
+    r = synthesize(model, test.lpcc, test.lsp, test.phones, trajectory="posterior")
+    assert np.corrcoef(r.vdisp[:, 0], test.vdisp[:, 0])[0, 1] > 0.5
+
+
+def test_mlpg_needs_delta_model(trained):
+    model, test = trained
+    plain = TalkingFaceModel(model.dbn, model.transform, model.baseline, model.labels,
+                             model.neutral, visual_deltas=False)
+    with pytest.raises(ParameterError, match="visual deltas"):
+        synthesize(plain, test.lpcc, test.lsp, test.phones, trajectory="mlpg")
+
+
+def test_save_load_roundtrip_and_tamper(trained, tmp_path):
+    model, test = trained
+    model.save(tmp_path / "m")
+    back = TalkingFaceModel.load(tmp_path / "m")
+    a = synthesize(model, test.lpcc, test.lsp, test.phones)
+    b = synthesize(back, test.lpcc, test.lsp, test.phones)
+    np.testing.assert_array_equal(a.markers, b.markers)
+    model.save(tmp_path / "m")  # overwriting an existing model folder works
+    # a changed byte in a component
+    raw = bytearray((tmp_path / "m" / "optical.npz").read_bytes())
+    raw[len(raw) // 3] ^= 0x01
+    (tmp_path / "m" / "optical.npz").write_bytes(bytes(raw))
+    with pytest.raises(ModelFormatError, match="checksum mismatch"):
+        TalkingFaceModel.load(tmp_path / "m")
+    # another format version
+    model.save(tmp_path / "v")
+    doc = json.loads((tmp_path / "v" / "model.json").read_text())
+    doc["version"] = 99
+    (tmp_path / "v" / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelFormatError, match="version 99 is not supported"):
+        TalkingFaceModel.load(tmp_path / "v")
+    with pytest.raises(ModelFormatError, match="no model.json"):
+        TalkingFaceModel.load(tmp_path)
+
+
+def test_unknown_phone_is_a_clear_error(trained):
+    model, test = trained
+    with pytest.raises(Exception, match="AA1"):
+        synthesize(model, test.lpcc, test.lsp, ["sil", "AA1", "sil"])
