@@ -65,3 +65,16 @@ def test_forced_alignment_covers_the_utterance(model, rng):
     assert out[0][1] == 0 and out[-1][2] == audio.shape[0]
     assert all(e1 == s2 for (_, _, e1), (_, s2, _) in zip(out[:-1], out[1:], strict=True))
     assert all(e - s >= 3 for _, s, e in out)
+
+
+def test_visual_mean_path_follows_the_decoded_states(model, rng):
+    from oracles import sample_utterance
+
+    phones = ["sil", "b", "a"]
+    audio, _, _, _ = sample_utterance(model, phones, rng)
+    dec = model.decode_audio_only(audio, phones)
+    path = model.visual_mean_path(dec)
+    assert path.shape == (audio.shape[0], model.dims[1])
+    for t in (0, audio.shape[0] // 2, audio.shape[0] - 1):
+        expect = model.visual_means(phones[dec.phone_index[t]])[dec.visual_state[t]]
+        np.testing.assert_array_equal(path[t], expect)

@@ -155,7 +155,7 @@ def test_parallel_and_plugged_executors_match_serial(corpus):
     serial = fit_dbn(A, V, S, cfg)
     parallel = fit_dbn(A, V, S, cfg, n_jobs=2)
     with ThreadPoolExecutor(2) as ex:  # anything with submit()/result(), e.g. a dask Client
-        plugged = fit_dbn(A, V, S, cfg, executor=ex, progress=False)
+        plugged = fit_dbn(A, V, S, cfg, executor=ex, progress=True)
     for other in (parallel, plugged):
         for name in serial._ARRAYS:
             np.testing.assert_allclose(getattr(other, name), getattr(serial, name), rtol=1e-10,

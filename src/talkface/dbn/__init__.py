@@ -11,7 +11,8 @@ Topology            joint states, allowed arcs, counts (Table 3)
 DBNConfig           hyperparameters (kind, states, asynchrony, floors, iteration caps)
 fit_dbn             HInit / HRest / HERest training over a corpus's features -> PhoneDBNSet
 PhoneDBNSet         decode_audio_only, decode, decode_causal, posteriors, log_likelihood,
-                    forced_align, visual_means, audio_means, transition_matrix, save
+                    forced_align, visual_mean_path, visual_means, audio_means,
+                    transition_matrix, save
 load_model          read a saved PhoneDBNSet
 DecodeResult, PosteriorResult, BackoffWarning
 """

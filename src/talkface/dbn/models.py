@@ -556,6 +556,15 @@ class PhoneDBNSet:
         """Phone boundaries from audio alone: ``[(phone, start, end_exclusive), ...]``."""
         return self.decode_audio_only(audio, phones).segments()
 
+    def visual_mean_path(self, result: DecodeResult) -> np.ndarray:
+        """Visual Gaussian mean of the decoded state at every frame, shape (T, D_v).
+
+        The piecewise-constant trajectory behind the synthesis knots (Sec. 2.3): the means of
+        the inferred visual states, which the synthesis places at segment midpoints.
+        """
+        ids = self.phone_ids(result.phones)
+        return self.means_v[ids[result.phone_index], result.visual_state]
+
     def visual_means(self, phone: str) -> np.ndarray:
         """Visual chain state means of ``phone``, shape (N_v, D_v)."""
         return self.means_v[self.phone_ids([phone])[0]].copy()

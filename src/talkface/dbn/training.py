@@ -648,15 +648,27 @@ def _chain_advance(arc_p: np.ndarray, topo: Topology, axis: int) -> np.ndarray:
 
 
 def _warn_backoff(records: list[dict[str, Any]]) -> None:
-    serious = [r for r in records if "unvisited" in r["what"] or "token" in r["what"]
-               or "backed off" in r["what"] or "tied" in r["what"] or "left out" in r["what"]
-               or "impossible" in r["what"]]
-    if not serious:
+    """One warning summarising the back-off report by kind of action."""
+    if not records:
         return
-    phones = sorted({r["phone"] for r in serious if r["phone"] != "*"})
-    msg = (f"{len(serious)} back-off action(s) for {len(phones)} phone(s) "
+    kinds = {
+        "no training tokens": "phones without tokens",
+        "training token": "phones with few tokens",
+        "unvisited": "unvisited chain states",
+        "variance backed off": "variance back-offs",
+        "tied to the factored": "P-HMM rows tied",
+        "left out": "left-out segment/utterance groups",
+        "impossible": "impossible-item groups",
+    }
+    counts: dict[str, int] = {}
+    for r in records:
+        for key, label in kinds.items():
+            if key in r["what"]:
+                counts[label] = counts.get(label, 0) + 1
+    phones = sorted({r["phone"] for r in records if r["phone"] != "*"})
+    summary = ", ".join(f"{n} {label}" for label, n in counts.items())
+    msg = (f"{len(records)} back-off action(s) ({summary}) for {len(phones)} phone(s) "
            f"({', '.join(phones[:10])}{', ...' if len(phones) > 10 else ''}); "
            "see model.meta['backoff']")
     log.warning(msg)
     warnings.warn(msg, BackoffWarning, stacklevel=3)
-
