@@ -364,11 +364,15 @@ def _mstep_transitions(params: _Params, st: _Stats, ctx: _Context, stage: str, k
     free = free_arc_probs(topo, counts, cfg.trans_floor)
     src = topo.arcs[:, 0]
     row_total = total[:, src]
-    sparse = (row_total < cfg.min_trans_count) & (row_total > 0)
+    # One-chain models (the I-HMM's chain HMMs) have one free parameter per row already:
+    # nothing to tie.
+    two_chains = topo.n_audio > 1 and topo.n_visual > 1
+    sparse = (row_total < cfg.min_trans_count) & (row_total > 0) & two_chains
     new = np.where(row_total > 0, free, params.arc_p)
     new = np.where(sparse, factored, new)
     params.arc_p = new
-    for p, k in zip(*np.nonzero((total < cfg.min_trans_count) & visited), strict=True):
+    for p, k in zip(*np.nonzero((total < cfg.min_trans_count) & visited & two_chains),
+                    strict=True):
         ctx.record(stage, int(p), f"joint state {int(k)} visited {total[p, k]:.3g} times: "
                    "transition row tied to the factored (C-HMM) estimate")
 
