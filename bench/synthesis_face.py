@@ -30,7 +30,11 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-from threadpoolctl import threadpool_limits  # noqa: E402
+
+try:  # the environment variables above already pin the pools; this also covers late loads
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover
+    from contextlib import nullcontext as threadpool_limits  # noqa: N813
 
 from talkface.synthesis.deform import DEFAULT_TAU, deform, rbf_sigma_squared  # noqa: E402
 from talkface.synthesis.mesh import (  # noqa: E402
