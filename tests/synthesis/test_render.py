@@ -61,6 +61,14 @@ def test_render_png(tmp_path, face):
     assert img.shape[:2] == (128, 128) and img.std() > 0.05
 
 
+def test_matplotlib_fallback_renders_a_face(face):
+    mesh = face[0]
+    with Renderer(mesh.faces, mesh.vertices, width=96, height=96, backend="matplotlib") as r:
+        img = r.render(mesh.vertices).astype(float)
+    assert r.backend == "matplotlib" and img.shape == (96, 96, 3)
+    assert (np.abs(img - img[0, 0]).sum(axis=2) > 30).mean() > 0.3
+
+
 def test_frame_indices_decimate_120_to_30():
     np.testing.assert_array_equal(video_frame_indices(12), [0, 4, 8])
     np.testing.assert_array_equal(video_frame_indices(10, duration=0.2), [0, 4, 8, 9, 9, 9])

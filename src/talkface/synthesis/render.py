@@ -288,8 +288,10 @@ def _render_matplotlib(vertices, normals, faces, view, proj, width, height, poin
     n_eye = normals @ view[:3, :3].T
     key = np.array([-0.45, 0.55, 0.70])
     key /= np.linalg.norm(key)
-    shade = 0.18 + 0.75 * np.clip(n_eye @ key, 0, None)
-    colours = np.clip(np.outer(shade, SKIN), 0, 1)
+    shade = np.clip(0.18 + 0.75 * np.clip(n_eye @ key, 0, None), 0, 1)
+    from matplotlib.colors import LinearSegmentedColormap
+
+    skin_map = LinearSegmentedColormap.from_list("skin", [(0, 0, 0), SKIN])
     fig = Figure(figsize=(width / 100, height / 100), dpi=100)
     canvas = FigureCanvasAgg(fig)
     ax = fig.add_axes((0, 0, 1, 1))
@@ -298,12 +300,14 @@ def _render_matplotlib(vertices, normals, faces, view, proj, width, height, poin
     ax.axis("off")
     fig.patch.set_facecolor(BACKGROUND)
     tri_eye_z = eye[faces, 2].mean(1)
-    front = np.cross(ndc[faces[:, 1], :2] - ndc[faces[:, 0], :2],
-                     ndc[faces[:, 2], :2] - ndc[faces[:, 0], :2]) > 0
+    e1 = ndc[faces[:, 1], :2] - ndc[faces[:, 0], :2]
+    e2 = ndc[faces[:, 2], :2] - ndc[faces[:, 0], :2]
+    front = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0  # counter-clockwise on screen
     order = np.argsort(tri_eye_z)
     f = faces[order[front[order]]]
-    ax.tripcolor(ndc[:, 0], ndc[:, 1], f, facecolors=None, shading="gouraud",
-                 C=colours.mean(1), cmap="copper", vmin=0, vmax=1)
+    # triangles are drawn in the order given: far to near is a painter's algorithm
+    ax.tripcolor(ndc[:, 0], ndc[:, 1], shade, triangles=f, shading="gouraud", cmap=skin_map,
+                 vmin=0, vmax=1)
     if points is not None and len(points):
         ph = np.hstack([points, np.ones((len(points), 1))]) @ (proj @ view).T
         ax.plot(ph[:, 0] / ph[:, 3], ph[:, 1] / ph[:, 3], "o", color=MARKER_COLOUR, ms=3)
