@@ -154,6 +154,8 @@ def _split_ids(corpus, exclude: str, holdout: int) -> tuple[list[str], list[str]
 def cmd_train(args: argparse.Namespace) -> int:
     import time
 
+    import numpy as np
+
     from talkface.corpus import load_corpus
     from talkface.dbn import DBNConfig
     from talkface.features.pipeline import corpus_features
@@ -176,7 +178,12 @@ def cmd_train(args: argparse.Namespace) -> int:
                         n_components=None if args.variance else args.components,
                         variance=args.variance, visual_deltas=args.visual_deltas,
                         phone_set=corpus.spec.inventory, n_jobs=args.jobs, progress=progress)
-    model.meta.update({"corpus": corpus.spec.name, "held_out": held,
+    neutral = corpus.neutral()
+    roles = dict(corpus.spec.roles, labels=corpus.spec.markers)
+    model.meta.update({"corpus": corpus.spec.name, "corpus_root": str(corpus.root),
+                       "held_out": held, "marker_roles": roles,
+                       "recorded_neutral_mm": np.nanmedian(
+                           neutral.select(corpus.spec.markers), axis=0).round(4).tolist(),
                        "train_seconds": round(time.perf_counter() - t0, 2),
                        "command": " ".join(["talkface", *sys.argv[1:]])})
     model.save(args.output)
@@ -195,14 +202,59 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------------------------
+# animate
+
+
+def cmd_animate(args: argparse.Namespace) -> int:
+    from talkface.model import TalkingFaceModel
+    from talkface.synthesis.animate import animate_file, read_phone_map
+
+    model = TalkingFaceModel.load(args.model)
+    method, trajectory = args.method, args.trajectory
+    if method in ("ihmm", "chmm", "phmm"):
+        if method != model.dbn.kind:
+            raise UsageError(f"{args.model} holds a {model.dbn.kind} model; train a {method} "
+                             f"with: talkface train CORPUS --model {method} -o MODEL")
+        method = "dbn"
+    outputs = [p for p in (args.output, args.markers, args.csv, args.glb) if p is not None]
+    if not outputs:
+        raise UsageError("nothing to write: give -o OUT.mp4 and/or --markers/--csv/--glb")
+    res = animate_file(
+        model, args.speech, labels_path=args.labels, video=args.output, markers_c3d=args.markers,
+        markers_csv=args.csv, glb=args.glb, compare_c3d=args.compare, method=method,
+        trajectory=trajectory, size=args.size,
+        phone_map=read_phone_map(args.phone_map) if args.phone_map else None)
+    for w in res.warnings:
+        print(f"talkface: warning: {w}", file=sys.stderr)
+    T = len(res.markers)
+    print(f"{args.speech}: {T} frames ({T / 120:.2f} s), {len(res.segments)} phones, "
+          f"{len(res.labels)} markers; wrote {', '.join(map(str, res.outputs))}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
 # demo
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from talkface.corpus import builtin_corpus_dir
+    import time
 
-    ns = argparse.Namespace(dir=builtin_corpus_dir())
-    return cmd_corpus_check(ns)
+    from talkface.corpus import builtin_corpus_dir, check_corpus
+    from talkface.demo import run_demo
+
+    t0 = time.perf_counter()
+    report = check_corpus(builtin_corpus_dir())
+    print(report.format_summary())
+    for p in report.problems:
+        print(p, file=sys.stderr)
+    if report.problems:
+        return 1
+    res = run_demo(args.output, n_sentences=args.sentences, model_dir=args.model)
+    print()
+    print("\n".join(res["table"]))
+    print(f"\ndemo: {len(res['outputs'])} files in {args.output} "
+          f"({time.perf_counter() - t0:.0f} s): " + ", ".join(p.name for p in res["outputs"]))
+    return 0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -268,8 +320,28 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     tr.set_defaults(func=cmd_train)
 
+    an = sub.add_parser("animate", help="speech in, talking face out (MP4, C3D, CSV, glb)")
+    an.add_argument("speech", type=Path, help="WAV or FLAC, any rate (stereo is mixed down)")
+    an.add_argument("--model", type=Path, required=True, help="a folder from talkface train")
+    an.add_argument("--labels", type=Path, help="phone labels (.TextGrid or .lab); default: "
+                    "beside the speech file")
+    an.add_argument("-o", "--output", type=Path, help="the MP4 to write")
+    an.add_argument("--markers", type=Path, help="also write the markers as C3D")
+    an.add_argument("--csv", type=Path, help="also write the markers as CSV")
+    an.add_argument("--glb", type=Path, help="also write the mesh animation as glTF binary")
+    an.add_argument("--compare", type=Path, help="a recorded C3D shown beside the synthesis")
+    an.add_argument("--method", default="dbn",
+                    choices=["dbn", "ihmm", "chmm", "phmm", "baseline", "baseline-aligned",
+                             "lsp-map"])
+    an.add_argument("--trajectory", default="spline", choices=["spline", "posterior", "mlpg"])
+    an.add_argument("--phone-map", type=Path, help="file of 'label phone' lines")
+    an.add_argument("--size", type=int, default=512, help="video height in pixels")
+    an.set_defaults(func=cmd_animate)
+
     demo = sub.add_parser("demo", help="the main job on the built-in corpus")
     demo.add_argument("-o", "--output", type=Path, default=Path("demo-output"))
+    demo.add_argument("--sentences", type=int, default=2, help="held-out sentences to animate")
+    demo.add_argument("--model", type=Path, default=None, help="default: the shipped C-HMM")
     demo.set_defaults(func=cmd_demo)
     return ap
 

@@ -1,0 +1,291 @@
+"""The paper's experiment (Sec. 4.3): resampled train/test rotations, every method, statistics.
+
+The utterances are shuffled (seeded) and split into ``n_sets`` disjoint test sets; each is
+tested once by models trained on ``ratio`` times as many utterances drawn from the other sets
+(all of them when ``ratio >= n_sets - 1``). Everything fitted, from W_lms and the PCA to the
+DBNs and the baseline, is fitted on the training side of the rotation only: a task receives
+the training features and the test features separately and fits before it sees any test frame.
+
+A *task* is one (rotation, model configuration) pair: it trains one model and synthesises every
+test utterance with each trajectory generator; the baselines and the LSP map are one task per
+rotation. Tasks are independent: they run in worker processes (or on a Dask cluster) and each
+writes ``tasks/<key>.json`` when done, so a rerun resumes where the last one stopped.
+
+Public API
+----------
+ExperimentConfig, Task, plan_rotations, plan_tasks, run_task, run_experiment
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from talkface.errors import ParameterError
+from talkface.io import atomic_output
+
+log = logging.getLogger(__name__)
+
+KIND_NAMES = {"ihmm": "I-HMM", "chmm": "C-HMM", "phmm": "P-HMM"}
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """What to run. Grids are lists of (N_a, N_v, max_async)."""
+
+    tables: tuple[str, ...] = ("1", "2", "3")
+    ratio_table1: float = 1.875
+    ratio_table3: float = 7.0
+    n_sets_table1: int | None = None
+    n_sets_table3: int | None = None
+    table1_config: tuple[int, int, int] = (3, 3, 2)
+    table2_config: tuple[int, int, int] = (3, 3, 1)
+    grid: tuple[tuple[int, int, int], ...] = ((3, 3, 1), (3, 3, 2), (4, 4, 1), (4, 4, 2),
+                                              (4, 4, 3), (3, 3, 0))
+    kinds: tuple[str, ...] = ("ihmm", "chmm", "phmm")
+    trajectories_table1: tuple[str, ...] = ("spline", "posterior", "mlpg")
+    trajectories_table3: tuple[str, ...] = ("spline", "posterior")
+    n_components: int = 20
+    lms_seconds: float | None = 120.0
+    n_iter: tuple[int, int, int] = (5, 8, 4)
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(asdict(self)))
+
+
+@dataclass(frozen=True)
+class Task:
+    study: str                      # "table1" or "table3" (tables 2 reuse table 3's rotations)
+    rotation: int
+    kind: str                       # ihmm, chmm, phmm, or "baselines"
+    config: tuple[int, int, int]    # (N_a, N_v, max_async); (0, 0, 0) for the baselines
+    deltas: bool
+    trajectories: tuple[str, ...]
+    train_ids: tuple[str, ...] = field(repr=False)
+    test_ids: tuple[str, ...] = field(repr=False)
+
+    @property
+    def key(self) -> str:
+        na, nv, a = self.config
+        d = "-d" if self.deltas else ""
+        return f"{self.study}-r{self.rotation:02d}-{self.kind}-{na}x{nv}a{a}{d}"
+
+
+def plan_rotations(ids: Sequence[str], ratio: float, n_sets: int | None,
+                   seed: int) -> list[tuple[list[str], list[str]]]:
+    """(train, test) id lists of every rotation; every id is tested exactly once."""
+    if ratio <= 0:
+        raise ParameterError(f"ratio must be > 0; got {ratio}")
+    ids = list(ids)
+    n_sets = n_sets or max(2, math.ceil(ratio + 1 - 1e-9))
+    if not 2 <= n_sets <= len(ids):
+        raise ParameterError(f"need 2..{len(ids)} sets; got {n_sets}")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 101]))
+    order = [ids[i] for i in rng.permutation(len(ids))]
+    sets = [order[k::n_sets] for k in range(n_sets)]
+    out = []
+    for k, test in enumerate(sets):
+        rest = [u for j, s in enumerate(sets) if j != k for u in s]
+        n_train = min(len(rest), max(1, round(ratio * len(test))))
+        pick = np.random.default_rng(np.random.SeedSequence([seed, 102, k])).permutation(len(rest))
+        train = sorted(rest[i] for i in pick[:n_train])
+        out.append((train, sorted(test)))
+    return out
+
+
+def plan_tasks(ids: Sequence[str], cfg: ExperimentConfig) -> list[Task]:
+    tasks: list[Task] = []
+    if "1" in cfg.tables:
+        rots = plan_rotations(ids, cfg.ratio_table1, cfg.n_sets_table1, cfg.seed)
+        for r, (train, test) in enumerate(rots):
+            tasks.append(Task("table1", r, "baselines", (0, 0, 0), False, (),
+                              tuple(train), tuple(test)))
+            for kind in cfg.kinds:
+                plain = tuple(t for t in cfg.trajectories_table1 if t != "mlpg")
+                tasks.append(Task("table1", r, kind, cfg.table1_config, False, plain,
+                                  tuple(train), tuple(test)))
+                if "mlpg" in cfg.trajectories_table1:
+                    tasks.append(Task("table1", r, kind, cfg.table1_config, True, ("mlpg",),
+                                      tuple(train), tuple(test)))
+    if "3" in cfg.tables or "2" in cfg.tables:
+        rots = plan_rotations(ids, cfg.ratio_table3, cfg.n_sets_table3, cfg.seed)
+        grid = list(cfg.grid) if "3" in cfg.tables else [cfg.table2_config]
+        if cfg.table2_config not in grid:
+            grid.append(cfg.table2_config)
+        for r, (train, test) in enumerate(rots):
+            tasks.append(Task("table3", r, "baselines", (0, 0, 0), False, (),
+                              tuple(train), tuple(test)))
+            for conf in grid:
+                for kind in cfg.kinds:
+                    tasks.append(Task("table3", r, kind, tuple(conf), False,
+                                      cfg.trajectories_table3, tuple(train), tuple(test)))
+    return tasks
+
+
+def _state_paths(dec, phones: Sequence[str]) -> list[list[tuple[int, int]]]:
+    """Per phone token of a decoded utterance, its (i_a, i_v) sequence over the token's frames."""
+    out: list[list[int]] = []
+    pi = np.asarray(dec.phone_index)
+    a, v = np.asarray(dec.audio_state), np.asarray(dec.visual_state)
+    for pos in range(len(phones)):
+        sel = pi == pos
+        if sel.any():
+            out.append([(int(x), int(y)) for x, y in zip(a[sel], v[sel], strict=True)])
+    return out
+
+
+def run_task(task: Task, features_by_id: dict[str, Any] | None, corpus_root: str,
+             cfg: ExperimentConfig, cache_dir: str | None = None) -> dict[str, Any]:
+    """Train on the task's training utterances, synthesise its test utterances, score them."""
+    from talkface.corpus import load_corpus
+    from talkface.dbn import DBNConfig
+    from talkface.evaluation.metrics import utterance_metrics
+    from talkface.features.pipeline import corpus_features
+    from talkface.model import synthesize, train_model
+
+    t0 = time.perf_counter()
+    corpus = load_corpus(corpus_root)
+    if features_by_id is None:
+        features_by_id, _, _ = corpus_features(corpus, ids=list(task.train_ids + task.test_ids),
+                                               cache_dir=cache_dir)
+    train = [features_by_id[i] for i in task.train_ids if i in features_by_id]
+    test = [features_by_id[i] for i in task.test_ids if i in features_by_id]
+    lips = corpus.spec.roles.get("lips", [])
+    na, nv, a = task.config
+    kind = "chmm" if task.kind == "baselines" else task.kind
+    dbn_cfg = DBNConfig(kind=kind, n_states=(na or 3, nv or 3), max_async=a if na else 1,
+                        n_iter_init=cfg.n_iter[0], n_iter_isolated=cfg.n_iter[1],
+                        n_iter_embedded=cfg.n_iter[2])
+    model = train_model(train, dbn_cfg, lms_seconds=cfg.lms_seconds,
+                        n_components=cfg.n_components, visual_deltas=task.deltas,
+                        phone_set=corpus.spec.inventory)
+    labels = model.labels
+    lip_idx = [labels.index(m) for m in lips if m in labels] or None
+    if task.kind == "baselines":
+        methods = [("Baseline", {"method": "baseline"}, True),
+                   ("Baseline (aligned)", {"method": "baseline-aligned"}, False),
+                   ("LSP map", {"method": "lsp-map"}, False)]
+    else:
+        methods = [(f"{KIND_NAMES[task.kind]} {t}", {"trajectory": t}, False)
+                   for t in task.trajectories]
+    scores: dict[str, dict[str, dict[str, float]]] = {m: {} for m, _, _ in methods}
+    tracks: dict[str, dict[str, list]] = {m: {} for m, _, _ in methods}
+    paths: list[list[tuple[int, int]]] = []
+    for f in test:
+        for name, kw, true_segments in methods:
+            res = synthesize(model, f.lpcc, f.lsp, f.phones,
+                             segments=f.segments if true_segments else None, **kw)
+            scores[name][f.id] = utterance_metrics(res.vdisp, f.vdisp, lip_idx=lip_idx)
+            tracks[name][f.id] = _lip_tracks(res.markers, labels, corpus.spec.roles)
+            if kw.get("trajectory") == "spline" and res.decode is not None:
+                paths += _state_paths(res.decode, f.phones)
+    recorded = {f.id: _lip_tracks(f.markers, labels, corpus.spec.roles) for f in test}
+    return {
+        "key": task.key, "study": task.study, "rotation": task.rotation, "kind": task.kind,
+        "config": list(task.config), "deltas": task.deltas,
+        "train_ids": list(task.train_ids), "test_ids": [f.id for f in test],
+        "scores": scores, "paths": paths, "lip_tracks": tracks, "recorded_lip_tracks": recorded,
+        "n_components": model.transform.n_components,
+        "explained_variance_lms": model.transform.explained_variance_lms,
+        "backoff": len(model.dbn.meta.get("backoff", [])),
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+
+
+def _lip_tracks(markers: np.ndarray, labels: Sequence[str], roles: dict) -> list | None:
+    """Lip spreading width and opening height (mm) per frame, for Figure 4."""
+    w, h = roles.get("lip_width_pair"), roles.get("lip_height_pair")
+    if not w or not h or not all(m in labels for m in (*w, *h)):
+        return None
+    li = [labels.index(m) for m in (*w, *h)]
+    width = np.linalg.norm(markers[:, li[0]] - markers[:, li[1]], axis=1)
+    height = np.linalg.norm(markers[:, li[2]] - markers[:, li[3]], axis=1)
+    return [np.round(width, 3).tolist(), np.round(height, 3).tolist()]
+
+
+def _executor(n_jobs: int, scheduler: str | None):
+    if scheduler:
+        from dask.distributed import Client
+
+        return Client(scheduler)
+    return ProcessPoolExecutor(max_workers=n_jobs)
+
+
+def run_experiment(corpus_root: str | Path, out_dir: str | Path, cfg: ExperimentConfig, *,
+                   n_jobs: int = 1, scheduler: str | None = None, cache_dir: str | None = None,
+                   progress: bool = False) -> list[dict[str, Any]]:
+    """Run (or resume) every task; returns the task results in plan order."""
+    from tqdm import tqdm
+
+    from talkface.corpus import load_corpus
+    from talkface.features.pipeline import corpus_features
+
+    corpus = load_corpus(corpus_root)
+    out = Path(out_dir)
+    (out / "tasks").mkdir(parents=True, exist_ok=True)
+    feats, failures, _ = corpus_features(corpus, n_jobs=n_jobs, cache_dir=cache_dir,
+                                         progress=progress)
+    for msg in failures.values():
+        log.warning("%s", msg)
+    ids = [u.id for u in corpus.utterances if u.id in feats]
+    tasks = plan_tasks(ids, cfg)
+    done: dict[str, dict] = {}
+    todo = []
+    for t in tasks:
+        p = out / "tasks" / f"{t.key}.json"
+        if p.is_file():
+            done[t.key] = json.loads(p.read_text())
+        else:
+            todo.append(t)
+    bar = tqdm(total=len(tasks), initial=len(done), desc="experiment", unit="task",
+               disable=not progress)
+    root = str(corpus.root)
+    if todo:
+        if n_jobs == 1 and not scheduler:
+            for t in todo:
+                _finish(out, done, run_task(t, feats, root, cfg, cache_dir))
+                bar.update(1)
+        else:
+            ex = _executor(n_jobs, scheduler)
+            try:
+                # workers load the cached features themselves (cheaper than shipping them)
+                futs = [ex.submit(run_task, t, None, root, cfg, cache_dir) for t in todo]
+                iterator = (as_completed(futs) if not scheduler else _dask_completed(futs))
+                for fut in iterator:
+                    _finish(out, done, fut.result())
+                    bar.update(1)
+            finally:
+                if scheduler:
+                    ex.close()
+                else:
+                    ex.shutdown()
+    bar.close()
+    return [done[t.key] for t in tasks]
+
+
+def _dask_completed(futs):
+    from dask.distributed import as_completed as dask_as_completed
+
+    return dask_as_completed(futs)
+
+
+def _finish(out: Path, done: dict, res: dict) -> None:
+    with atomic_output(out / "tasks" / f"{res['key']}.json") as tmp:
+        tmp.write_text(json.dumps(res), encoding="utf-8")
+    done[res["key"]] = res
+    log.info("task %s done in %.1f s", res["key"], res["seconds"])
+
+
+def cpu_count() -> int:
+    return os.cpu_count() or 1

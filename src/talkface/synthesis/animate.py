@@ -1,0 +1,187 @@
+"""Speech in, talking face out: the whole synthesis chain for one utterance.
+
+audio -> LPCC/LSP (120 Hz) -> audio-only DBN decoding with the utterance's phone labels ->
+trajectory -> Eq. 2 -> markers -> RBF deformation of the face mesh -> MP4 with the speech;
+optionally markers as C3D / CSV and the mesh animation as glTF (.glb).
+
+Public API
+----------
+phones_from_labels, animate_file, AnimateResult
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from talkface.corpus.formats import Segment, read_c3d, read_labels
+from talkface.errors import DataError, ParameterError
+
+log = logging.getLogger(__name__)
+
+SILENCE_LABELS = ("", "sil", "SIL", "sp", "pau", "<p:>", "#", "h#", "silence")
+LABEL_TOLERANCE_S = 0.010
+
+
+@dataclass
+class AnimateResult:
+    markers: np.ndarray            # (T, M, 3) mm, model head frame
+    labels: list[str]
+    segments: list[tuple[str, int, int]]
+    warnings: list[str] = field(default_factory=list)
+    outputs: list[Path] = field(default_factory=list)
+
+
+def phones_from_labels(path: str | Path, model_phones, *, n_frames: int, duration: float,
+                       phone_map: dict[str, str] | None = None, tier: str | None = None,
+                       frame_rate: float = 120.0) -> list[tuple[str, int, int]]:
+    """Read a label file and map it onto the model's phone set.
+
+    Silence labels (empty, sil, sp, pau, ...) become the model's silence phone; labels outside
+    the model's phones are an error that lists all of them and says how to map them.
+    """
+    from talkface.features.pipeline import frame_segments
+
+    segs = read_labels(path, tier=tier)
+    if segs[-1].end > duration + LABEL_TOLERANCE_S:
+        raise DataError(path, f"labels run past the audio ({segs[-1].end:.3f} s > "
+                              f"{duration:.3f} s)")
+    phones = set(model_phones)
+    silence = next((s for s in ("sil", "sp", "pau") if s in phones), None)
+    mapping = dict(phone_map or {})
+    out = []
+    for s in segs:
+        lab = mapping.get(s.label, s.label)
+        if lab in SILENCE_LABELS and lab not in phones and silence is not None:
+            lab = silence
+        out.append(Segment(lab, s.start, min(s.end, duration)))
+    unknown = sorted({s.label for s in out} - phones)
+    if unknown:
+        raise DataError(path, f"phone labels not in the model's phone set: {' '.join(unknown)}"
+                              f" (the model knows: {' '.join(sorted(phones))}); map them with "
+                              "--phone-map FILE (lines 'label phone')")
+    return frame_segments(out, n_frames, frame_rate)
+
+
+def read_phone_map(path: str | Path) -> dict[str, str]:
+    """A phone map file: one ``label phone`` pair per line (# comments)."""
+    out = {}
+    for n, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise DataError(path, f"line {n}: expected 'label phone'")
+        out[parts[0]] = parts[1]
+    return out
+
+
+def find_labels(audio: Path) -> Path | None:
+    for suffix in (".TextGrid", ".lab", ".textgrid"):
+        p = audio.with_suffix(suffix)
+        if p.is_file():
+            return p
+    return None
+
+
+def animate_file(
+    model,
+    audio_path: str | Path,
+    *,
+    labels_path: str | Path | None = None,
+    video: str | Path | None = None,
+    markers_c3d: str | Path | None = None,
+    markers_csv: str | Path | None = None,
+    glb: str | Path | None = None,
+    compare_c3d: str | Path | None = None,
+    method: str = "dbn",
+    trajectory: str = "spline",
+    phone_map: dict[str, str] | None = None,
+    size: int = 512,
+    backend: str = "auto",
+) -> AnimateResult:
+    """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`."""
+    from talkface.audio import check_audio_quality, load_audio
+    from talkface.features.acoustic import acoustic_features, default_n_frames
+    from talkface.model import synthesize
+
+    audio_path = Path(audio_path)
+    y, sr = load_audio(audio_path)
+    warnings = check_audio_quality(y, sr, audio_path)
+    T = default_n_frames(len(y), sr)
+    ac = acoustic_features(y, sr, n_frames=T)
+    if labels_path is None:
+        labels_path = find_labels(audio_path)
+        if labels_path is None:
+            raise DataError(audio_path, "no phone labels: pass --labels FILE (.TextGrid or .lab)"
+                                        " or put one beside the audio with the same name")
+    segments = phones_from_labels(labels_path, model.phones, n_frames=T,
+                                  duration=len(y) / sr, phone_map=phone_map)
+    phones = [p for p, _, _ in segments]
+    kw: dict = {"method": method}
+    if method == "dbn":
+        kw["trajectory"] = trajectory
+    elif method == "baseline":
+        kw["segments"] = segments
+    res = synthesize(model, ac["lpcc"], ac["lsp"], phones, **kw)
+    out = AnimateResult(res.markers, list(model.labels), segments, warnings)
+    if markers_c3d is not None:
+        from talkface.synthesis.export import write_markers_c3d
+
+        out.outputs.append(write_markers_c3d(markers_c3d, res.markers, model.labels))
+    if markers_csv is not None:
+        from talkface.synthesis.export import write_markers_csv
+
+        out.outputs.append(write_markers_csv(markers_csv, res.markers, model.labels))
+    if video is None and glb is None:
+        return out
+    from talkface.synthesis.deform import deform
+    from talkface.synthesis.mesh import load_face_mesh, load_face_rig, markers_to_keypoints
+
+    mesh, rig = load_face_mesh(), load_face_rig()
+    keys0, keys = markers_to_keypoints(res.markers, model.labels, model.neutral, rig, mesh)
+    frames = deform(mesh.vertices, keys0, keys, kernel="euclidean")
+    compare = None
+    if compare_c3d is not None:
+        rec = recorded_markers(model, compare_c3d)
+        n = min(len(rec), len(frames))
+        k0, k = markers_to_keypoints(rec[:n], model.labels, model.neutral, rig, mesh)
+        compare = deform(mesh.vertices, k0, k, kernel="euclidean")
+    if glb is not None:
+        from talkface.synthesis.export import write_glb
+
+        write_glb(glb, frames, mesh.faces, neutral=mesh.vertices)
+        out.outputs.append(Path(glb))
+    if video is not None:
+        from talkface.synthesis.render import render_video
+
+        render_video(video, frames, mesh.faces, audio_samples=y, audio_rate=sr,
+                     neutral=mesh.vertices, compare=compare, size=size, backend=backend)
+        out.outputs.append(Path(video))
+    return out
+
+
+def recorded_markers(model, path: str | Path) -> np.ndarray:
+    """A recorded C3D cleaned like the training data, in the model's frame: (T, M', 3)."""
+    from talkface.features.optical import MarkerRoles, clean_markers
+
+    roles_doc = model.meta.get("marker_roles")
+    raw_neutral = model.meta.get("recorded_neutral_mm")
+    if not roles_doc or raw_neutral is None:
+        raise ParameterError("this model does not record its corpus's marker roles; retrain it "
+                             "to use --compare")
+    roles = MarkerRoles.from_mapping(roles_doc, source=path)
+    m = read_c3d(path)
+    missing = [lab for lab in roles.labels if lab not in m.labels]
+    if missing:
+        raise DataError(path, f"markers missing from the file: {', '.join(missing)}")
+    clean = clean_markers(m.select(list(roles.labels)), np.asarray(raw_neutral), roles,
+                          source=path)
+    if list(clean.labels) != list(model.labels):
+        raise DataError(path, "its markers do not match the model's")
+    # the cleaned neutral of this take and the model's neutral are the same face
+    return clean.markers - clean.neutral + model.neutral
