@@ -101,7 +101,8 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
         if k == 0:
             written.append(figure4(out / "figure4.png", f"{utt.id}: " + " ".join(f.phones),
                                    f.markers, curves, model.labels, roles))
-    table = ["| utterance | method | r | RMSE (mm) | N-M | N-E | K-L |", "|---|---|---|---|---|---|---|"]
+    table = ["| utterance | method | r | RMSE (mm) | N-M | N-E | K-L |",
+             "|---|---|---|---|---|---|---|"]
     for uid, name, m in rows:
         table.append(f"| {uid} | {name} | {m['corr']:.3f} | {m['rmse_mm']:.2f} | "
                      f"{m['nm']:.3f} | {m['ne']:.3f} | {m['kl']:.3f} |")
