@@ -15,6 +15,18 @@ if [ -z "$PY" ]; then
 fi
 [ -n "$PY" ] || { echo "setup: Python >= 3.11 not found (set PYTHON=...)" >&2; exit 1; }
 
+# Headless rendering uses EGL on Mesa's software rasteriser; without it talkface falls back to
+# matplotlib (slower, flatter). Install the four Debian packages when we can.
+if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing Mesa EGL for headless rendering (apt-get)" >&2
+    (apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1) \
+      >/dev/null 2>&1 || echo "setup: EGL not installed; rendering will use matplotlib" >&2
+  else
+    echo "setup: no libEGL; rendering will use matplotlib (apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1)" >&2
+  fi
+fi
+
 if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv with $PY" >&2
   "$PY" -m venv .venv
