@@ -19,6 +19,7 @@ FBResult             the output of forward_backward
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -131,7 +132,7 @@ class Workspace:
         self._buffers: dict[str, np.ndarray] = {}
 
     def get(self, name: str, shape: tuple[int, ...], zero: bool = False) -> np.ndarray:
-        n = int(np.prod(shape))
+        n = math.prod(shape)
         buf = self._buffers.get(name)
         if buf is None or buf.size < n:
             buf = np.empty(max(n, 1))
@@ -140,6 +141,11 @@ class Workspace:
         if zero:
             out.fill(0.0)
         return out
+
+
+# Placeholders for outputs a call does not want (the kernels never write to them).
+_EMPTY1 = np.zeros(0)
+_EMPTY2 = np.zeros((0, 0))
 
 
 @dataclass(frozen=True)
@@ -204,10 +210,10 @@ def forward_backward(
     S = sa.n_states
     sen = sa.sentence
     ws = Workspace() if workspace is None else workspace
-    gamma = np.zeros((T, S) if store_gamma else (0, 0))
-    occ_a = ws.get("occ_a", (T, la.shape[1]) if accumulate else (0, 0), zero=True)
-    occ_v = ws.get("occ_v", (T, lv.shape[1]) if accumulate else (0, 0), zero=True)
-    counts = np.zeros(n_flat_arcs if accumulate else 0)
+    gamma = np.zeros((T, S)) if store_gamma else _EMPTY2
+    occ_a = ws.get("occ_a", (T, la.shape[1]), zero=True) if accumulate else _EMPTY2
+    occ_v = ws.get("occ_v", (T, lv.shape[1]), zero=True) if accumulate else _EMPTY2
+    counts = np.zeros(n_flat_arcs) if accumulate else _EMPTY1
     ok = False
     if not force_log:
         alpha = ws.get("alpha", (T, S))
@@ -232,10 +238,9 @@ def forward_backward(
                 log_prob = float(np.log(c).sum() + shift.sum() + log_cf)
     if not ok:
         # Underflow in the scaled domain, or truly impossible: the log kernel decides.
-        gamma[:] = 0.0
-        occ_a[:] = 0.0
-        occ_v[:] = 0.0
-        counts[:] = 0.0
+        for arr in (gamma, occ_a, occ_v, counts):
+            if arr.size:
+                arr.fill(0.0)
         log_prob = float(kernels.fb_log(
             la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_lp, sen.arc, sa.start_lp,
             sa.final_lp, sa.final_arc, gamma, occ_a, occ_v, counts, store_gamma, accumulate,

@@ -41,6 +41,7 @@ BackoffWarning   warning category of the back-off report
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import warnings
 from collections.abc import Sequence
@@ -173,12 +174,32 @@ def _hard_counts(sen, sa, path: np.ndarray, n_flat: int):
     return counts, occ_a, occ_v
 
 
+def _one_blas_thread():
+    """Limit BLAS to one thread while the E-step runs.
+
+    Its matrix products are tiny (one utterance or segment by a few dozen chain states): a
+    multithreaded BLAS spends far longer synchronising its threads than computing (measured
+    here: 250 us instead of 4 us per product on a loaded 2-core machine, training 3x slower),
+    and worker processes would oversubscribe the cores.  Uses threadpoolctl when installed.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - optional
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> _Stats:
     """E-step statistics of a chunk of items ``(index, audio, visual, phone_ids)``.
 
     ``mode`` is ``"bw"`` (Baum-Welch), ``"viterbi"`` (hard alignment) or ``"uniform"`` (HInit's
     first pass: one-phone items split uniformly).  Top-level so that worker processes can run it.
     """
+    with _one_blas_thread():
+        return _estep_chunk(payload, items, mode)
+
+
+def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> _Stats:
     Na, Nv, K_async = payload["n_audio"], payload["n_visual"], payload["max_async"]
     wa, wv = payload["weights"]
     ma, va, mv, vv = (payload[k] for k in ("means_a", "vars_a", "means_v", "vars_v"))
