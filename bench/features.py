@@ -1,0 +1,86 @@
+"""Time to compute every feature of the built-in corpus from a cold cache, against a reference.
+
+talkface: ``talkface.features.pipeline.corpus_features`` with an empty cache folder and
+``--jobs`` worker processes (default 2): audio decoding, LPC/LSP/LPCC at 120 Hz (vectorised
+framing, numba Levinson-Durbin and LSP root search), the five optical preprocessing steps and
+the displacements, written to the cache.
+
+Reference, measured in the same run on the same utterances and the same number of processes:
+the same pipeline with the acoustic features computed by plain library calls frame by frame
+(``acoustic_features_reference``: numpy autocorrelation, pysptk's levdur, lpc2lsp and lpc2c per
+frame); the optical part is the same code in both, so the ratio is the acoustic speed-up
+diluted by the shared work.
+
+Run: ``.venv/bin/python bench/features.py [CORPUS] [--jobs 2] [--limit N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _reference_one(args):
+    utt, neutral, roles, config = args
+    from talkface.audio import load_audio
+    from talkface.features.acoustic import acoustic_features_reference
+    from talkface.features.optical import clean_markers, displacements
+
+    y, sr = load_audio(utt.audio)
+    rec = utt.markers()
+    clean = clean_markers(rec.select(list(roles.labels)), neutral.select(list(roles.labels)),
+                          roles, config.optical)
+    T = clean.markers.shape[0]
+    ac = acoustic_features_reference(y, sr, n_frames=T, config=config.acoustic)
+    displacements(clean.markers, clean.neutral)
+    utt.segments()
+    return ac["lsp"].shape[0]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("corpus", nargs="?", default=str(REPO / "data" / "vtl-de"))
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--limit", type=int, default=None, help="only the first N utterances")
+    args = ap.parse_args(argv)
+
+    from talkface.corpus import load_corpus
+    from talkface.features.pipeline import FeatureConfig, _roles_for, corpus_features
+
+    corpus = load_corpus(args.corpus)
+    ids = [u.id for u in corpus.utterances][: args.limit]
+    # warm the numba caches once so that neither side pays the compile
+    with tempfile.TemporaryDirectory() as warm:
+        corpus_features(corpus, ids=ids[:1], cache_dir=warm)
+    with tempfile.TemporaryDirectory() as cache:
+        t0 = time.perf_counter()
+        feats, failures, _ = corpus_features(corpus, ids=ids, n_jobs=args.jobs, cache_dir=cache)
+        t_fast = time.perf_counter() - t0
+    if failures:
+        print(f"error: {len(failures)} utterances failed: {next(iter(failures.values()))}",
+              file=sys.stderr)
+        return 1
+    roles, neutral, cfg = _roles_for(corpus), corpus.neutral(), FeatureConfig()
+    utts = [u for u in corpus.utterances if u.id in set(ids)]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(args.jobs) as ex:
+        list(ex.map(_reference_one, [(u, neutral, roles, cfg) for u in utts], chunksize=4))
+    t_ref = time.perf_counter() - t0
+    frames = sum(f.n_frames for f in feats.values())
+    print(f"{len(feats)} utterances, {frames} frames ({frames / 120:.0f} s of speech), "
+          f"{args.jobs} processes")
+    print(f"talkface (cold cache): {t_fast:.1f} s; reference (frame-by-frame pysptk acoustic "
+          f"features, same optical code): {t_ref:.1f} s")
+    print(f"features seconds for the built-in corpus: {t_fast:.1f}")
+    print(f"features speedup vs reference: {t_ref / t_fast:.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

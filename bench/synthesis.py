@@ -1,0 +1,147 @@
+"""Speed of synthesis for a 3 s utterance: decoding + inversion, deformation, rendering.
+
+* **decoding + inversion** (one core): audio-only Viterbi over the sentence model's joint
+  states, the paper's midpoint spline, Eq. 2 and the neutral face, as ``talkface.model.
+  synthesize`` does it, with the shipped C-HMM (data/models/chmm-3x3-a1) on a held-out
+  sentence of the built-in corpus stretched or cut to 3 s of features. The peer, measured in
+  the same run, is a plain dense log-space Viterbi in numpy over the same sentence model's
+  full (S, S) joint transition matrix (what one writes without exploiting the band and the
+  tied emissions); both must give the same path.
+  Printed as a real-time factor: seconds of computation per second of speech (lower = faster).
+* **deformation and rendering**: from ``bench/synthesis_face.py`` (same workload and peers).
+
+Run: ``.venv/bin/python bench/synthesis.py``; the last three lines are the headline numbers.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+REPO = Path(__file__).resolve().parents[1]
+SECONDS = 3.0
+
+
+def load_workload():
+    from talkface.corpus import builtin_corpus_dir, load_corpus
+    from talkface.demo import default_model_dir
+    from talkface.features.pipeline import corpus_features
+    from talkface.model import TalkingFaceModel
+
+    model = TalkingFaceModel.load(default_model_dir())
+    corpus = load_corpus(builtin_corpus_dir())
+    uid = model.meta["held_out"][0]
+    f = corpus_features(corpus, ids=[uid])[0][uid]
+    T = int(SECONDS * 120)
+    reps = int(np.ceil(T / f.n_frames))
+    lpcc = np.tile(f.lpcc, (reps, 1))[:T]
+    lsp = np.tile(f.lsp, (reps, 1))[:T]
+    phones = (f.phones * reps)[: max(3, len(f.phones) * T // (f.n_frames * reps) * reps)]
+    return model, lpcc, lsp, phones
+
+
+def dense_viterbi(log_a: np.ndarray, log_start: np.ndarray, log_final: np.ndarray,
+                  log_b: np.ndarray) -> np.ndarray:
+    """Textbook log-space Viterbi over a dense (S, S) matrix: (T, S) -> path (T,)."""
+    T, S = log_b.shape
+    delta = log_start + log_b[0]
+    back = np.empty((T, S), dtype=np.int64)
+    for t in range(1, T):
+        cand = delta[:, None] + log_a
+        back[t] = np.argmax(cand, axis=0)
+        delta = cand[back[t], np.arange(S)] + log_b[t]
+    path = np.empty(T, dtype=np.int64)
+    path[-1] = int(np.argmax(delta + log_final))
+    for t in range(T - 1, 0, -1):
+        path[t - 1] = back[t, path[t]]
+    return path
+
+
+def dense_peer(model, lpcc, phones):
+    """The same audio-only decoding with dense matrices (the peer)."""
+    from talkface.dbn.emissions import log_gaussian_diag
+
+    dbn = model.dbn
+    sen = dbn.sentence(phones)
+    st = sen.local_states()
+    pid = dbn.phone_ids(phones)[sen.position]
+    S = len(st)
+    # dense joint transition matrix of the sentence from the per-phone (K, K + 1) matrices
+    K = dbn.topology.n_states
+    A = np.full((S, S), -np.inf)
+    final = np.full(S, -np.inf)
+    for pos, p in enumerate(phones):
+        M = dbn.transition_matrix(p)
+        base = pos * K
+        with np.errstate(divide="ignore"):
+            A[base:base + K, base:base + K] = np.log(M[:, :K])
+            ex = np.log(M[:, K])
+        if pos + 1 < len(phones):
+            A[base:base + K, base + K] = ex  # exit -> entry (0, 0) of the next phone
+        else:
+            final[base:base + K] = ex
+    start = np.full(S, -np.inf)
+    start[0] = 0.0
+    la = np.stack([log_gaussian_diag(lpcc, dbn.means_a[pid[s], st[s, 0]][None],
+                                     dbn.vars_a[pid[s], st[s, 0]][None])[:, 0] for s in range(S)],
+                  axis=1)
+    return dense_viterbi(A, start, final, la)
+
+
+def main() -> int:
+    from threadpoolctl import threadpool_limits
+
+    from talkface.model import synthesize
+
+    with threadpool_limits(1):
+        model, lpcc, lsp, phones = load_workload()
+        synthesize(model, lpcc, lsp, phones)  # compile and warm up
+        runs = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            res = synthesize(model, lpcc, lsp, phones)
+            runs.append(time.perf_counter() - t0)
+        t_fast = min(runs)
+        t0 = time.perf_counter()
+        peer_path = dense_peer(model, lpcc, phones)
+        t_peer = time.perf_counter() - t0
+        same = np.array_equal(peer_path, res.decode.joint_state)
+        print(f"decoding + inversion of {len(lpcc)} frames ({SECONDS:g} s, {len(phones)} phones, "
+              f"{model.dbn.topology.n_states * len(phones)} joint states): "
+              f"{1000 * t_fast:.1f} ms; dense numpy Viterbi alone {1000 * t_peer:.1f} ms "
+              f"({t_peer / t_fast:.1f}x slower); same path: {same}")
+        if not same:
+            print("error: the dense peer found another path", file=sys.stderr)
+            return 1
+        import synthesis_face as face
+
+        from talkface.synthesis.deform import deform
+        from talkface.synthesis.mesh import load_face_mesh, load_face_rig
+
+        mesh, rig = load_face_mesh(), load_face_rig()
+        k0, k, source = face.workload(mesh, rig)
+        rates, _ = face.bench_deformation(mesh, k0, k)
+        traj = deform(mesh.vertices, k0, k, kernel="euclidean")
+        fps_gl, backend = face.bench_egl(mesh, traj)
+        fps_mpl = face.bench_trisurf(mesh, traj)
+    print(f"rendering: {fps_gl:.1f} frames/s ({backend}, 512x512), {fps_mpl:.1f} frames/s "
+          f"matplotlib plot_trisurf ({fps_gl / fps_mpl:.1f}x); workload {source}")
+    # the headline deformation is the Euclidean kernel, which talkface animate uses
+    print(f"synthesis real-time factor: {t_fast / SECONDS:.4f}")
+    print(f"deformation frames per second: {rates['euclidean']:.0f}")
+    print(f"rendering frames per second: {fps_gl:.0f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
