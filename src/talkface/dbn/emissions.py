@@ -9,7 +9,9 @@ Public API
 ----------
 log_gaussian_diag    (T, D) frames x (S, D) means/variances -> (T, S) log densities
 chain_log_likelihoods  stream-weighted log densities of selected chain states of a model set
-accumulate_stats     (T, S) occupancies x (T, D) frames -> occupancy, first and second moments
+gaussian_table       means/variances -> linear form of the log densities (one product per table)
+augment              (T, D) -> (T, 2D) [x*x, x], for gaussian_table and the moments
+table_log_likelihoods  (T, 2D) x gaussian_table -> (T, S) log densities of chosen chain states
 gaussian_mstep       moments -> means and floored variances, with a back-off report
 """
 
@@ -44,12 +46,6 @@ def log_gaussian_diag(X: np.ndarray, means: np.ndarray, variances: np.ndarray) -
     out -= 0.5 * ((X * X) @ prec.T)
     out += const
     return out
-
-
-def accumulate_stats(occ: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Zeroth, first and second moments.  ``(T, S), (T, D) -> (S,), (S, D), (S, D)``."""
-    X = np.asarray(X, dtype=np.float64)
-    return occ.sum(axis=0), occ.T @ X, occ.T @ (X * X)
 
 
 def gaussian_mstep(

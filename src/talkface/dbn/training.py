@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import multiprocessing as mp
 import warnings
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -189,8 +190,23 @@ def _one_blas_thread():
     return threadpool_limits(limits=1, user_api="blas")
 
 
+# The training corpus, set while a fit_dbn owns a fork-started worker pool: workers inherit
+# it, so E-step tasks carry (utterance, start, end) references instead of pickled frames.
+_FORK_CORPUS: tuple[list[np.ndarray], list[np.ndarray]] | None = None
+
+
+def _estep_shared(payload: dict[str, Any], refs: Sequence[tuple], mode: str) -> _Stats:
+    """:func:`estep_chunk` on items ``(index, utterance, start, end, phone_ids)`` of the
+    inherited corpus (worker side of a fork-started pool)."""
+    if _FORK_CORPUS is None:  # pragma: no cover - only if misused
+        raise RuntimeError("no shared corpus in this process")
+    A, V = _FORK_CORPUS
+    items = [(idx, A[u][s:e], V[u][s:e], ids) for idx, u, s, e, ids in refs]
+    return estep_chunk(payload, items, mode)
+
+
 def estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> _Stats:
-    """E-step statistics of a chunk of items ``(index, audio, visual, phone_ids)``.
+    """E-step statistics of a chunk of items ``(index, audio, visual, phone_ids[, ref])``.
 
     ``mode`` is ``"bw"`` (Baum-Welch), ``"viterbi"`` (hard alignment) or ``"uniform"`` (HInit's
     first pass: one-phone items split uniformly).  Top-level so that worker processes can run it.
@@ -212,7 +228,8 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
     Wv, cv = gaussian_table(mv, vv)
     ws = decoding.Workspace()
     arrays_cache: dict[tuple[int, ...], decoding.SentenceArrays] = {}
-    for idx, audio, visual, ids in items:
+    for item in items:
+        idx, audio, visual, ids = item[:4]
         T = audio.shape[0]
         key = ids if isinstance(ids, tuple) else tuple(np.asarray(ids).tolist())
         sa = arrays_cache.get(key)
@@ -271,10 +288,13 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
 class _Runner:
     """Splits items into chunks and sums the chunk statistics (serially or on an executor)."""
 
-    def __init__(self, executor: Any | None, n_chunks: int, progress: bool) -> None:
+    def __init__(
+        self, executor: Any | None, n_chunks: int, progress: bool, shared: bool = False
+    ) -> None:
         self.executor = executor
         self.n_chunks = max(1, n_chunks)
         self.progress = progress
+        self.shared = shared  # workers hold the corpus: send references, not frames
 
     def __call__(self, params: _Params, items: list[tuple], mode: str, desc: str) -> _Stats:
         payload = params.payload()
@@ -300,8 +320,13 @@ class _Runner:
                     if bar is not None:
                         bar.update(len(ch))
             else:
-                futures = [(self.executor.submit(estep_chunk, payload, ch, mode), len(ch))
-                           for ch in chunks]
+                if self.shared:
+                    work = [[(it[0], *it[4], it[3]) for it in ch] for ch in chunks]
+                    fn = _estep_shared
+                else:
+                    work = [[it[:4] for it in ch] for ch in chunks]
+                    fn = estep_chunk
+                futures = [(self.executor.submit(fn, payload, w, mode), len(w)) for w in work]
                 for fut, n in futures:
                     total.add(fut.result())
                     if bar is not None:
@@ -503,7 +528,7 @@ def _chain_run(
             if e - s < min_dur:
                 short += 1
                 continue
-            seg_items.append(((u, j), a[s:e], v[s:e], (index[p],)))
+            seg_items.append(((u, j), a[s:e], v[s:e], (index[p],), (u, s, e)))
     if short:
         ctx.record("init", None, f"{short} segments shorter than {min_dur} frames left out of "
                    "isolated training")
@@ -520,7 +545,7 @@ def _chain_run(
         if a.shape[0] < len(ids) * min_dur:
             skipped += 1
             continue
-        utt_items.append((u, a, v, ids))
+        utt_items.append((u, a, v, ids, (u, 0, a.shape[0])))
     if skipped:
         ctx.record("embedded", None, f"{skipped} utterances shorter than their sentence model's "
                    "minimum duration left out")
@@ -620,10 +645,22 @@ def fit_dbn(
         elif n < config.min_tokens:
             ctx.record("setup", index[p], f"only {n} training token(s) (< {config.min_tokens})")
 
+    global _FORK_CORPUS
     own_executor = None
+    shared = False
     if executor is None and n_jobs > 1:
-        own_executor = executor = ProcessPoolExecutor(max_workers=n_jobs)
-    runner = _Runner(executor, n_chunks=4 * n_jobs if own_executor else 8, progress=progress)
+        if "fork" in mp.get_all_start_methods():
+            # Workers are forked on first use and inherit the corpus: tasks then carry index
+            # references instead of pickled frames (the frames dominated the task cost).
+            _FORK_CORPUS = (A, V)
+            shared = True
+            own_executor = ProcessPoolExecutor(max_workers=n_jobs,
+                                               mp_context=mp.get_context("fork"))
+        else:  # pragma: no cover - platforms without fork
+            own_executor = ProcessPoolExecutor(max_workers=n_jobs)
+        executor = own_executor
+    runner = _Runner(executor, n_chunks=4 * n_jobs if own_executor else 8, progress=progress,
+                     shared=shared)
     history: dict[str, list[float]] = {}
     init = (gmean_a, gvar_a, gmean_v, gvar_v)
     topo = config.topology
@@ -659,6 +696,7 @@ def fit_dbn(
     finally:
         if own_executor is not None:
             own_executor.shutdown()
+        _FORK_CORPUS = None
     model.meta = {"backoff": records, "tokens": tokens, "history": history,
                   "n_utterances": len(A), "n_frames": int(Xa.shape[0])}
     _warn_backoff(records)
