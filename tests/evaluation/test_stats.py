@@ -45,9 +45,10 @@ def test_bonferroni_multiplies_and_caps():
     a = np.array([0.1, 0.4, 0.35, 0.8, 0.55, 0.2])
     b = np.array([0.2, 0.3, 0.45, 0.6, 0.5, 0.25])
     c = np.array([0.5, 0.1, 0.9, 0.3, 0.3, 0.7])
-    res = paired_tests({"a": a, "b": b, "c": c})
+    vecs = {"a": a, "b": b, "c": c}
+    res = paired_tests(vecs)
     for r in res:
-        p = stats.ttest_rel({"a": a, "b": b, "c": c}[r["a"]], {"a": a, "b": b, "c": c}[r["b"]]).pvalue
+        p = stats.ttest_rel(vecs[r["a"]], vecs[r["b"]]).pvalue
         assert r["p_bonferroni"] == pytest.approx(min(1.0, 3 * p))
     # a vs b is far from significant, so 3 p > 1 and the correction is capped
     ab = res[0]
