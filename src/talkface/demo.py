@@ -104,7 +104,7 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
     table = ["| utterance | method | r | RMSE (mm) | N-M | N-E | K-L |",
              "|---|---|---|---|---|---|---|"]
     for uid, name, m in rows:
-        table.append(f"| {uid} | {name} | {m['corr']:.3f} | {m['rmse_mm']:.2f} | "
+        table.append(f"| {uid} | {name} | {m['r']:.3f} | {m['rmse']:.2f} | "
                      f"{m['nm']:.3f} | {m['ne']:.3f} | {m['kl']:.3f} |")
     from talkface.io import atomic_output
 
