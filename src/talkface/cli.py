@@ -233,6 +233,61 @@ def cmd_animate(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------------------------
+# experiment
+
+
+def _grid(text: str) -> tuple[tuple[int, int, int], ...]:
+    """'3x3/1,3x3/2,4x4/1' -> ((3, 3, 1), (3, 3, 2), (4, 4, 1))."""
+    out = []
+    for item in text.split(","):
+        try:
+            states, a = item.strip().split("/")
+            na, nv = states.lower().split("x")
+            out.append((int(na), int(nv), int(a)))
+        except ValueError:
+            raise UsageError(f"--grid: expected items like 3x3/1, got {item!r}") from None
+    return tuple(out)
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    import time
+    from dataclasses import replace
+
+    from talkface.corpus import load_corpus
+    from talkface.evaluation.experiment import ExperimentConfig, run_experiment
+    from talkface.evaluation.report import write_results
+
+    tables = ("1", "2", "3") if args.table == "all" else (args.table,)
+    cfg = ExperimentConfig(tables=tables, seed=args.seed)
+    if args.ratio is not None:
+        cfg = replace(cfg, ratio_table1=args.ratio, ratio_table3=args.ratio)
+    if args.folds is not None:
+        cfg = replace(cfg, n_sets_table1=args.folds, n_sets_table3=args.folds)
+    if args.grid:
+        cfg = replace(cfg, grid=_grid(args.grid))
+    if args.kinds:
+        cfg = replace(cfg, kinds=tuple(args.kinds.split(",")))
+    if args.iterations:
+        cfg = replace(cfg, n_iter=tuple(args.iterations))
+    corpus = load_corpus(args.corpus)
+    t0 = time.perf_counter()
+    progress = sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS"))
+    results = run_experiment(corpus.root, args.output, cfg, n_jobs=args.jobs,
+                             scheduler=args.scheduler, progress=progress)
+    doc = write_results(results, args.output, config=cfg.to_dict(),
+                        corpus={"name": corpus.spec.name, "root": str(corpus.root),
+                                "utterances": len(corpus.utterances)},
+                        run_seconds=time.perf_counter() - t0, table2_config=cfg.table2_config)
+    for study, s in doc["studies"].items():
+        best = sorted(s["methods"].items(), key=lambda kv: -kv[1]["metrics"]["r"]["mean"])
+        print(f"{study}: " + "; ".join(f"{n} r={m['metrics']['r']['mean']:.3f}"
+                                       for n, m in best[:8]))
+    print(f"wrote {args.output / 'results.json'}, {args.output / 'report.md'} "
+          f"({len(results)} tasks, {doc['run_seconds']:.0f} s)")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
 # demo
 
 
@@ -337,6 +392,23 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--phone-map", type=Path, help="file of 'label phone' lines")
     an.add_argument("--size", type=int, default=512, help="video height in pixels")
     an.set_defaults(func=cmd_animate)
+
+    ex = sub.add_parser("experiment", help="the paper's Tables 1-3 and Figure 4 on a corpus")
+    ex.add_argument("corpus", type=Path)
+    ex.add_argument("-o", "--output", type=Path, required=True, help="report folder")
+    ex.add_argument("--table", choices=["1", "2", "3", "all"], default="all")
+    ex.add_argument("--ratio", type=float, default=None,
+                    help="training:testing ratio (default: 1.875 for Table 1, 7 for Table 3)")
+    ex.add_argument("--folds", type=int, default=None, help="number of test sets")
+    ex.add_argument("--grid", default=None,
+                    help="Table 3 grid, e.g. 3x3/1,3x3/2,4x4/1,4x4/2,4x4/3,3x3/0")
+    ex.add_argument("--kinds", default=None, help="comma-separated: ihmm,chmm,phmm")
+    ex.add_argument("--iterations", type=int, nargs=3, default=None,
+                    metavar=("INIT", "ISOLATED", "EMBEDDED"), help="training iteration caps")
+    ex.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    ex.add_argument("--scheduler", default=None, help="a Dask scheduler address (tcp://...)")
+    ex.add_argument("--seed", type=int, default=0)
+    ex.set_defaults(func=cmd_experiment)
 
     demo = sub.add_parser("demo", help="the main job on the built-in corpus")
     demo.add_argument("-o", "--output", type=Path, default=Path("demo-output"))
