@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-BUILTIN = REPO / "data" / "vtl-de"
+BUILTIN = Path(os.environ.get("TALKFACE_TEST_CORPUS", REPO / "data" / "vtl-de"))
 
 
 def builtin_or_skip() -> Path:

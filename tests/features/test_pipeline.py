@@ -11,7 +11,7 @@ from talkface.features.pipeline import corpus_features, frame_segments
 
 
 def test_frame_segments_cover_all_frames():
-    segs = [Segment("sil", 0.0, 0.10), Segment("a", 0.10, 0.104), Segment("b", 0.104, 0.30),
+    segs = [Segment("sil", 0.0, 0.101), Segment("a", 0.101, 0.105), Segment("b", 0.105, 0.30),
             Segment("sil", 0.30, 0.5)]
     out = frame_segments(segs, n_frames=61)
     assert out[0][1] == 0 and out[-1][2] == 61
@@ -19,7 +19,7 @@ def test_frame_segments_cover_all_frames():
     # "a" lasts 4 ms, shorter than a frame: its frames (none) go to the neighbour
     assert [p for p, _, _ in out] == ["sil", "b", "sil"]
     # frame k belongs to the segment containing k / 120 s
-    assert out[1] == ("b", 12, 36)
+    assert out[0] == ("sil", 0, 13) and out[1] == ("b", 13, 36)
 
 
 def test_frame_segments_merge_repeated_labels():
