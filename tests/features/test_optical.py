@@ -20,7 +20,10 @@ from talkface.features.optical import (
     fill_gaps,
     kabsch,
     lowpass,
+    marker_errors,
     neutral_frame,
+    smooth_pose,
+    spatial_denoise,
     truth_errors,
 )
 
@@ -199,6 +202,28 @@ def test_lowpass_keeps_a_line_up_to_the_edges():
     assert np.abs(lowpass(x, 12.0) - x).max() < 1e-3  # 12 mm of travel
 
 
+def test_spatial_denoise_keeps_noise_free_motion_and_removes_isotropic_noise(rng):
+    face, _ = synthetic_face(rng, T=600, rank=3, amp=5.0)
+    assert np.abs(spatial_denoise(face, np.zeros_like(face), 12.0) - face).max() < 1e-9
+    noisy = face + rng.normal(0.0, 0.3, face.shape)
+    smooth = lowpass(noisy, 12.0)
+    out = spatial_denoise(smooth, noisy - smooth, 12.0)
+    before = np.sqrt(np.mean((smooth - face) ** 2))
+    after = np.sqrt(np.mean((out - face) ** 2))
+    assert after < 0.6 * before
+
+
+def test_smooth_pose_keeps_a_slow_pose_track(rng):
+    t = np.arange(480) / 120.0
+    angles = np.stack([0.05 * np.sin(2 * np.pi * 0.3 * t), 0.03 * np.cos(2 * np.pi * 0.2 * t),
+                       0.02 * t], axis=1)
+    r = Rotation.from_rotvec(angles).as_matrix()
+    trans = np.stack([10 * np.sin(2 * np.pi * 0.25 * t), 5 * t, 1400 + 0 * t], axis=1)
+    r2, t2 = smooth_pose(r, trans, 4.0)
+    assert np.allclose(np.linalg.det(r2), 1.0)
+    assert np.abs(r2 - r).max() < 1e-4 and np.abs(t2 - trans).max() < 1e-2
+
+
 def test_head_size_normalisation_makes_a_larger_face_give_the_same_features(rng):
     face, neutral = synthetic_face(rng)
     r, t = random_motion(rng, len(face))
@@ -370,7 +395,6 @@ def test_sample_corpus_matches_the_clean_truth():
         err = truth_errors(res.markers, truth[:, keep], res.filled, clean_neutral=res.neutral,
                            truth_neutral=truth_neutral[0, keep])
         assert err["outside_gaps"]["rms_mm"] < 0.3, path.name
-        from talkface.features.optical import marker_errors
         dist.append(marker_errors(res.markers, truth[:, keep], clean_neutral=res.neutral,
                                   truth_neutral=truth_neutral[0, keep]))
         gaps.append(res.filled)

@@ -7,8 +7,10 @@ five preprocessing steps, in its order:
    and edge gaps by a low-rank (iterative PCA) reconstruction from the correlated markers;
 2. eyebrow-motion removal: the eyebrow markers move on their own and are dropped;
 3. head-motion compensation: a rigid Kabsch fit of the head-reference markers of every frame to
-   the neutral face, applied to all markers; the nose-ridge marker is dropped afterwards;
-4. noise removal: a zero-phase Butterworth low-pass;
+   the neutral face (the pose track low-passed), applied to all markers; the nose-ridge marker
+   is dropped afterwards;
+4. noise removal: a zero-phase Butterworth low-pass, then Wiener shrinkage of the principal
+   components (jitter is spread over all coordinates, facial motion over a few axes);
 5. head-size normalisation: a scale so that the head-size pair of the neutral face is a given
    distance.
 
@@ -25,8 +27,10 @@ MarkerFill           per-marker fill report entry
 fill_gaps            (T, M, 3) with NaN -> (T, M, 3) filled, report
 kabsch               rigid (rotation + translation) least-squares fit, batched over frames
 compensate_head_motion  (T, M, 3) -> (T, M, 3) in the neutral head frame, R (T,3,3), t (T,3)
+smooth_pose          low-pass of a (R, t) track, re-projected onto rotations
 neutral_frame        (N, M, 3) recorded neutral take -> (M, 3) one neutral face
 lowpass              zero-phase Butterworth low-pass along time
+spatial_denoise      Wiener shrinkage of the markers' principal components
 normalise_head_size  scale markers and neutral so that the head-size pair has a given length
 clean_markers        the five steps
 displacements        (T, M', 3), (M', 3) -> (T, 3M')  V_disp
@@ -65,6 +69,8 @@ __all__ = [
     "marker_errors",
     "neutral_frame",
     "normalise_head_size",
+    "smooth_pose",
+    "spatial_denoise",
     "truth_errors",
 ]
 
@@ -219,6 +225,14 @@ class OpticalConfig:
         talker's own size (scale 1), which is right for a single-talker corpus.
     min_frames : int >= 4
         Fewer recorded frames than this is a DataError.
+    head_pose_hz : float > 0 or None
+        Cutoff of the low-pass applied to the per-frame head pose (:func:`smooth_pose`); None
+        uses every frame's own fit.  The head is a heavy rigid body whose motion lies well
+        below this, while the pose fitted to 4 jittering references is noisy, and a lever arm of
+        about 100 mm from the references to the lips magnifies that noise.
+    spatial_denoise : bool
+        After the low-pass, shrink the principal components of the utterance's markers by
+        their Wiener gain (:func:`spatial_denoise`); needs ``lowpass_hz``.
     """
 
     frame_rate: float = 120.0
@@ -789,10 +803,13 @@ def clean_markers(
 
     1. :func:`fill_gaps`;
     2. eyebrow markers dropped (``config.drop_eyebrows``);
-    3. :func:`compensate_head_motion` onto :func:`neutral_frame` of ``neutral``; a filled head
-       reference gets weight 0 in frames where 3 other references were seen; then the nose
-       ridge is dropped (``config.drop_nose_ridge``);
-    4. :func:`lowpass` at ``config.lowpass_hz``;
+    3. head-motion compensation onto :func:`neutral_frame` of ``neutral``: per-frame
+       :func:`kabsch` of the head references (a filled reference gets weight 0 in frames where 3
+       others were seen), the pose track smoothed by :func:`smooth_pose` at
+       ``config.head_pose_hz``, applied to all markers; then the nose ridge is dropped
+       (``config.drop_nose_ridge``);
+    4. :func:`lowpass` at ``config.lowpass_hz``, then :func:`spatial_denoise`
+       (``config.spatial_denoise``);
     5. :func:`normalise_head_size` to ``config.head_size_mm``.
 
     Parameters
@@ -843,8 +860,10 @@ def clean_markers(
                                      config.frame_rate, config.lowpass_order)
         out = smooth
 
-    pair = tuple(roles.index(roles.head_size_pair))
-    _, n_scaled, s = normalise_head_size(out[:0], n, pair, config.head_size_mm)  # type: ignore[arg-type]
+    # the size is measured on the full neutral (the pair may include a dropped marker) and the
+    # same scaling about the same centre is applied to the markers and the neutral
+    pair = roles.index(roles.head_size_pair)
+    _, n_scaled, s = normalise_head_size(n[None], n, (pair[0], pair[1]), config.head_size_mm)
     c = n.mean(axis=0)
     out = c + s * (out - c)
     return CleanResult(
