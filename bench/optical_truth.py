@@ -87,7 +87,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     a = ap.parse_args(argv)
     root = a.corpus
-    paths = sorted(p for p in root.glob("*.c3d") if p.stem != "neutral")
+    every = sorted(p for p in root.glob("*.c3d") if p.stem != "neutral")
+    # a corpus still being generated may lack the truth or audio of its newest utterance
+    paths = [p for p in every
+             if (root / "truth" / p.name).exists() and p.with_suffix(".flac").exists()]
+    if len(paths) < len(every):
+        print(f"skipped {len(every) - len(paths)} utterances without truth or audio")
     if not paths:
         print(f"{root}: no utterances", file=sys.stderr)
         return 1
@@ -122,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         "error_overall": summary(d), "error_outside_gaps": summary(d[~g]),
         "error_inside_gaps": summary(d[g]),
         "rms_outside_gaps_mm": float(np.sqrt(np.mean(d[~g] ** 2))),
+        "rms_outside_gaps_per_coordinate_mm": float(np.sqrt(np.mean(d[~g] ** 2) / 3)),
         "frames_filled_by_method": methods,
         "lms_frames": tr.n_lms_frames_,
         "w_lms_explained_variance_all_frames": tr.explained_variance_lms,

@@ -241,7 +241,7 @@ class OpticalConfig:
     fill_max_rank: int = 30
     drop_eyebrows: bool = True
     drop_nose_ridge: bool = True
-    lowpass_hz: float | None = 12.0
+    lowpass_hz: float | None = 15.0
     lowpass_order: int = 4
     head_size_mm: float | None = None
     min_frames: int = 8
