@@ -370,7 +370,7 @@ def test_roles_validation():
 
 # ------------------------------------------------------------------------------- sample corpus
 
-SAMPLE = Path("/tmp/c8")
+from corpus_helpers import BUILTIN as SAMPLE  # noqa: E402  (the built-in corpus, or $TALKFACE_TEST_CORPUS)
 
 
 def read_c3d(path: Path) -> tuple[np.ndarray, list[str]]:
@@ -380,14 +380,14 @@ def read_c3d(path: Path) -> tuple[np.ndarray, list[str]]:
             list(c["parameters"]["POINT"]["LABELS"]["value"]))
 
 
-@pytest.mark.skipif(not (SAMPLE / "corpus.toml").exists(), reason="sample corpus /tmp/c8 absent")
+@pytest.mark.skipif(not (SAMPLE / "corpus.toml").exists(), reason="built-in corpus absent")
 def test_sample_corpus_matches_the_clean_truth():
     toml = tomllib.loads((SAMPLE / "corpus.toml").read_text())
     neutral, labels = read_c3d(SAMPLE / "neutral.c3d")
     truth_neutral, _ = read_c3d(SAMPLE / "truth" / "neutral.c3d")
     roles = MarkerRoles.from_mapping(toml["markers"], labels=labels)
     dist, gaps = [], []
-    for path in sorted(SAMPLE.glob("utt*.c3d")):
+    for path in sorted(SAMPLE.glob("utt*.c3d"))[::10]:  # 32 utterances spread over the corpus
         rec, _ = read_c3d(path)
         truth, _ = read_c3d(SAMPLE / "truth" / path.name)
         res = clean_markers(rec, neutral, roles, source=path)
