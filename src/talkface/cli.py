@@ -273,10 +273,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     progress = sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS"))
     results = run_experiment(corpus.root, args.output, cfg, n_jobs=args.jobs,
-                             scheduler=args.scheduler, progress=progress)
+                             scheduler=args.scheduler, progress=progress,
+                             limit=args.utterances)
     doc = write_results(results, args.output, config=cfg.to_dict(),
                         corpus={"name": corpus.spec.name, "root": str(corpus.root),
-                                "utterances": len(corpus.utterances)},
+                                "utterances": min(len(corpus.utterances),
+                                                  args.utterances or len(corpus.utterances)),
+                                "timing_variation": corpus.spec.provenance.get(
+                                    "timing_variation")},
                         run_seconds=time.perf_counter() - t0, table2_config=cfg.table2_config)
     for study, s in doc["studies"].items():
         best = sorted(s["methods"].items(), key=lambda kv: -kv[1]["metrics"]["r"]["mean"])
@@ -408,6 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ex.add_argument("--scheduler", default=None, help="a Dask scheduler address (tcp://...)")
     ex.add_argument("--seed", type=int, default=0)
+    ex.add_argument("--utterances", type=int, default=None,
+                    help="use only the first N utterances of the corpus")
     ex.set_defaults(func=cmd_experiment)
 
     demo = sub.add_parser("demo", help="the main job on the built-in corpus")

@@ -224,7 +224,7 @@ def _executor(n_jobs: int, scheduler: str | None):
 
 def run_experiment(corpus_root: str | Path, out_dir: str | Path, cfg: ExperimentConfig, *,
                    n_jobs: int = 1, scheduler: str | None = None, cache_dir: str | None = None,
-                   progress: bool = False) -> list[dict[str, Any]]:
+                   progress: bool = False, limit: int | None = None) -> list[dict[str, Any]]:
     """Run (or resume) every task; returns the task results in plan order."""
     from tqdm import tqdm
 
@@ -234,7 +234,8 @@ def run_experiment(corpus_root: str | Path, out_dir: str | Path, cfg: Experiment
     corpus = load_corpus(corpus_root)
     out = Path(out_dir)
     (out / "tasks").mkdir(parents=True, exist_ok=True)
-    feats, failures, _ = corpus_features(corpus, n_jobs=n_jobs, cache_dir=cache_dir,
+    wanted = [u.id for u in corpus.utterances][:limit]
+    feats, failures, _ = corpus_features(corpus, ids=wanted, n_jobs=n_jobs, cache_dir=cache_dir,
                                          progress=progress)
     for msg in failures.values():
         log.warning("%s", msg)

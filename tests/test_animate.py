@@ -1,0 +1,152 @@
+"""`talkface animate` and `talkface demo` with the shipped model: outputs and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from corpus_helpers import REPO, builtin_or_skip
+
+MODEL = REPO / "data" / "models" / "chmm-3x3-a1"
+# ARPAbet -> SAMPA, for the real English recording (a user's mapping, by hand)
+ARPABET_MAP = """AA1 a:
+AH0 @
+B b
+DH d
+EH1 E
+ER0 6
+IH1 I
+IY0 i:
+JH S
+L l
+PT p
+R R
+"""
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "talkface.cli", *map(str, args)],
+                          capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def model_dir():
+    if not (MODEL / "model.json").is_file():
+        pytest.skip("the shipped model data/models/chmm-3x3-a1 is not present")
+    return MODEL
+
+
+@pytest.fixture(scope="module")
+def held_out(model_dir):
+    root = builtin_or_skip()
+    uid = json.loads((model_dir / "model.json").read_text())["meta"]["held_out"][0]
+    return root / f"{uid}.flac", root / f"{uid}.TextGrid", root / f"{uid}.c3d"
+
+
+def test_animate_writes_video_markers_and_glb(tmp_path, model_dir, held_out):
+    from talkface.corpus.formats import read_c3d
+    from talkface.synthesis.render import probe_media
+
+    audio, labels, c3d = held_out
+    out = tmp_path / "o.mp4"
+    r = run("animate", audio, "--model", model_dir, "--labels", labels, "-o", out,
+            "--markers", tmp_path / "m.c3d", "--csv", tmp_path / "m.csv",
+            "--glb", tmp_path / "m.glb", "--compare", c3d, "--size", 192)
+    assert r.returncode == 0, r.stderr
+    info = probe_media(out)
+    kinds = [k for k, _ in info["streams"]]
+    assert kinds.count("video") == 1 and kinds.count("audio") == 1
+    import soundfile as sf
+
+    speech = sf.info(str(audio)).duration
+    assert abs(info["video_duration"] - speech) <= 1 / 30 + 1e-3
+    assert abs(info["audio_duration"] - speech) <= 1 / 30 + 0.03  # AAC priming / frame padding
+    m = read_c3d(tmp_path / "m.c3d")
+    assert m.rate == 120.0 and "UL" in m.labels and np.isfinite(m.points).all()
+    header = (tmp_path / "m.csv").read_text().splitlines()[0]
+    assert header.startswith("frame,time,UL_X,UL_Y,UL_Z")
+    import trimesh
+
+    scene = trimesh.load(tmp_path / "m.glb")
+    assert len(scene.geometry) == 1
+
+
+def test_unknown_phone_labels_are_listed(tmp_path, model_dir, held_out, realdata_dir):
+    audio = realdata_dir / "speech" / "bobby.wav"
+    r = run("animate", audio, "--model", model_dir, "--labels",
+            realdata_dir / "speech" / "bobby_phones.TextGrid", "-o", tmp_path / "x.mp4")
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    line = r.stderr.strip().splitlines()[-1]
+    assert "phone labels not in the model's phone set" in line and "AA1" in line
+    assert "--phone-map" in line
+    assert not (tmp_path / "x.mp4").exists()
+
+
+def test_real_stereo_16k_recording_with_phone_map(tmp_path, model_dir, realdata_dir):
+    (tmp_path / "map.txt").write_text(ARPABET_MAP)
+    r = run("animate", realdata_dir / "speech" / "bobby_16bit_16khz_2ch.wav", "--model",
+            model_dir, "--labels", realdata_dir / "speech" / "bobby_phones.TextGrid",
+            "--phone-map", tmp_path / "map.txt", "--markers", tmp_path / "b.c3d")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "b.c3d").is_file()
+
+
+def test_labels_longer_than_audio(tmp_path, model_dir, held_out):
+    from talkface.corpus.formats import Segment, read_textgrid, write_textgrid
+
+    audio, labels, _ = held_out
+    segs = read_textgrid(labels)
+    segs.append(Segment("sil", segs[-1].end, segs[-1].end + 1.0))
+    write_textgrid(tmp_path / "long.TextGrid", segs)
+    r = run("animate", audio, "--model", model_dir, "--labels", tmp_path / "long.TextGrid",
+            "--markers", tmp_path / "m.c3d")
+    assert r.returncode == 1 and "labels run past the audio" in r.stderr
+    assert str(tmp_path / "long.TextGrid") in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "m.c3d").exists()
+
+
+def test_changed_byte_and_other_version(tmp_path, model_dir, held_out):
+    audio, labels, _ = held_out
+    bad = tmp_path / "model"
+    shutil.copytree(model_dir, bad)
+    raw = bytearray((bad / "dbn.npz").read_bytes())
+    raw[len(raw) // 2] ^= 0x10
+    (bad / "dbn.npz").write_bytes(bytes(raw))
+    r = run("animate", audio, "--model", bad, "--labels", labels, "--markers", tmp_path / "m.c3d")
+    assert r.returncode == 1 and "checksum mismatch" in r.stderr and "Traceback" not in r.stderr
+    other = tmp_path / "model2"
+    shutil.copytree(model_dir, other)
+    doc = json.loads((other / "model.json").read_text())
+    doc["version"] = 0
+    (other / "model.json").write_text(json.dumps(doc))
+    r = run("animate", audio, "--model", other, "--labels", labels, "--markers", tmp_path / "m.c3d")
+    assert r.returncode == 1 and "version 0 is not supported" in r.stderr
+    assert not (tmp_path / "m.c3d").exists()
+
+
+def test_silent_and_clipped_audio_warn(tmp_path, model_dir, held_out):
+    import soundfile as sf
+
+    audio, labels, _ = held_out
+    y, sr = sf.read(str(audio))
+    for name, z in (("silent", y * 1e-5), ("clipped", np.clip(y * 50, -1, 1))):
+        sf.write(str(tmp_path / f"{name}.wav"), z, sr)
+        r = run("animate", tmp_path / f"{name}.wav", "--model", model_dir, "--labels", labels,
+                "--markers", tmp_path / f"{name}.c3d")
+        assert "Traceback" not in r.stderr
+        assert f"audio is {name}" in r.stderr
+        assert r.returncode == 0 and (tmp_path / f"{name}.c3d").is_file()
+
+
+def test_demo_writes_videos_plot_and_table(tmp_path, model_dir):
+    builtin_or_skip()
+    r = run("demo", "-o", tmp_path / "demo", "--sentences", 1)
+    assert r.returncode == 0, r.stderr
+    files = {p.name for p in (tmp_path / "demo").iterdir()}
+    assert "figure4.png" in files and "metrics.md" in files
+    assert any(f.endswith(".mp4") for f in files) and any(f.endswith(".c3d") for f in files)
+    assert "| utterance | method | r |" in r.stdout
