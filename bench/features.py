@@ -37,9 +37,12 @@ def _reference_one(args):
     clean = clean_markers(rec.select(list(roles.labels)), neutral.select(list(roles.labels)),
                           roles, config.optical)
     T = clean.markers.shape[0]
-    ac = acoustic_features_reference(y, sr, n_frames=T, config=config.acoustic)
     displacements(clean.markers, clean.neutral)
     utt.segments()
+    try:
+        ac = acoustic_features_reference(y, sr, n_frames=T, config=config.acoustic)
+    except RuntimeError:  # pysptk's lpc2lsp gives up on some frames (see docs/features-acoustic)
+        return -1
     return ac["lsp"].shape[0]
 
 
@@ -70,13 +73,15 @@ def main(argv=None) -> int:
     utts = [u for u in corpus.utterances if u.id in set(ids)]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.jobs) as ex:
-        list(ex.map(_reference_one, [(u, neutral, roles, cfg) for u in utts], chunksize=4))
+        n = list(ex.map(_reference_one, [(u, neutral, roles, cfg) for u in utts], chunksize=4))
     t_ref = time.perf_counter() - t0
+    failed = sum(1 for k in n if k < 0)
     frames = sum(f.n_frames for f in feats.values())
     print(f"{len(feats)} utterances, {frames} frames ({frames / 120:.0f} s of speech), "
           f"{args.jobs} processes")
     print(f"talkface (cold cache): {t_fast:.1f} s; reference (frame-by-frame pysptk acoustic "
-          f"features, same optical code): {t_ref:.1f} s")
+          f"features, same optical code): {t_ref:.1f} s; pysptk's lpc2lsp gave up on "
+          f"{failed} of {len(utts)} utterances (they count with the time spent until it did)")
     print(f"features seconds for the built-in corpus: {t_fast:.1f}")
     print(f"features speedup vs reference: {t_ref / t_fast:.1f}x")
     return 0
