@@ -233,7 +233,11 @@ def forward_backward(
                 sen.visual_col, gamma, occ_a, occ_v, sen.dia_arc, sa.final_arc, counts,
                 store_gamma, accumulate,
             )
-            ok = np.isfinite(log_cf)
+            # A finite likelihood with non-finite statistics also goes to the log kernel: on a
+            # 312-utterance corpus the scaled backward pass produced NaN occupancies (0 * inf
+            # where an active window had lost all its mass) although log_cf was finite.
+            ok = bool(np.isfinite(log_cf)) and all(
+                np.isfinite(a).all() for a in (gamma, occ_a, occ_v, counts) if a.size)
             if ok:
                 log_prob = float(np.log(c).sum() + shift.sum() + log_cf)
     if not ok:
