@@ -104,7 +104,8 @@ def test_clean_markers_recovers_a_known_rigid_motion(rng):
     r, t = random_motion(rng, len(face))
     res = clean_markers(move(r, t, face), neutral[None], ROLES, RIGID_ONLY)
     keep = [LABELS.index(n) for n in res.labels]
-    assert res.labels == tuple(n for n in LABELS if n not in ("EBL", "EBR", "NR"))
+    refs = set(ROLES.head_reference)
+    assert res.labels == tuple(n for n in LABELS if n not in {"EBL", "EBR"} | refs)
     assert np.abs(res.markers - face[:, keep]).max() < 1e-9
     assert np.abs(res.neutral - neutral[keep]).max() < 1e-12
 
@@ -229,7 +230,7 @@ def test_head_size_normalisation_makes_a_larger_face_give_the_same_features(rng)
     r, t = random_motion(rng, len(face))
     rec = move(r, t, face) + rng.normal(0.0, 0.2, face.shape)
     take = np.repeat(neutral[None], 20, axis=0) + rng.normal(0.0, 0.2, (20,) + neutral.shape)
-    cfg = OpticalConfig(head_size_mm=130.0)
+    cfg = OpticalConfig(head_size_mm=130.0, drop_head_reference=False)  # keep the pair to check
     a = clean_markers(rec, take, ROLES, cfg)
     b = clean_markers(1.3 * rec, 1.3 * take, ROLES, cfg)
     assert np.abs(displacements(a.markers, a.neutral)

@@ -41,7 +41,7 @@ from recording import RecordingConfig, VisualOnlyConfig, add_visual_only, record
 from score import BILABIALS, TimingConfig, adjust_labels, edit_score, lip_gesture_intervals  # noqa: E402
 from writers import commit, write_c3d, write_flac, write_textgrid, write_toml  # noqa: E402
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: closed-lips neutral face
 SR = 44100
 FRAME_RATE = 120.0
 AUDIO_GAIN = 4.0  # VTL's output peaks near 0.1-0.2 full scale
@@ -169,8 +169,19 @@ def plan_sentences(n: int, seed: int, min_s: float, max_s: float) -> list[list[t
     return out
 
 
+NEUTRAL_LIP_DISTANCE_CM = 0.0  # a relaxed face with the lips just touching
+
+
 def write_neutral(out: Path, seed: int, recording: dict) -> None:
-    neutral = vtl_to_marker_frame(markers_from_state(standard_state()))
+    """The neutral take: VTL's standard tract shape with the lips closed, recorded still.
+
+    Labs record the neutral face relaxed with the lips closed, and a face mesh is modelled with
+    a closed mouth; VTL's standard shape has the lips 9.5 mm apart, so LD is set to 0.
+    (Generator version 1 used the open standard shape; the utterances are the same in both.)
+    """
+    state = standard_state()
+    state[5] = NEUTRAL_LIP_DISTANCE_CM
+    neutral = vtl_to_marker_frame(markers_from_state(state))
     still = np.repeat(neutral[None], 60, axis=0)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 2]))
     cfg = RecordingConfig(**{**recording, "gaps_per_utterance": 0.0})

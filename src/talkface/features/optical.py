@@ -216,6 +216,11 @@ class OpticalConfig:
         Step 2: exclude the eyebrow markers from the output.
     drop_nose_ridge : bool
         Drop the nose-ridge marker after head-motion compensation (as the paper).
+    drop_head_reference : bool
+        Also leave the other head-reference markers out of the output (after all five steps, so
+        the cleaning itself is unchanged). After head-motion compensation they are constant
+        but for noise: as speech features they carry nothing, drag the mean per-dimension
+        correlation towards zero and blow up range- and variance-normalised distances.
     lowpass_hz : float > 0 or None
         Step 4 cutoff (-6 dB point of the zero-phase filter); None skips the step.
     lowpass_order : int >= 1
@@ -241,6 +246,7 @@ class OpticalConfig:
     fill_max_rank: int = 30
     drop_eyebrows: bool = True
     drop_nose_ridge: bool = True
+    drop_head_reference: bool = True
     lowpass_hz: float | None = 15.0
     lowpass_order: int = 4
     head_size_mm: float | None = None
@@ -866,6 +872,9 @@ def clean_markers(
     _, n_scaled, s = normalise_head_size(n[None], n, (pair[0], pair[1]), config.head_size_mm)
     c = n.mean(axis=0)
     out = c + s * (out - c)
+    if config.drop_head_reference:
+        sel = [k for k, m in enumerate(keep) if labels[m] not in roles.head_reference]
+        out, keep = out[:, sel], [keep[k] for k in sel]
     return CleanResult(
         markers=out,
         labels=tuple(labels[m] for m in keep),
