@@ -60,3 +60,26 @@ def test_features_extract_bad_audio(tmp_path):
     assert r.returncode == 1 and "Traceback" not in r.stderr
     assert r.stderr.startswith(f"talkface: {bad}")
     assert not (tmp_path / "o.npz").exists()
+
+
+def test_train_all_three_kinds_then_animate_markers(tmp_path):
+    import json
+
+    c = mini_corpus(tmp_path / "c", n=4)
+    for kind in ("ihmm", "chmm", "phmm"):
+        out = tmp_path / f"m-{kind}"
+        r = run("train", c, "--model", kind, "--states", 3, 3, "--max-async", 1, "-o", out,
+                "--holdout", 1, "--iter-init", 2, "--iter-isolated", 2, "--iter-embedded", 1,
+                "--components", 5, "--jobs", 1)
+        assert r.returncode == 0, r.stderr
+        doc = json.loads((out / "model.json").read_text())
+        assert doc["meta"]["held_out"] and len(doc["meta"]["training_utterances"]) == 3
+        assert f"{kind} [3,3] async 1, 7 joint states" in r.stdout
+    held = doc["meta"]["held_out"][0]
+    r = run("animate", c / f"{held}.flac", "--model", tmp_path / "m-phmm", "--method", "chmm",
+            "--markers", tmp_path / "x.c3d")
+    assert r.returncode == 2 and "holds a phmm model" in r.stderr
+    r = run("animate", c / f"{held}.flac", "--model", tmp_path / "m-phmm",
+            "--markers", tmp_path / "x.c3d", "--csv", tmp_path / "x.csv")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "x.c3d").is_file() and (tmp_path / "x.csv").is_file()

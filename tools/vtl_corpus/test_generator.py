@@ -99,3 +99,28 @@ def test_inventory_is_accepted_by_vtl(tmp_path):
         vtl.phoneme_file_to_gesture_file(str(tmp_path / "s.seg"), str(tmp_path / "p.ges"))
         xml = (tmp_path / "p.ges").read_text()
         assert 'neutral="0"' in xml.split("f0-gestures")[0], p
+
+
+@pytest.mark.parametrize("kind", ["white", "pink", "babble"])
+def test_noise_is_mixed_at_the_requested_snr(tmp_path, kind):
+    import soundfile as sf
+
+    from generate import SR, add_noise
+
+    rng = np.random.default_rng(0)
+    ids = [f"utt{k:04d}" for k in range(1, 6)]
+    (tmp_path / "truth").mkdir()
+    clean = {}
+    for uid in ids:
+        t = np.arange(SR // 2) / SR
+        y = 0.3 * np.sin(2 * np.pi * rng.uniform(100, 300) * t) * np.hanning(len(t))
+        sf.write(str(tmp_path / f"{uid}.flac"), y, SR, subtype="PCM_16")
+        clean[uid] = sf.read(str(tmp_path / f"{uid}.flac"))[0]
+    add_noise(tmp_path, ids, kind, 10.0, seed=1)
+    for uid in ids:
+        mixed = sf.read(str(tmp_path / f"{uid}.flac"))[0]
+        np.testing.assert_array_equal(sf.read(str(tmp_path / "truth" / f"{uid}.flac"))[0],
+                                      clean[uid])
+        noise = mixed - clean[uid]
+        snr = 10 * np.log10(np.mean(clean[uid] ** 2) / np.mean(noise ** 2))
+        assert abs(snr - 10.0) < 0.3, (kind, snr)
