@@ -272,9 +272,17 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     corpus = load_corpus(args.corpus)
     t0 = time.perf_counter()
     progress = sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS"))
-    results = run_experiment(corpus.root, args.output, cfg, n_jobs=args.jobs,
-                             scheduler=args.scheduler, progress=progress,
-                             limit=args.utterances)
+    if args.report_only:  # whatever tasks have finished, e.g. of an interrupted run
+        import json
+
+        results = [json.loads(p.read_text())
+                   for p in sorted((args.output / "tasks").glob("*.json"))]
+        if not results:
+            raise TalkfaceError(f"{args.output / 'tasks'}: no finished task to report")
+    else:
+        results = run_experiment(corpus.root, args.output, cfg, n_jobs=args.jobs,
+                                 scheduler=args.scheduler, progress=progress,
+                                 limit=args.utterances)
     doc = write_results(results, args.output, config=cfg.to_dict(),
                         corpus={"name": corpus.spec.name, "root": str(corpus.root),
                                 "utterances": min(len(corpus.utterances),
@@ -412,6 +420,8 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ex.add_argument("--scheduler", default=None, help="a Dask scheduler address (tcp://...)")
     ex.add_argument("--seed", type=int, default=0)
+    ex.add_argument("--report-only", action="store_true",
+                    help="write results.json and report.md from the finished tasks only")
     ex.add_argument("--utterances", type=int, default=None,
                     help="use only the first N utterances of the corpus")
     ex.set_defaults(func=cmd_experiment)
