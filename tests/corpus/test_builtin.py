@@ -35,7 +35,8 @@ def test_lip_opening_follows_vtl_lip_distance(sample):
 
 
 def test_bilabial_closures_fall_at_p_b_m(sample):
-    """Inside /p b m/ labels the lips (nearly) close; inside open vowels they do not."""
+    """Inside /p b m/ labels the lips (nearly) close; mid-way through open vowels they do not
+    (at a vowel's edges the lips may already be closing for a neighbouring bilabial)."""
     _, items = sample
     closed, vowel_open = [], []
     for _, info, _, _ in items:
@@ -47,8 +48,8 @@ def test_bilabial_closures_fall_at_p_b_m(sample):
                 continue
             if p in ("p", "b", "m"):
                 closed.append(ld[k0:k1].min() <= 1.0)
-            elif p in ("a", "a:"):
-                vowel_open.append(ld[k0:k1].min() > 1.0)
+            elif p in ("a", "a:"):  # open vowels: the lips are open in the middle of the vowel
+                vowel_open.append(ld[(k0 + k1 - 1) // 2] > 1.0)
     assert len(closed) > 20
     assert np.mean(closed) > 0.85
     assert np.mean(vowel_open) > 0.95

@@ -1,0 +1,52 @@
+"""Versioned npz artefacts and atomic outputs."""
+
+from __future__ import annotations
+
+import os
+import stat
+
+import numpy as np
+import pytest
+
+from talkface.errors import ModelFormatError
+from talkface.io import atomic_output, load_artifact, save_artifact
+
+
+def test_roundtrip_and_checks(tmp_path, rng):
+    a = {"w": rng.normal(size=(3, 4)), "i": np.arange(5, dtype=np.int32)}
+    p = save_artifact(tmp_path / "x.npz", kind="thing", version=2, arrays=a, meta={"k": [1, 2]})
+    back, meta = load_artifact(p, kind="thing", versions=(1, 2))
+    assert meta == {"k": [1, 2]}
+    for k in a:
+        np.testing.assert_array_equal(back[k], a[k])
+    with pytest.raises(ModelFormatError, match="holds a 'thing', expected a 'other'"):
+        load_artifact(p, kind="other", versions=2)
+    with pytest.raises(ModelFormatError, match="format version 2 .* not supported"):
+        load_artifact(p, kind="thing", versions=1)
+    raw = bytearray(p.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    (tmp_path / "bad.npz").write_bytes(bytes(raw))
+    with pytest.raises(ModelFormatError):
+        load_artifact(tmp_path / "bad.npz", kind="thing", versions=2)
+    (tmp_path / "cut.npz").write_bytes(p.read_bytes()[:100])
+    with pytest.raises(ModelFormatError, match="cut.npz"):
+        load_artifact(tmp_path / "cut.npz", kind="thing", versions=2)
+    with pytest.raises(TypeError):
+        save_artifact(tmp_path / "o.npz", kind="t", version=1,
+                      arrays={"o": np.array([object()], dtype=object)})
+
+
+def test_atomic_output_leaves_nothing_on_error_and_normal_permissions(tmp_path):
+    target = tmp_path / "out.txt"
+    target.write_text("old")
+    with pytest.raises(RuntimeError), atomic_output(target) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("boom")
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]
+    with atomic_output(target) as tmp:
+        tmp.write_text("new")
+    assert target.read_text() == "new"
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(target.stat().st_mode) == 0o666 & ~mask
