@@ -24,6 +24,7 @@ import json
 import os
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -156,7 +157,8 @@ def load_artifact(
         raise
     except FileNotFoundError:
         raise ModelFormatError(path, "file not found") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, UnicodeDecodeError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, UnicodeDecodeError,
+            zlib.error, KeyError) as exc:
         raise ModelFormatError(path, f"unreadable or corrupted artefact ({exc})") from None
     if header.get("format") != "talkface":
         raise ModelFormatError(path, "not a talkface artefact")
