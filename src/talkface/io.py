@@ -147,7 +147,9 @@ def load_artifact(
     path = Path(path)
     accepted = (versions,) if isinstance(versions, int) else tuple(versions)
     try:
-        with np.load(path, allow_pickle=False) as z:
+        # the file is opened here, not by np.load: np.load leaks its handle when the zip
+        # directory of a truncated file is unreadable
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             files = set(z.files)
             if HEADER_KEY not in files:
                 raise ModelFormatError(path, "not a talkface artefact (no header)")
