@@ -100,6 +100,11 @@ def test_arpabet_labels_against_sampa_inventory(tmp_path, realdata_dir):
     c = mini_corpus(tmp_path / "c", n=1)
     tg = sorted(c.glob("*.TextGrid"))[0]
     shutil.copy(realdata_dir / "speech" / "bobby_phones.TextGrid", tg)
+    # corpus.toml names the tier "phones"; Praat's file calls it "phone": a one-line error
+    problems = check_corpus(c).problems
+    assert problems == [f"{tg}: no tier named 'phones' (tiers: phone)"]
+    toml = c / "corpus.toml"
+    toml.write_text(toml.read_text().replace('tier = "phones"', 'tier = "phone"'))
     problems = check_corpus(c).problems
     assert any("unknown phone symbols" in p and "AA1" in p and "[phones.map]" in p
                for p in problems)
