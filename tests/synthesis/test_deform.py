@@ -12,6 +12,7 @@ from talkface.synthesis.deform import (
     rbf_sigma_squared,
     rbf_weights,
 )
+from talkface.synthesis.geodesic import SurfaceDistances, surface_distances
 from talkface.synthesis.mesh import load_face_mesh, load_face_rig, markers_to_keypoints
 
 
@@ -171,3 +172,59 @@ def test_bad_shapes(rng):
     v[0, 0, 0] = np.nan
     with pytest.raises(ParameterError, match="finite"):
         deform(p0, v0, v)
+
+
+def euclidean_as_surface(p0, v0):
+    """SurfaceDistances that are the plain 3-D distances (a flat world)."""
+    return SurfaceDistances(np.linalg.norm(p0[:, None] - v0[None], axis=2),
+                            np.linalg.norm(v0[:, None] - v0[None], axis=2))
+
+
+def test_geodesic_kernel_with_straight_distances_is_the_euclidean_kernel(rng):
+    # where surface distance = 3-D distance, Eq. 5 with the stretch ratio is Eq. 5 itself
+    p0, v0, v = cloud(rng, n_vertices=80, n_keys=8, n_frames=5)
+    got = deform(p0, v0, v, kernel="geodesic", distances=euclidean_as_surface(p0, v0))
+    np.testing.assert_allclose(got, deform(p0, v0, v, kernel="euclidean"), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got[:, :8], v, atol=1e-9)
+
+
+def slit_sheet(n=31, half=8):
+    """A 1 mm grid cut along y = 0 for |x| < half mm: (V, 3), (F, 3), upper, lower copies."""
+    from mesh_helpers import slit_plane
+
+    v, f, upper, lower, _ = slit_plane(n, half)
+    return v, f, upper, lower
+
+
+def test_geodesic_kernel_opens_a_slit_that_the_euclidean_kernel_keeps_shut():
+    v, f, upper, lower = slit_sheet()
+    # key points 3 mm above and below the slit's middle, and four far corners held still
+    def at(x, y):
+        return int(np.argmin(np.linalg.norm(v[:, :2] - [x, y], axis=1)))
+
+    keys = [at(0, 3), at(0, -3), at(-14, -14), at(14, -14), at(-14, 14), at(14, 14)]
+    tri = np.array([[k] * 3 for k in keys])
+    w = np.array([[1.0, 0, 0]] * len(keys))
+    v0 = v[keys]
+    moved = v0.copy()
+    moved[0, 1] += 3.0  # the upper flap up
+    moved[1, 1] -= 3.0  # the lower flap down
+    dist = surface_distances(v, f, tri, w)
+    geo = deform(v, v0, moved[None], kernel="geodesic", distances=dist)[0]
+    euc = deform(v, v0, moved[None], kernel="euclidean")[0]
+    gap_geo = geo[upper, 1] - geo[lower, 1]
+    gap_euc = euc[upper, 1] - euc[lower, 1]
+    assert gap_geo > 4.0  # the cut's two edges follow their own flaps
+    assert abs(gap_euc) < 1e-9  # one place in space, one displacement
+
+
+def test_geodesic_kernel_needs_matching_distances(rng):
+    p0, v0, v = cloud(rng)
+    with pytest.raises(ParameterError, match="distances"):
+        deform(p0, v0, v, kernel="geodesic")
+    d = euclidean_as_surface(p0, v0)
+    with pytest.raises(ParameterError, match="distances"):
+        deform(p0[:10], v0, v, kernel="geodesic", distances=d)
+    far = SurfaceDistances(d.vertex_key, np.where(np.eye(len(v0)), 0, np.inf))
+    with pytest.raises(ParameterError, match="not connected"):
+        deform(p0, v0, v, kernel="geodesic", distances=far)

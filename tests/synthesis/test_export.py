@@ -93,7 +93,9 @@ def test_glb_reopens_with_trimesh_and_pygltflib(tmp_path, rng):
 
     g = pygltflib.GLTF2().load(str(tmp_path / "face.glb"))
     prim = g.meshes[0].primitives[0]
-    assert len(prim.targets) == info["targets"] == 6
+    # six components, each as a + and a - target with weights in [0, 1] (Blender clamps)
+    assert info["components"] == 6 and len(prim.targets) == info["targets"] == 12
+    assert g.meshes[0].extras["targetNames"][:3] == ["pc00+", "pc00-", "pc01+"]
     sampler = g.animations[0].samplers[0]
     times = g.accessors[sampler.input]
     assert times.min == [0.0] and times.max[0] == pytest.approx(1.0, abs=1e-6)  # 120/120 s
@@ -108,8 +110,29 @@ def test_glb_reopens_with_trimesh_and_pygltflib(tmp_path, rng):
 
     n_t, k, n_v = times.count, len(prim.targets), len(mesh.vertices)
     w = read(sampler.output, np.float32, (n_t, k))
+    assert w.min() >= 0.0 and w.max() <= 1.0
+    assert (w.reshape(n_t, 6, 2).min(axis=2) == 0).all()  # one of each pair is 0
     tg = np.stack([read(t["POSITION"], np.float32, (n_v, 3)) for t in prim.targets]) * 1e3
     base = read(prim.attributes.POSITION, np.float32, (n_v, 3)) * 1e3
     recon = base + np.einsum("tk,kvd->tvd", w, tg)
     # every 4th 120 Hz frame is a 30 Hz sample; float32 storage limits the match
     np.testing.assert_allclose(recon, traj[::4], atol=1e-3 * (1 + np.abs(traj).max() / 1e3))
+
+
+def test_glb_animation_ends_at_the_last_frame_and_carries_colours(tmp_path, rng):
+    import pygltflib
+
+    mesh, traj = motion(rng, t_n=131)  # 130/120 s: between two 30 Hz samples
+    colours = rng.uniform(size=mesh.vertices.shape)
+    info = write_glb(tmp_path / "face.glb", traj, mesh.faces, neutral=mesh.vertices,
+                     colours=colours)
+    assert info["times"][-1] == pytest.approx(130 / 120)
+    assert np.all(np.diff(info["times"]) > 0)
+    g = pygltflib.GLTF2().load(str(tmp_path / "face.glb"))
+    prim = g.meshes[0].primitives[0]
+    acc = g.accessors[prim.attributes.COLOR_0]
+    view = g.bufferViews[acc.bufferView]
+    raw = g.binary_blob()[view.byteOffset:view.byteOffset + view.byteLength]
+    np.testing.assert_allclose(np.frombuffer(raw, np.float32).reshape(-1, 3), colours,
+                               atol=1e-7)
+    assert g.materials[0].pbrMetallicRoughness.baseColorFactor == [1.0, 1.0, 1.0, 1.0]

@@ -8,12 +8,22 @@ import numpy as np
 import pytest
 
 from talkface.errors import DataError, ParameterError
+from talkface.synthesis.geodesic import surface_distances
 from talkface.synthesis.mesh import (
+    EYES,
     FACE_DIR,
+    LOWER_TEETH,
+    MOUTH_CAVITY,
+    PART_NAMES,
+    SKIN,
+    TONGUE,
+    UPPER_TEETH,
+    deform_face,
     fit_similarity,
     load_face_mesh,
     load_face_rig,
     markers_to_keypoints,
+    rigid_fits,
     vertex_normals,
 )
 
@@ -24,7 +34,11 @@ CORPUS_LABELS = ["UL", "LL", "ULL", "ULR", "LLL", "LLR", "LCL", "LCR", "CH", "ML
 def test_builtin_mesh_is_a_face_facing_plus_z():
     mesh = load_face_mesh()
     v, f = mesh.vertices, mesh.faces
-    assert v.shape == (2920, 3) and f.shape == (5724, 3) and f.dtype == np.int32
+    # the skin comes first (2,920 vertices, 5,724 triangles, as in version 1), then the parts
+    assert mesh.skin.sum() == 2920 and mesh.skin[:2920].all() and f.dtype == np.int32
+    assert (mesh.skin[f].all(1)).sum() == 5724 and not (mesh.skin[f].any(1)
+                                                         & ~mesh.skin[f].all(1)).any()
+    assert {PART_NAMES[p] for p in np.unique(mesh.part)} == set(PART_NAMES)
     assert np.unique(f).size == len(v)  # no unreferenced vertices
     np.testing.assert_allclose(np.linalg.norm(mesh.normals, axis=1), 1.0, atol=1e-12)
     front = mesh.normals[v[:, 2] > np.percentile(v[:, 2], 80)]
@@ -33,8 +47,104 @@ def test_builtin_mesh_is_a_face_facing_plus_z():
     mirrored = v * [-1, 1, 1]
     d = np.linalg.norm(mirrored[:, None] - v[None, ::7], axis=2).min(axis=0)
     assert d.max() < 1e-6
-    span = v.max(0) - v.min(0)
+    skin = v[mesh.skin]
+    span = skin.max(0) - skin.min(0)
     assert 120 < span[0] < 160 and 150 < span[1] < 180  # a human face in mm
+
+
+def test_inner_parts_sit_inside_the_face():
+    mesh = load_face_mesh()
+    v, part = mesh.vertices, mesh.part
+    ul = v[load_face_rig().triangles[0, 0]]  # UL, the most anterior midline upper lip
+    for pid in (UPPER_TEETH, LOWER_TEETH, TONGUE):
+        p = v[part == pid]
+        assert p[:, 2].max() < ul[2] - 5  # behind the lips
+        assert abs(p[:, 1].mean() - ul[1]) < 30  # at mouth height
+    eyes = v[part == EYES]
+    assert (eyes[:, 0] > 0).sum() == (eyes[:, 0] < 0).sum()  # two, mirrored
+    cavity = v[part == MOUTH_CAVITY]
+    assert len(cavity) > 100 and cavity[:, 2].max() < ul[2]
+    # every part's triangles face outwards: the signed volume of a closed-ish part is > 0
+    for pid in (UPPER_TEETH, LOWER_TEETH, TONGUE, EYES):
+        tri = v[mesh.faces[(part[mesh.faces] == pid).all(1)]]
+        c = tri.reshape(-1, 3).mean(0)
+        vol = np.einsum("fd,fd->f", tri[:, 0] - c, np.cross(tri[:, 1] - c, tri[:, 2] - c))
+        assert vol.sum() > 0, PART_NAMES[pid]
+
+
+def test_lateral_lip_markers_sit_on_their_own_lip():
+    # the lips touch in space; on the surface, a lower-lip marker is near LL, far from UL
+    mesh, rig = load_face_mesh(), load_face_rig()
+    d = surface_distances(mesh.vertices, mesh.faces, rig.triangles, rig.weights).key_key
+    i = {n: k for k, n in enumerate(rig.names)}
+    for name, own, other in (("ULL", "UL", "LL"), ("ULR", "UL", "LL"), ("LLL", "LL", "UL"),
+                             ("LLR", "LL", "UL")):
+        assert d[i[name], i[own]] < 0.5 * d[i[name], i[other]], name
+
+
+def jaw_drop(rig, k0, amount):
+    k = k0.copy()
+    for name, share in (("LL", 1.0), ("LLL", 0.9), ("LLR", 0.9), ("MLS", 0.9), ("CH", 0.8),
+                        ("JWL", 0.6), ("JWR", 0.6)):
+        k[rig.names.index(name), 1] -= share * amount
+    return k
+
+
+def midline_lip_edges(mesh, rig):
+    """The midline skin vertices at the two lips' meeting line: (upper, lower)."""
+    v = mesh.vertices
+    i = {n: k for k, n in enumerate(rig.names)}
+    d = surface_distances(v, mesh.faces, rig.triangles, rig.weights).vertex_key
+    ul, ll = rig.keypoints(v)[i["UL"]], rig.keypoints(v)[i["LL"]]
+    mid = np.flatnonzero(mesh.skin & (np.abs(v[:, 0]) < 1e-6) & (v[:, 2] > ul[2] - 8)
+                         & (v[:, 1] > ll[1]) & (v[:, 1] < ul[1]))
+    up = mid[d[mid, i["UL"]] < d[mid, i["LL"]]]
+    lo = mid[d[mid, i["UL"]] >= d[mid, i["LL"]]]
+    return up[np.argmin(v[up, 1])], lo[np.argmax(v[lo, 1])]
+
+
+@pytest.mark.parametrize("kernel", ["geodesic", "euclidean"])
+def test_the_mouth_opens_with_the_surface_kernel_only(kernel):
+    mesh, rig = load_face_mesh(), load_face_rig()
+    k0 = rig.keypoints(mesh.vertices)
+    up, lo = midline_lip_edges(mesh, rig)
+    assert abs(mesh.vertices[up, 1] - mesh.vertices[lo, 1]) < 2  # closed at rest
+    out = deform_face(mesh, rig, k0, jaw_drop(rig, k0, 10.0)[None], kernel=kernel)[0]
+    gap = (out[up, 1] - out[lo, 1]) - (mesh.vertices[up, 1] - mesh.vertices[lo, 1])
+    if kernel == "geodesic":
+        assert gap > 6.0  # of the 10 mm the lower lip marker moved
+    else:
+        assert gap < 3.0  # the lips' edges share one smooth field: the mouth stays shut
+
+
+def test_deform_face_moves_the_jaw_parts_rigidly_and_keeps_the_skull_still(rng):
+    mesh, rig = load_face_mesh(), load_face_rig()
+    k0 = rig.keypoints(mesh.vertices)
+    k = jaw_drop(rig, k0, 8.0)
+    shift = np.array([0.5, -7.0, 1.0])
+    for name in rig.jaw:  # the jaw markers move as one rigid body: a translation
+        k[rig.names.index(name)] = k0[rig.names.index(name)] + shift
+    out = deform_face(mesh, rig, k0, k[None])[0]
+    jaw = np.isin(mesh.part, (LOWER_TEETH, TONGUE))
+    np.testing.assert_allclose(out[jaw] - mesh.vertices[jaw],
+                               np.broadcast_to(shift, (jaw.sum(), 3)), atol=1e-9)
+    still = np.isin(mesh.part, (UPPER_TEETH, EYES))
+    np.testing.assert_array_equal(out[still], mesh.vertices[still])
+    assert np.abs(out[mesh.part == SKIN] - mesh.vertices[mesh.part == SKIN]).max() > 5
+
+
+def test_rigid_fits_recover_a_rotation_and_fall_back_to_a_shift(rng):
+    src = rng.normal(size=(5, 3)) * 20
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    dst = np.stack([src @ q.T + [1.0, 2.0, 3.0], src - 4.0])
+    rot, c = rigid_fits(src, dst)
+    np.testing.assert_allclose(rot[0], q, atol=1e-12)
+    np.testing.assert_allclose(c[0], [1.0, 2.0, 3.0], atol=1e-9)
+    np.testing.assert_allclose(rot[1], np.eye(3), atol=1e-12)
+    rot2, c2 = rigid_fits(src[:2], dst[:, :2])  # two points: the mean displacement only
+    np.testing.assert_array_equal(rot2, np.broadcast_to(np.eye(3), (2, 3, 3)))
+    np.testing.assert_allclose(c2[1], [-4.0] * 3)
 
 
 def test_rig_places_all_corpus_markers_by_anatomy():

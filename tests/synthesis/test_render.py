@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from talkface.errors import DataError, ParameterError
-from talkface.synthesis.deform import deform
-from talkface.synthesis.mesh import load_face_mesh, load_face_rig
+from talkface.synthesis.mesh import deform_face, load_face_mesh, load_face_rig
 from talkface.synthesis.render import (
     Renderer,
     probe_media,
@@ -28,12 +27,32 @@ def face():
 
 
 def open_mouth(face, amount):
-    """Pull the lower lip, chin and sulcus down by ``amount`` mm (Euclidean RBF)."""
+    """Pull the lower lip, chin and sulcus down by ``amount`` mm (surface-distance RBF)."""
     mesh, rig, k0 = face
     k = k0.copy()
     for name, share in (("LL", 1.0), ("LLL", 0.9), ("LLR", 0.9), ("MLS", 0.9), ("CH", 0.8)):
         k[rig.names.index(name), 1] -= share * amount
-    return deform(mesh.vertices, k0, k[None], kernel="euclidean")[0]
+    return deform_face(mesh, rig, k0, k[None])[0]
+
+
+def test_an_open_mouth_shows_its_inside_not_the_background(face):
+    from talkface.synthesis.render import BACKGROUND, PART_COLOURS
+
+    mesh, rig, k0 = face
+    opened = open_mouth(face, 10.0)
+    with Renderer(mesh.faces, mesh.vertices, width=256, height=256, part=mesh.part) as r:
+        img = r.render(opened).astype(float) / 255
+        # where the mouth is open: the pixel between the two lips' midline key points
+        i = {n: k for k, n in enumerate(rig.names)}
+        mid = 0.5 * (opened[rig.triangles[i["UL"], 0]] + opened[rig.triangles[i["LL"], 0]])
+        clip = r.proj @ r.view @ np.r_[mid, 1.0]
+        x, y = clip[:2] / clip[3]
+        px = img[int(round((1 - y) / 2 * 255)), int(round((x + 1) / 2 * 255))]
+    assert np.abs(px - np.asarray(BACKGROUND) ** (1 / 1.2)).sum() > 0.15  # not see-through
+    # the inside's red (cavity, tongue), not skin: lit lip skin has red / green about 1.2
+    # (the Euclidean kernel, which keeps the mouth shut, gives 1.23 here; the open mouth 1.8)
+    assert px[0] > 1.5 * px[1]
+    assert px.sum() < np.asarray(PART_COLOURS[0]).sum()
 
 
 def test_frame_is_lit_and_the_mouth_shows(face):

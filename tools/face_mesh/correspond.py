@@ -21,7 +21,9 @@ frame is used). How each marker is chosen is documented in ``docs/face.md``:
    squares on the bony, rigid-ish markers NR FH EBL EBR plus UL LCL LCR (attached to the maxilla
    at rest; without them the scale of the lower face is unconstrained).
 3. The remaining markers (ULL ULR LLL LLR CKL CKR ZYL ZYR) are the corpus positions mapped by that
-   transform and projected along -Z onto the front surface (a barycentric point); JWL / JWR
+   transform and projected along -Z onto the front surface (a barycentric point), the lateral
+   lip markers onto their own lip (the side nearer along the surface to UL or LL) at the
+   corpus's height ratio between the mouth line and UL or LL; JWL / JWR
    (under the mandible, where a Z ray misses) snap to the nearest mesh vertex.
 """
 
@@ -36,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from talkface.corpus.formats import read_c3d
+from talkface.synthesis.geodesic import surface_distances
 from talkface.synthesis.mesh import (
     FACE_DIR,
     RIG_FORMAT,
@@ -51,8 +54,22 @@ ORDER = ("UL", "LL", "ULL", "ULR", "LLL", "LLR", "LCL", "LCR", "CH", "MLS", "JWL
          "CKL", "CKR", "EBL", "EBR", "NR", "FH", "ZYL", "ZYR")
 
 
-def project_z(vertices: np.ndarray, faces: np.ndarray, x: float, y: float):
-    """The frontmost front-facing triangle under (x, y): (triangle (3,), weights (3,), point)."""
+def project_z(vertices: np.ndarray, faces: np.ndarray, x: float, y: float,
+              allowed: np.ndarray | None = None):
+    """The frontmost front-facing triangle under (x, y): (triangle (3,), weights (3,), point).
+
+    ``allowed`` (F,) bool restricts the triangles; if none of them lies under (x, y), the
+    point goes to the nearest in (x, y) of their front-facing corners (a lateral lip marker
+    whose registered height falls on the other lip).
+    """
+    if allowed is not None:
+        try:
+            return project_z(vertices, faces[allowed], x, y)
+        except SystemExit:
+            n = vertices_normals_front(vertices, faces[allowed])
+            cand = np.unique(faces[allowed][n])
+            j = int(cand[np.argmin(np.hypot(vertices[cand, 0] - x, vertices[cand, 1] - y))])
+            return np.array([j, j, j]), np.array([1.0, 0.0, 0.0]), vertices[j]
     tri = vertices[faces]
     a, b, c = tri[:, 0, :2], tri[:, 1, :2], tri[:, 2, :2]
     p = np.array([x, y])
@@ -70,6 +87,22 @@ def project_z(vertices: np.ndarray, faces: np.ndarray, x: float, y: float):
     z = (w * tri[:, :, 2]).sum(1)
     k = np.flatnonzero(inside)[np.argmax(z[inside])]
     return faces[k], w[k], w[k] @ tri[k]
+
+
+def vertices_normals_front(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Which triangles (F,) face +Z."""
+    n = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                 vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    return n[:, 2] > 0
+
+
+def lip_sides(vertices: np.ndarray, faces: np.ndarray, ul: int, ll: int) -> np.ndarray:
+    """Per triangle (F,): +1 on the upper-lip side, -1 on the lower (closer along the surface
+    to UL or to LL; the two lips touch in space but not on the mesh)."""
+    d = surface_distances(vertices, faces, np.array([[ul] * 3, [ll] * 3]),
+                          np.array([[1.0, 0.0, 0.0]] * 2)).vertex_key  # (V, 2)
+    side = np.where(d[:, 0] < d[:, 1], 1, -1)
+    return side[faces].sum(1) // 3  # 0 where the corners disagree (along the corners' line)
 
 
 def midline(vertices: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -129,6 +162,16 @@ def place_proportional(vertices, faces, neutral: dict, land: dict, pos) -> None:
         land[name] = _point(*project_z(vertices, faces, 0.0, height))
 
 
+def lip_height(name: str, neutral: dict, land: dict, pos) -> float:
+    """A lateral lip marker's height on the mesh at the corpus's ratio between the mouth line
+    (the corners' mean height) and the midline marker of its lip (UL or LL)."""
+    mid = "UL" if name.startswith("U") else "LL"
+    c_line = 0.5 * (neutral["LCL"][1] + neutral["LCR"][1])
+    m_line = 0.5 * (pos(land["LCL"])[1] + pos(land["LCR"])[1])
+    ratio = (neutral[name][1] - c_line) / (neutral[mid][1] - c_line)
+    return float(m_line + ratio * (pos(land[mid])[1] - m_line))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("neutral", type=Path, help="neutral-face C3D of the corpus")
@@ -149,9 +192,15 @@ def main(argv: list[str] | None = None) -> int:
     src = np.array([neutral[k] for k in FIT_MARKERS])
     dst = np.array([pos(land[k]) for k in FIT_MARKERS])
     scale, rot, trans = fit_similarity(src, dst)
+    side = lip_sides(v, f, land["UL"]["vertex"], land["LL"]["vertex"])
+    lip_side = {"ULL": 1, "ULR": 1, "LLL": -1, "LLR": -1}
     for name in PROJECTED:
         guess = scale * rot @ neutral[name] + trans
-        land[name] = _point(*project_z(v, f, guess[0], guess[1]))
+        allowed = None
+        if name in lip_side:
+            allowed = side == lip_side[name]
+            guess[1] = lip_height(name, neutral, land, pos)
+        land[name] = _point(*project_z(v, f, guess[0], guess[1], allowed))
     for name in NEAREST_VERTEX:
         guess = scale * rot @ neutral[name] + trans
         land[name] = {"vertex": int(np.argmin(np.linalg.norm(v - guess, axis=1)))}

@@ -19,9 +19,19 @@ What the script does
 5. Scale to millimetres. The MakeHuman frame already is the talkface head frame (X to the
    face's left, Y up, Z anterior), so no rotation is applied; the registration of marker data
    onto this mesh lives in ``data/face/markers.json`` (see ``docs/face.md``).
-6. Write ``face_mesh.npz`` (kind ``face-mesh``, version 1: ``vertices`` (V, 3) float64 mm,
-   ``faces`` (F, 3) int32 counter-clockwise seen from outside, ``normals`` (V, 3) float64)
-   and the NOTICE with the CC0 text and the wheel's sha256.
+6. Mark the skin of the mouth cavity: vertices near the mouth that a ray towards the camera
+   (+Z) would find behind another part of the skin, in the connected patch that holds the
+   cavity's deepest point (``part`` 1; drawn dark red, it is what an open mouth shows).
+7. Append the inner parts from their own groups of the same file, triangulated and oriented
+   outwards from their centroid: upper teeth (part 2), lower teeth (3), tongue (4), eyeballs
+   (5). They share no vertex with the skin; ``talkface.synthesis.mesh.deform_face`` keeps the
+   upper teeth and the eyes still (they sit in the skull) and moves the lower teeth and the
+   tongue rigidly with the jaw. The skin's vertices come first, in the same order as in
+   version 1 of the file, so marker correspondences by vertex index stay valid.
+8. Write ``face_mesh.npz`` (kind ``face-mesh``, version 2: ``vertices`` (V, 3) float64 mm,
+   ``faces`` (F, 3) int32 counter-clockwise seen from outside, ``normals`` (V, 3) float64,
+   ``part`` (V,) int8, the part names in the header) and the NOTICE with the CC0 text and
+   the wheel's sha256.
 """
 
 from __future__ import annotations
@@ -45,6 +55,15 @@ BOX_Y = (6.1, 7.8)
 BOX_Z_MIN = 0.75
 BOX_X_ABS = 0.72
 DM_TO_MM = 100.0
+MESH_VERSION = 2
+#: part id -> (name, groups of base.obj); 0 and 1 are the skin (1: the mouth cavity's)
+PART_GROUPS = {2: ("upper-teeth", ("helper-upper-teeth",)),
+               3: ("lower-teeth", ("helper-lower-teeth",)),
+               4: ("tongue", ("helper-tongue",)),
+               5: ("eyes", ("helper-l-eye", "helper-r-eye"))}
+PART_NAMES = {0: "skin", 1: "mouth-cavity"} | {k: v[0] for k, v in PART_GROUPS.items()}
+#: the box (mm) in which skin hidden behind skin counts as mouth cavity
+MOUTH_BOX = {"x_abs": 40.0, "y": (630.0, 690.0), "lips_y": (650.0, 672.0)}
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -115,6 +134,66 @@ def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
+def hidden_from_front(verts: np.ndarray, faces: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """For vertices ``idx``: does a ray towards +Z hit a triangle (not one of its own) ahead?"""
+    tri = verts[faces]
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    den = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    ok = np.abs(den) > 1e-12
+    den = np.where(ok, den, 1.0)
+    out = np.zeros(len(idx), bool)
+    for n, i in enumerate(idx):
+        p = verts[i]
+        wb = ((p[0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (p[1] - a[:, 1])) / den
+        wc = ((b[:, 0] - a[:, 0]) * (p[1] - a[:, 1]) - (p[0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / den
+        wa = 1 - wb - wc
+        inside = ok & (wa >= 0) & (wb >= 0) & (wc >= 0) & ~(faces == i).any(1)
+        z = wa * a[:, 2] + wb * b[:, 2] + wc * c[:, 2]
+        out[n] = bool((inside & (z > p[2] + 0.5)).any())
+    return out
+
+
+def mouth_cavity(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Boolean (V,): the skin of the mouth cavity (step 6 of the module docstring)."""
+    x, y = verts[:, 0], verts[:, 1]
+    box = np.flatnonzero((np.abs(x) < MOUTH_BOX["x_abs"]) & (y > MOUTH_BOX["y"][0])
+                         & (y < MOUTH_BOX["y"][1]))
+    hidden = np.zeros(len(verts), bool)
+    hidden[box] = hidden_from_front(verts, faces, box)
+    # the patch of hidden vertices (joined through hidden-only triangles) holding the deepest
+    keep = hidden[faces].all(1)
+    sub = faces[keep]
+    e = np.concatenate([sub[:, [0, 1]], sub[:, [1, 2]], sub[:, [2, 0]]])
+    graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(verts),) * 2)
+    _, label = connected_components(graph, directed=False)
+    # seed: the deepest hidden point straight behind the lips (under the jaw is hidden too)
+    cand = np.flatnonzero(hidden & (np.abs(x) < 10) & (y > MOUTH_BOX["lips_y"][0])
+                          & (y < MOUTH_BOX["lips_y"][1]))
+    deepest = cand[np.argmin(verts[cand, 2])]
+    return hidden & (label == label[deepest])
+
+
+def part_mesh(text: str, groups: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """One inner part: (N, 3) mm vertices and outward (F, 3) triangles, each group separately
+    oriented away from its own centroid (the two eyeballs are two groups)."""
+    out_v, out_f = [], []
+    base = 0
+    for g in groups:
+        verts, quads = parse_obj(text, g)
+        faces = triangulate(verts, quads)
+        verts, faces = compact(verts, faces)
+        verts = verts * DM_TO_MM
+        centre = verts.mean(0)
+        n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]],
+                     verts[faces[:, 2]] - verts[faces[:, 0]])
+        outward = ((verts[faces].mean(1) - centre) * n).sum(1) > 0
+        faces = np.where(outward[:, None], faces, faces[:, ::-1])
+        out_v.append(verts)
+        out_f.append(faces + base)
+        base += len(verts)
+    return np.concatenate(out_v), np.concatenate(out_f)
+
+
 def write_notice(path: Path, license_text: str, wheel_sha: str, n_v: int, n_f: int) -> None:
     head = f"""The built-in face mesh (data/face/face_mesh.npz)
 ================================================
@@ -157,19 +236,30 @@ def main(argv: list[str] | None = None) -> int:
     faces = largest_component(faces, len(verts))
     verts, faces = compact(verts, faces)
     verts = verts * DM_TO_MM
-    faces = orient_outward(verts, faces).astype(np.int32)
+    faces = orient_outward(verts, faces)
+    part = np.where(mouth_cavity(verts, faces), 1, 0).astype(np.int8)
+    for pid, (_, groups) in PART_GROUPS.items():
+        pv, pf = part_mesh(obj, groups)
+        faces = np.concatenate([faces, pf + len(verts)])
+        verts = np.concatenate([verts, pv])
+        part = np.concatenate([part, np.full(len(pv), pid, np.int8)])
+    faces = faces.astype(np.int32)
     normals = vertex_normals(verts, faces)
     args.out.mkdir(parents=True, exist_ok=True)
     save_artifact(
-        args.out / "face_mesh.npz", kind="face-mesh", version=1,
-        arrays={"vertices": verts, "faces": faces, "normals": normals},
+        args.out / "face_mesh.npz", kind="face-mesh", version=MESH_VERSION,
+        arrays={"vertices": verts, "faces": faces, "normals": normals, "part": part},
         meta={"source": f"anny=={WHEEL_VERSION}:{OBJ_MEMBER}", "wheel_sha256": wheel_sha,
               "units": "mm", "frame": "X face's left, Y up, Z anterior",
               "box_dm": {"y": list(BOX_Y), "z_min": BOX_Z_MIN, "x_abs": BOX_X_ABS},
+              "parts": {str(k): v for k, v in PART_NAMES.items()},
+              "part_groups": {v[0]: list(v[1]) for v in PART_GROUPS.values()},
               "license": "CC0-1.0"},
     )
     write_notice(args.out / "NOTICE", license_text, wheel_sha, len(verts), len(faces))
-    print(f"wrote {args.out / 'face_mesh.npz'}: {len(verts)} vertices, {len(faces)} triangles")
+    counts = ", ".join(f"{PART_NAMES[k]} {int((part == k).sum())}" for k in PART_NAMES)
+    print(f"wrote {args.out / 'face_mesh.npz'}: {len(verts)} vertices ({counts}), "
+          f"{len(faces)} triangles")
     return 0
 
 

@@ -1,7 +1,8 @@
 """Speech in, talking face out: the whole synthesis chain for one utterance.
 
 audio -> LPCC/LSP (120 Hz) -> audio-only DBN decoding with the utterance's phone labels ->
-trajectory -> Eq. 2 -> markers -> RBF deformation of the face mesh -> MP4 with the speech;
+trajectory -> Eq. 2 -> markers -> RBF deformation of the face mesh (surface-distance kernel,
+so the lips part; teeth and tongue ride on the jaw) -> MP4 with the speech;
 optionally markers as C3D / CSV and the mesh animation as glTF (.glb).
 
 Public API
@@ -139,28 +140,38 @@ def animate_file(
         out.outputs.append(write_markers_csv(markers_csv, res.markers, model.labels))
     if video is None and glb is None:
         return out
-    from talkface.synthesis.deform import deform
-    from talkface.synthesis.mesh import load_face_mesh, load_face_rig, markers_to_keypoints
+    from talkface.synthesis.mesh import (
+        deform_face,
+        load_face_mesh,
+        load_face_rig,
+        markers_to_keypoints,
+        skin_distances,
+    )
 
     mesh, rig = load_face_mesh(), load_face_rig()
+    sub = rig.select(model.labels)
+    distances = skin_distances(mesh, sub)  # shared by the synthesis and the recording
     keys0, keys = markers_to_keypoints(res.markers, model.labels, model.neutral, rig, mesh)
-    frames = deform(mesh.vertices, keys0, keys, kernel="euclidean")
+    frames = deform_face(mesh, sub, keys0, keys, distances=distances)
     compare = None
     if compare_c3d is not None:
         rec = recorded_markers(model, compare_c3d)
         n = min(len(rec), len(frames))
         k0, k = markers_to_keypoints(rec[:n], model.labels, model.neutral, rig, mesh)
-        compare = deform(mesh.vertices, k0, k, kernel="euclidean")
+        compare = deform_face(mesh, sub, k0, k, distances=distances)
     if glb is not None:
         from talkface.synthesis.export import write_glb
+        from talkface.synthesis.render import vertex_colours
 
-        write_glb(glb, frames, mesh.faces, neutral=mesh.vertices)
+        write_glb(glb, frames, mesh.faces, neutral=mesh.vertices,
+                  colours=vertex_colours(mesh.vertices, mesh.part))
         out.outputs.append(Path(glb))
     if video is not None:
         from talkface.synthesis.render import render_video
 
         render_video(video, frames, mesh.faces, audio_samples=y, audio_rate=sr,
-                     neutral=mesh.vertices, compare=compare, size=size, backend=backend)
+                     neutral=mesh.vertices, compare=compare, size=size, backend=backend,
+                     part=mesh.part)
         out.outputs.append(Path(video))
     return out
 

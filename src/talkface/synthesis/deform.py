@@ -15,7 +15,12 @@ left/right pairs share y and z) give identical rows in Eq. 4, which then has no 
 unless their displacements agree; ``regularization`` > 0 turns Eq. 4 into a damped least-squares
 problem that fits their mean. ``kernel="euclidean"`` is the usual RBF reading: the Gaussian of
 the full 3-D distance, one M x M system with three right-hand sides, local deformation, exact
-interpolation with distinct key points.
+interpolation with distinct key points. ``kernel="geodesic"`` is the Euclidean reading with the
+distance measured along the mesh's surface (:mod:`talkface.synthesis.geodesic`): the upper and
+lower lips touch in space but are far apart on the surface, so each follows its own markers
+and the mouth opens; Eq. 5 then uses the surface distance between key points, stretched by
+the ratio of their current to their neutral 3-D distance (which is Eq. 5 exactly where the
+surface is flat).
 
 Public API
 ----------
@@ -34,6 +39,7 @@ from typing import Literal
 import numpy as np
 
 from talkface.errors import ParameterError
+from talkface.synthesis.geodesic import SurfaceDistances
 
 log = logging.getLogger(__name__)
 
@@ -48,13 +54,13 @@ DEFAULT_TAU = 0.5
 #: markers at similar heights or depths; on the built-in corpus 1e-4 still lets weights of
 #: opposite sign blow vertices 150 mm out, 1e-2 keeps every vertex within the key points' own
 #: range of motion. The Euclidean system is well conditioned for distinct key points.
-DEFAULT_REGULARIZATION = {"paper": 1e-2, "euclidean": 0.0}
+DEFAULT_REGULARIZATION = {"paper": 1e-2, "euclidean": 0.0, "geodesic": 0.0}
 #: A solved system whose relative residual exceeds this is reported as ill-conditioned.
 RESIDUAL_TOLERANCE = 1e-8
 #: Frames per block in :func:`deform`: keeps the (block, V, M) kernel array in the L2 cache.
 BLOCK_FRAMES = 2
 
-Kernel = Literal["paper", "euclidean"]
+Kernel = Literal["paper", "euclidean", "geodesic"]
 
 
 def _check_keys(keys_neutral: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -77,7 +83,9 @@ def _check_tau(tau: float) -> float:
     return float(tau)
 
 
-def rbf_sigma_squared(keys: np.ndarray, tau: float = DEFAULT_TAU) -> np.ndarray:
+def rbf_sigma_squared(keys: np.ndarray, tau: float = DEFAULT_TAU, *,
+                      surface: np.ndarray | None = None,
+                      keys_neutral: np.ndarray | None = None) -> np.ndarray:
     """Eq. 5: sigma_m^2(t) from the nearest other key point at time t.
 
     (T, M, 3) -> (T, M).
@@ -88,6 +96,11 @@ def rbf_sigma_squared(keys: np.ndarray, tau: float = DEFAULT_TAU) -> np.ndarray:
         Key points v_m(t).
     tau : float in (0, 1)
         The kernel value at the nearest neighbour.
+    surface : ndarray of shape (M, M), optional
+        Surface distances g_lm between the neutral key points (the geodesic kernel). The
+        distance in Eq. 5 is then g_lm ||v_l(t) - v_m(t)|| / ||v_l(0) - v_m(0)||.
+    keys_neutral : ndarray of shape (M, 3), optional
+        v_m(0); required with ``surface``.
 
     Returns
     -------
@@ -103,6 +116,12 @@ def rbf_sigma_squared(keys: np.ndarray, tau: float = DEFAULT_TAU) -> np.ndarray:
     keys = np.asarray(keys, dtype=np.float64)
     d2 = ((keys[:, :, None, :] - keys[:, None, :, :]) ** 2).sum(-1)  # (T, M, M)
     m = keys.shape[1]
+    if surface is not None:
+        k0 = np.asarray(keys_neutral, dtype=np.float64)
+        e0 = ((k0[:, None, :] - k0[None, :, :]) ** 2).sum(-1)
+        np.fill_diagonal(e0, 1.0)
+        # coincident neutral points give 0 here and are reported below as a coincidence
+        d2 = d2 * (np.asarray(surface, dtype=np.float64) ** 2 / np.maximum(e0, 1e-300))[None]
     d2[:, np.arange(m), np.arange(m)] = np.inf
     nearest = d2.min(axis=2)
     scale = np.sqrt(np.maximum(np.abs(keys).max(), 1.0))
@@ -143,6 +162,7 @@ def rbf_weights(
     tau: float = DEFAULT_TAU,
     kernel: Kernel = "paper",
     regularization: float | None = None,
+    distances: SurfaceDistances | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 4: the key-point weights, per dimension and frame.
 
@@ -154,14 +174,18 @@ def rbf_weights(
         v_m(t).
     tau : float
         Eq. 5's threshold.
-    kernel : {"paper", "euclidean"}
-        Per-dimension Gaussians (Eq. 3 as printed) or Gaussians of the 3-D distance.
+    kernel : {"paper", "euclidean", "geodesic"}
+        Per-dimension Gaussians (Eq. 3 as printed), Gaussians of the 3-D distance, or of the
+        distance along the mesh's surface.
     regularization : float >= 0, optional
         Defaults to ``DEFAULT_REGULARIZATION[kernel]``. 0 solves Eq. 4 exactly and raises
         on a singular system; lambda > 0 solves
         ``(Phi^T Phi + lambda I) w = Phi^T d`` (Phi has a unit diagonal, so lambda is relative):
         a key point's displacement is then matched to within about lambda times the weights,
         and key points whose rows coincide share the mean of their displacements.
+    distances : SurfaceDistances, optional
+        Required for ``kernel="geodesic"``: from
+        :func:`talkface.synthesis.geodesic.surface_distances` for these key points.
 
     Returns
     -------
@@ -172,12 +196,14 @@ def rbf_weights(
     """
     keys_neutral, keys = _check_keys(keys_neutral, keys)
     if kernel not in DEFAULT_REGULARIZATION:
-        raise ParameterError(f"kernel: expected 'paper' or 'euclidean', got {kernel!r}")
+        raise ParameterError(f"kernel: expected 'paper', 'euclidean' or 'geodesic', got "
+                             f"{kernel!r}")
+    surface = _surface(kernel, distances, len(keys_neutral))
     if regularization is None:
         regularization = DEFAULT_REGULARIZATION[kernel]
     if regularization < 0:
         raise ParameterError(f"regularization: expected >= 0, got {regularization}")
-    s = 0.5 / rbf_sigma_squared(keys, tau)  # (T, M)
+    s = 0.5 / rbf_sigma_squared(keys, tau, surface=surface, keys_neutral=keys_neutral)  # (T, M)
     rhs = keys - keys_neutral  # (T, M, 3)
     diff = keys_neutral[:, None, :] - keys_neutral[None, :, :]  # (M, M, 3), l - m
     if kernel == "paper":
@@ -186,10 +212,25 @@ def rbf_weights(
         phi = np.exp(-d2[None] * s[:, None, None, :])  # (T, 3, M, M)
         w = _solve(phi, np.swapaxes(rhs, 1, 2)[..., None], regularization)[..., 0]
     else:
-        d2 = (diff**2).sum(-1)  # (M, M)
+        d2 = (diff**2).sum(-1) if surface is None else surface**2  # (M, M)
         phi = np.exp(-d2[None] * s[:, None, :])  # (T, M, M)
         w = np.swapaxes(_solve(phi, rhs, regularization), 1, 2)
     return w, s
+
+
+def _surface(kernel: str, distances: SurfaceDistances | None, m: int) -> np.ndarray | None:
+    """The key points' surface distances (M, M) for the geodesic kernel, else None."""
+    if kernel != "geodesic":
+        return None
+    if distances is None:
+        raise ParameterError("kernel='geodesic' needs distances=surface_distances(...)")
+    if distances.key_key.shape != (m, m):
+        raise ParameterError(f"distances: computed for {len(distances.key_key)} key points, "
+                             f"got {m}")
+    if not np.isfinite(distances.key_key).all():
+        raise ParameterError("distances: some key points are not connected on the mesh's "
+                             "surface")
+    return distances.key_key
 
 
 def deform(
@@ -200,6 +241,7 @@ def deform(
     tau: float = DEFAULT_TAU,
     kernel: Kernel = "paper",
     regularization: float | None = None,
+    distances: SurfaceDistances | None = None,
 ) -> np.ndarray:
     """Deform a neutral mesh so that it follows the key points (Eq. 3-5).
 
@@ -215,8 +257,9 @@ def deform(
         :func:`talkface.synthesis.mesh.markers_to_keypoints`).
     keys : ndarray of shape (T, M, 3)
         Key points v_m(t).
-    tau, kernel, regularization
-        See :func:`rbf_weights`.
+    tau, kernel, regularization, distances
+        See :func:`rbf_weights`; with the geodesic kernel, ``distances.vertex_key`` must
+        have a row per vertex (``inf`` rows, e.g. parts not joined to the skin, stay put).
 
     Returns
     -------
@@ -233,13 +276,21 @@ def deform(
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise ParameterError(f"vertices: expected shape (V, 3), got {vertices.shape}")
     w, s = rbf_weights(keys_neutral, keys, tau=tau, kernel=kernel,
-                       regularization=regularization)
+                       regularization=regularization, distances=distances)
     keys_neutral = np.asarray(keys_neutral, dtype=np.float64)
     out = np.empty((len(w),) + vertices.shape)
     if kernel == "paper":
         _apply_paper(vertices, keys_neutral, w, s, out)
+        return out
+    if kernel == "euclidean":
+        e = -((vertices[:, None, :] - keys_neutral[None, :, :]) ** 2).sum(-1)  # (V, M)
     else:
-        _apply_euclidean(vertices, keys_neutral, w, s, out)
+        if distances.vertex_key.shape != (len(vertices), len(keys_neutral)):
+            raise ParameterError(f"distances: expected vertex_key of shape "
+                                 f"{(len(vertices), len(keys_neutral))}, got "
+                                 f"{distances.vertex_key.shape}")
+        e = -(distances.vertex_key**2)
+    _apply_radial(vertices, e, w, s, out)
     return out
 
 
@@ -269,10 +320,9 @@ def _apply_paper(p0: np.ndarray, c: np.ndarray, w: np.ndarray, s: np.ndarray,
             out[start:stop, :, k] = disp[:, inv[k], 0] + p0[:, k]
 
 
-def _apply_euclidean(p0: np.ndarray, c: np.ndarray, w: np.ndarray, s: np.ndarray,
-                     out: np.ndarray) -> None:
-    """Eq. 3 with Gaussians of the 3-D distance into ``out`` (T, V, 3)."""
-    e = -((p0[:, None, :] - c[None, :, :]) ** 2).sum(-1)  # (V, M)
+def _apply_radial(p0: np.ndarray, e: np.ndarray, w: np.ndarray, s: np.ndarray,
+                  out: np.ndarray) -> None:
+    """Eq. 3 with Gaussians of a distance into ``out`` (T, V, 3); ``e`` is -d^2, (V, M)."""
     wt = np.swapaxes(w, 1, 2)  # (T, M, 3)
     for start in range(0, len(w), BLOCK_FRAMES):
         stop = min(start + BLOCK_FRAMES, len(w))

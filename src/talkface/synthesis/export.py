@@ -136,8 +136,17 @@ def write_glb(
     sample_rate: float = 30.0,
     variance: float = DEFAULT_VARIANCE,
     max_targets: int = MAX_TARGETS,
+    colours: np.ndarray | None = None,
 ) -> dict:
     """Write the mesh animation as glTF 2.0 binary with PCA morph targets.
+
+    Each principal component is stored as two morph targets, ``pcNN+`` (the component) and
+    ``pcNN-`` (its negative), driven by the positive and the negative part of its weight, so
+    that every weight lies in [0, 1]: Blender clamps shape keys to [0, 1] by default, and its
+    glTF importer widens the range from the first keyframe only (KhronosGroup/glTF-Blender-IO
+    #1364), so signed weights played wrong there by up to 17 mm. The split is exact under the
+    LINEAR interpolation the animation uses (w = w+ - w- at every key, and both interpolate
+    linearly). The animation's last key is at the trajectory's last frame.
 
     Parameters
     ----------
@@ -155,11 +164,16 @@ def write_glb(
         Rate of the weights animation (30 Hz; pass ``rate`` to keep every frame).
     variance, max_targets
         See :func:`pca_morph_targets`.
+    colours : ndarray of shape (V, 3), optional
+        Linear RGB in [0, 1] per vertex (``COLOR_0``; e.g. the face model's parts from
+        :func:`talkface.synthesis.render.vertex_colours`); the material is then white so the
+        colours show as they are. Default: one skin colour.
 
     Returns
     -------
     dict
-        ``{"targets": K, "explained": fraction, "times": (N,) seconds, "weights": (N, K)}``.
+        ``{"components": K, "targets": 2K, "explained": fraction, "times": (N,) seconds,
+        "weights": (N, 2K)}`` (the stored weights, all in [0, 1]).
     """
     import pygltflib as g
 
@@ -170,12 +184,24 @@ def write_glb(
         raise ParameterError(f"rate, sample_rate: expected > 0, got {rate}, {sample_rate}")
     targets, weights, explained = pca_morph_targets(vertices, neutral, variance=variance,
                                                     max_targets=max_targets)
-    k = len(targets)
-    n_out = max(1, math.floor((len(vertices) - 1) * sample_rate / rate + 1e-9) + 1)
+    n_pc = len(targets)
+    last = (len(vertices) - 1) / rate
+    n_out = max(1, math.floor(last * sample_rate + 1e-9) + 1)
     times = np.arange(n_out) / sample_rate
+    if last - times[-1] > 1e-9:  # the trajectory ends between two samples: one key at its end
+        times = np.append(times, last)
     # linear interpolation of the weights at the animation's sample times
     src_t = np.arange(len(vertices)) / rate
-    w_out = np.stack([np.interp(times, src_t, weights[:, j]) for j in range(k)], axis=1)
+    w_pc = np.stack([np.interp(times, src_t, weights[:, j]) for j in range(n_pc)], axis=1)
+    # (pc00+, pc00-, pc01+, ...): targets and the positive / negative parts of the weights
+    targets = np.stack([targets, -targets], axis=1).reshape((2 * n_pc,) + targets.shape[1:])
+    w_out = np.stack([np.maximum(w_pc, 0.0), np.maximum(-w_pc, 0.0)], axis=2).reshape(
+        len(times), 2 * n_pc)
+    k = 2 * n_pc
+    if colours is not None:
+        colours = np.asarray(colours, dtype=np.float64)
+        if colours.shape != neutral.shape:
+            raise ParameterError(f"colours: expected shape {neutral.shape}, got {colours.shape}")
     mm = 1e-3
     base_n = vertex_normals(neutral, faces)
     target_n = vertex_normals(neutral[None] + targets, faces) - base_n
@@ -214,9 +240,12 @@ def write_glb(
     t_acc = add(times.astype(f32), g.SCALAR, g.FLOAT, None, minmax=True)
     w_acc = add(w_out.astype(f32).ravel(), g.SCALAR, g.FLOAT, None)
 
-    prim = g.Primitive(attributes=g.Attributes(POSITION=pos, NORMAL=nrm), indices=idx,
-                       targets=morph, material=0)
-    names = [f"pc{j:02d}" for j in range(k)]
+    attrs = g.Attributes(POSITION=pos, NORMAL=nrm)
+    if colours is not None:
+        attrs.COLOR_0 = add(np.clip(colours, 0, 1).astype(f32), g.VEC3, g.FLOAT, g.ARRAY_BUFFER)
+    prim = g.Primitive(attributes=attrs, indices=idx, targets=morph, material=0)
+    names = [f"pc{j // 2:02d}{'+-'[j % 2]}" for j in range(k)]
+    base_colour = [1.0, 1.0, 1.0, 1.0] if colours is not None else [0.86, 0.67, 0.56, 1.0]
     doc = g.GLTF2(
         asset=g.Asset(version="2.0", generator="talkface"),
         scene=0,
@@ -225,7 +254,7 @@ def write_glb(
         meshes=[g.Mesh(primitives=[prim], weights=[0.0] * k, name="face",
                        extras={"targetNames": names})],
         materials=[g.Material(name="skin", pbrMetallicRoughness=g.PbrMetallicRoughness(
-            baseColorFactor=[0.86, 0.67, 0.56, 1.0], metallicFactor=0.0,
+            baseColorFactor=base_colour, metallicFactor=0.0,
             roughnessFactor=0.6), doubleSided=True)],
         animations=[g.Animation(name="speech", samplers=[g.AnimationSampler(
             input=t_acc, output=w_acc, interpolation="LINEAR")], channels=[g.AnimationChannel(
@@ -238,6 +267,7 @@ def write_glb(
     path = Path(path)
     with atomic_output(path, suffix=".glb") as tmp:
         doc.save_binary(str(tmp))
-    log.info("wrote %s: %d morph targets (%.4f of the motion), %d weight samples",
-             path, k, explained, n_out)
-    return {"targets": k, "explained": explained, "times": times, "weights": w_out}
+    log.info("wrote %s: %d morph targets (%d components, %.4f of the motion), %d weight "
+             "samples", path, k, n_pc, explained, len(times))
+    return {"components": n_pc, "targets": k, "explained": explained, "times": times,
+            "weights": w_out}

@@ -17,6 +17,9 @@ load_face_rig            read ``markers.json`` (the built-in one by default)
 vertex_normals           area-weighted unit normals of one mesh (V, 3) or many (T, V, 3)
 fit_similarity           least-squares scale, rotation and translation (Umeyama)
 markers_to_keypoints     corpus markers (T, M, 3) -> key points v_m(0), v_m(t) in mesh space
+rigid_fits               per-frame least-squares rotation and translation (Kabsch)
+deform_face              key points -> the whole face (T, V, 3): skin by RBF, jaw parts rigid
+skin_distances           surface distances from the skin's vertices to a rig's key points
 """
 
 from __future__ import annotations
@@ -30,10 +33,20 @@ from scipy.sparse import coo_matrix
 
 from talkface.errors import DataError, ParameterError
 from talkface.io import load_artifact
+from talkface.synthesis.geodesic import SurfaceDistances, surface_distances
 
 FACE_DIR = Path(__file__).resolve().parents[3] / "data" / "face"
 MESH_KIND = "face-mesh"
-MESH_VERSION = 1
+MESH_VERSION = 2
+#: versions this talkface reads (1 has the skin only, every vertex part 0)
+MESH_VERSIONS = (1, 2)
+#: ``FaceMesh.part`` values (``tools/face_mesh/extract.py`` writes them)
+SKIN, MOUTH_CAVITY, UPPER_TEETH, LOWER_TEETH, TONGUE, EYES = range(6)
+PART_NAMES = ("skin", "mouth-cavity", "upper-teeth", "lower-teeth", "tongue", "eyes")
+#: the parts carried by the jaw (rigidly); the other inner parts sit in the skull
+JAW_PARTS = (LOWER_TEETH, TONGUE)
+#: markers whose motion is the jaw's, if the rig does not name its own ("jaw" in markers.json)
+DEFAULT_JAW_MARKERS = ("CH", "JWL", "JWR", "MLS")
 RIG_FORMAT = "talkface-face-markers"
 RIG_VERSION = 1
 
@@ -50,11 +63,21 @@ class FaceMesh:
         Counter-clockwise seen from outside.
     normals : ndarray of shape (V, 3), float64
         Unit vertex normals of the neutral mesh.
+    part : ndarray of shape (V,), int8
+        What each vertex belongs to: ``SKIN``, ``MOUTH_CAVITY`` (skin inside the mouth),
+        ``UPPER_TEETH``, ``LOWER_TEETH``, ``TONGUE`` or ``EYES``. The skin (both skin values)
+        is one connected surface that the RBF moves; the other parts share no vertex with it.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     normals: np.ndarray
+    part: np.ndarray
+
+    @property
+    def skin(self) -> np.ndarray:
+        """Boolean (V,): the vertices the RBF deformation moves."""
+        return self.part <= MOUTH_CAVITY
 
 
 @dataclass(frozen=True)
@@ -81,6 +104,7 @@ class FaceRig:
     scale: float
     rotation: np.ndarray
     translation: np.ndarray
+    jaw: tuple[str, ...] = DEFAULT_JAW_MARKERS
 
     def select(self, labels: list[str] | tuple[str, ...]) -> FaceRig:
         """The rig restricted to ``labels`` in that order (any subset of the names)."""
@@ -91,7 +115,7 @@ class FaceRig:
             )
         idx = [self.names.index(lb) for lb in labels]
         return FaceRig(tuple(labels), self.triangles[idx], self.weights[idx], self.scale,
-                       self.rotation, self.translation)
+                       self.rotation, self.translation, self.jaw)
 
     def keypoints(self, vertices: np.ndarray) -> np.ndarray:
         """Key-point positions on a mesh: (..., V, 3) -> (..., M, 3)."""
@@ -116,7 +140,7 @@ def load_face_mesh(path: str | Path | None = None) -> FaceMesh:
         Missing, corrupted, or of another format version.
     """
     path = Path(path) if path is not None else FACE_DIR / "face_mesh.npz"
-    arrays, _ = load_artifact(path, kind=MESH_KIND, versions=MESH_VERSION)
+    arrays, _ = load_artifact(path, kind=MESH_KIND, versions=MESH_VERSIONS)
     vertices = arrays["vertices"].astype(np.float64)
     faces = arrays["faces"].astype(np.int32)
     if faces.min() < 0 or faces.max() >= len(vertices):
@@ -124,7 +148,11 @@ def load_face_mesh(path: str | Path | None = None) -> FaceMesh:
     normals = arrays.get("normals")
     if normals is None:
         normals = vertex_normals(vertices, faces)
-    return FaceMesh(vertices, faces, normals.astype(np.float64))
+    part = arrays.get("part")
+    part = np.zeros(len(vertices), np.int8) if part is None else part.astype(np.int8)
+    if part.shape != (len(vertices),) or part.min() < 0 or part.max() >= len(PART_NAMES):
+        raise DataError(path, f"part: expected one value in 0..{len(PART_NAMES) - 1} per vertex")
+    return FaceMesh(vertices, faces, normals.astype(np.float64), part)
 
 
 def load_face_rig(path: str | Path | None = None, n_vertices: int | None = None) -> FaceRig:
@@ -160,9 +188,10 @@ def load_face_rig(path: str | Path | None = None, n_vertices: int | None = None)
     if not np.allclose(weights.sum(axis=1), 1.0, atol=1e-9):
         raise DataError(path, "barycentric weights must sum to 1")
     reg = doc["registration"]
+    jaw = tuple(doc.get("jaw", DEFAULT_JAW_MARKERS))
     return FaceRig(tuple(names), triangles, weights, float(reg["scale"]),
                    np.asarray(reg["rotation"], dtype=np.float64),
-                   np.asarray(reg["translation"], dtype=np.float64))
+                   np.asarray(reg["translation"], dtype=np.float64), jaw)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -258,3 +287,85 @@ def markers_to_keypoints(
     keys0 = sub.keypoints(mesh.vertices)
     disp = (markers - neutral) @ (sub.scale * sub.rotation).T
     return keys0, keys0 + disp
+
+
+def rigid_fits(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares proper rotations and translations ``dst[t] ~ R[t] src + c[t]``.
+
+    (J, 3), (T, J, 3) -> R (T, 3, 3), c (T, 3). With fewer than three points (or collinear
+    ones) the rotation is the identity and only the mean displacement is kept.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(1)  # (3,), (T, 3)
+    n_t = len(dst)
+    rot = np.broadcast_to(np.eye(3), (n_t, 3, 3)).copy()
+    a = src - mu_s
+    if len(src) >= 3 and np.linalg.matrix_rank(a, tol=1e-6 * max(np.abs(a).max(), 1.0)) >= 2:
+        cov = np.einsum("tjd,je->tde", dst - mu_d[:, None], a)  # (T, 3, 3)
+        u, _, vt = np.linalg.svd(cov)
+        d = np.ones((n_t, 3))
+        d[:, 2] = np.sign(np.linalg.det(u @ vt))  # no reflections
+        rot = u @ (d[:, :, None] * vt)
+    return rot, mu_d - np.einsum("tde,e->td", rot, mu_s)
+
+
+def deform_face(
+    mesh: FaceMesh,
+    rig: FaceRig,
+    keys_neutral: np.ndarray,
+    keys: np.ndarray,
+    *,
+    kernel: str = "geodesic",
+    tau: float | None = None,
+    distances=None,
+) -> np.ndarray:
+    """Move the whole face model with the key points: (T, M, 3) -> (T, V, 3) mm.
+
+    The skin (``mesh.skin``) follows the RBF deformation of Sec. 2.4
+    (:func:`talkface.synthesis.deform.deform`; the geodesic kernel by default, so that the
+    lips part). The lower teeth and the tongue follow the jaw rigidly: the per-frame rigid fit
+    of the key points named in ``rig.jaw`` (the mean displacement if fewer than three are
+    present, nothing if none). The upper teeth and the eyes stay where they are: they sit in
+    the skull, which is the head frame.
+
+    Parameters
+    ----------
+    mesh : FaceMesh
+    rig : FaceRig
+        Restricted to the key points, in their order (``rig.select(labels)``).
+    keys_neutral : ndarray of shape (M, 3)
+    keys : ndarray of shape (T, M, 3)
+        From :func:`markers_to_keypoints`.
+    kernel : {"geodesic", "euclidean", "paper"}
+    tau : float, optional
+        Eq. 5's threshold (default ``talkface.synthesis.deform.DEFAULT_TAU``).
+    distances : SurfaceDistances, optional
+        Surface distances of the skin vertices to these key points, if already computed.
+    """
+    from talkface.synthesis.deform import DEFAULT_TAU, deform
+
+    keys = np.asarray(keys, dtype=np.float64)
+    if len(rig.names) != len(keys_neutral):
+        raise ParameterError(f"rig: {len(rig.names)} key points, keys_neutral has "
+                             f"{len(keys_neutral)}")
+    skin = np.flatnonzero(mesh.skin)
+    if kernel == "geodesic" and distances is None:
+        distances = skin_distances(mesh, rig)
+    out = np.broadcast_to(mesh.vertices, (len(keys),) + mesh.vertices.shape).copy()
+    out[:, skin] = deform(mesh.vertices[skin], keys_neutral, keys,
+                          tau=DEFAULT_TAU if tau is None else tau, kernel=kernel,
+                          distances=distances)
+    jaw_parts = np.flatnonzero(np.isin(mesh.part, JAW_PARTS))
+    jaw = [i for i, n in enumerate(rig.names) if n in rig.jaw]
+    if jaw_parts.size and jaw:
+        rot, shift = rigid_fits(np.asarray(keys_neutral)[jaw], keys[:, jaw])
+        out[:, jaw_parts] = (np.einsum("tde,ve->tvd", rot, mesh.vertices[jaw_parts])
+                             + shift[:, None, :])
+    return out
+
+
+def skin_distances(mesh: FaceMesh, rig: FaceRig) -> SurfaceDistances:
+    """Surface distances from the skin's vertices (in order) to the rig's key points."""
+    d = surface_distances(mesh.vertices, mesh.faces, rig.triangles, rig.weights)
+    return SurfaceDistances(d.vertex_key[mesh.skin], d.key_key)

@@ -20,6 +20,7 @@ yuv420p, AAC 160 kb/s) writing a temporary file that is renamed on success.
 Public API
 ----------
 Renderer          an offscreen renderer for one face topology: ``render(vertices) -> (H, W, 3)``
+vertex_colours    per-vertex colours of the face model's parts (for exports)
 render_png        one mesh to a PNG file
 video_frame_indices  which 120 Hz samples the 30 fps frames show
 write_mp4         frames (N, H, W, 3) or an iterable + speech -> MP4
@@ -50,6 +51,14 @@ DEFAULT_FPS = 30.0
 MARKER_RATE = 120.0
 SKIN = (0.86, 0.67, 0.56)
 INSIDE = (0.35, 0.08, 0.08)
+#: colour per ``FaceMesh.part``: skin, mouth cavity, upper teeth, lower teeth, tongue, eyes
+#: (the eyes' iris and pupil are drawn by the fragment shader from the eye direction)
+PART_COLOURS = np.array([SKIN, (0.42, 0.12, 0.12), (0.92, 0.90, 0.83), (0.92, 0.90, 0.83),
+                         (0.72, 0.33, 0.33), (0.94, 0.94, 0.92)])
+EYE_PART = 5
+IRIS = (0.30, 0.20, 0.12)
+#: iris and pupil radii as the angle (radians) from the eye's forward axis
+IRIS_ANGLE, PUPIL_ANGLE = 0.42, 0.17
 BACKGROUND = (0.16, 0.17, 0.20)
 MARKER_COLOUR = (0.1, 0.45, 1.0)
 FOV_DEG = 20.0
@@ -61,11 +70,17 @@ uniform mat4 model_view;
 uniform float point_size;
 in vec3 in_pos;
 in vec3 in_normal;
+in vec3 in_colour;
+in vec4 in_eye;
 out vec3 v_normal;
 out vec3 v_pos;
+out vec3 v_colour;
+out vec4 v_eye;
 void main() {
     vec4 p = model_view * vec4(in_pos, 1.0);
     v_pos = p.xyz;
+    v_colour = in_colour;
+    v_eye = in_eye;
     v_normal = mat3(model_view) * in_normal;
     gl_Position = mvp * vec4(in_pos, 1.0);
     gl_PointSize = point_size;
@@ -74,17 +89,25 @@ void main() {
 
 _FRAGMENT_SHADER = """
 #version 330
-uniform vec3 skin;
 uniform vec3 inside;
 uniform vec3 flat_colour;
 uniform bool use_flat;
+uniform vec3 iris;
+uniform vec2 eye_angles;
 in vec3 v_normal;
 in vec3 v_pos;
+in vec3 v_colour;
+in vec4 v_eye;
 out vec4 f_colour;
 void main() {
     if (use_flat) { f_colour = vec4(flat_colour, 1.0); return; }
     vec3 n = normalize(v_normal);
-    vec3 base = skin;
+    vec3 base = v_colour;
+    if (v_eye.w > 0.5) {  // an eyeball: iris and pupil around its forward axis
+        float a = acos(clamp(normalize(v_eye.xyz).z, -1.0, 1.0));
+        if (a < eye_angles.y) base = vec3(0.03);
+        else if (a < eye_angles.x) base = iris;
+    }
     if (!gl_FrontFacing) { n = -n; base = inside; }
     vec3 view = normalize(-v_pos);
     vec3 key = normalize(vec3(-0.45, 0.55, 0.70));
@@ -145,6 +168,9 @@ class Renderer:
         Image size in pixels (512 x 512 by default).
     backend : {"auto", "egl", "matplotlib"}
         "auto" tries moderngl + EGL and falls back to matplotlib with a warning.
+    part : ndarray of shape (V,), optional
+        ``FaceMesh.part``: colours the mouth cavity, teeth, tongue and eyes, and frames the
+        camera on the skin alone. Default: all skin.
     samples : int
         Multisample anti-aliasing (EGL only; 0 disables).
 
@@ -155,14 +181,22 @@ class Renderer:
     """
 
     def __init__(self, faces: np.ndarray, neutral: np.ndarray, *, width: int = DEFAULT_SIZE,
-                 height: int = DEFAULT_SIZE, backend: str = "auto", samples: int = 4) -> None:
+                 height: int = DEFAULT_SIZE, backend: str = "auto", samples: int = 4,
+                 part: np.ndarray | None = None) -> None:
         if width < 16 or height < 16:
             raise ParameterError(f"width, height: expected >= 16 pixels, got {width}x{height}")
         if backend not in ("auto", "egl", "matplotlib"):
             raise ParameterError(f"backend: expected auto, egl or matplotlib, got {backend!r}")
         self.faces = np.ascontiguousarray(faces, dtype=np.int32)
         self.width, self.height = int(width), int(height)
-        self.view, self.proj = camera_matrices(np.asarray(neutral, float), width, height)
+        neutral = np.asarray(neutral, float)
+        part = np.zeros(len(neutral), np.int8) if part is None else np.asarray(part)
+        if part.shape != (len(neutral),):
+            raise ParameterError(f"part: expected shape ({len(neutral)},), got {part.shape}")
+        self.colours = PART_COLOURS[part] * _mouth_shadow(neutral, part)[:, None]
+        self.eye = _eye_directions(neutral, part)
+        self._baked = vertex_colours(neutral, part)
+        self.view, self.proj = camera_matrices(neutral[part <= 1], width, height)
         self._ctx = None
         self.backend = "matplotlib"
         if backend in ("auto", "egl"):
@@ -182,13 +216,17 @@ class Renderer:
         self._prog = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
         self._prog["mvp"].write((self.proj @ self.view).T.astype("f4").tobytes())
         self._prog["model_view"].write(self.view.T.astype("f4").tobytes())
-        self._prog["skin"].value = SKIN
         self._prog["inside"].value = INSIDE
-        n_v = int(self.faces.max()) + 1
+        self._prog["iris"].value = IRIS
+        self._prog["eye_angles"].value = (IRIS_ANGLE, PUPIL_ANGLE)
+        n_v = len(self.colours)
         self._vbo = ctx.buffer(reserve=n_v * 24)
+        self._cbo = ctx.buffer(np.hstack([self.colours, self.eye]).astype("f4").tobytes())
         self._ibo = ctx.buffer(self.faces.tobytes())
-        self._vao = ctx.vertex_array(self._prog, [(self._vbo, "3f 3f", "in_pos", "in_normal")],
-                                     index_buffer=self._ibo)
+        self._vao = ctx.vertex_array(
+            self._prog, [(self._vbo, "3f 3f", "in_pos", "in_normal"),
+                         (self._cbo, "3f 4f", "in_colour", "in_eye")],
+            index_buffer=self._ibo)
         self._pbo = ctx.buffer(reserve=1)
         self._pvao = None
         size = (self.width, self.height)
@@ -234,7 +272,7 @@ class Renderer:
             normals = vertex_normals(vertices, self.faces)
         if self.backend == "matplotlib":
             return _render_matplotlib(vertices, normals, self.faces, self.view, self.proj,
-                                      self.width, self.height, points)
+                                      self.width, self.height, points, self._baked)
         import moderngl
 
         ctx = self._ctx
@@ -264,8 +302,10 @@ class Renderer:
         if self._pbo.size != data.nbytes:
             self._pbo.release()
             self._pbo = self._ctx.buffer(reserve=data.nbytes)
+            self._pcbo = self._ctx.buffer(np.zeros((len(data), 7), "f4").tobytes())
             self._pvao = self._ctx.vertex_array(
-                self._prog, [(self._pbo, "3f 3f", "in_pos", "in_normal")])
+                self._prog, [(self._pbo, "3f 3f", "in_pos", "in_normal"),
+                             (self._pcbo, "3f 4f", "in_colour", "in_eye")])
         self._pbo.write(data.tobytes())
         self._prog["use_flat"].value = True
         self._prog["flat_colour"].value = MARKER_COLOUR
@@ -273,7 +313,48 @@ class Renderer:
         self._pvao.render(moderngl.POINTS)
 
 
-def _render_matplotlib(vertices, normals, faces, view, proj, width, height, points=None):
+def vertex_colours(neutral: np.ndarray, part: np.ndarray | None = None) -> np.ndarray:
+    """Per-vertex linear RGB (V, 3) of the face model for tools that take vertex colours
+    (the glTF export, the matplotlib fallback): the part colours, the mouth's shadow, and the
+    iris and pupil painted on the eyeball vertices (the EGL renderer draws those per pixel)."""
+    neutral = np.asarray(neutral, dtype=np.float64)
+    part = np.zeros(len(neutral), np.int8) if part is None else np.asarray(part)
+    out = PART_COLOURS[part] * _mouth_shadow(neutral, part)[:, None]
+    eye = _eye_directions(neutral, part)
+    on = eye[:, 3] > 0.5
+    angle = np.arccos(np.clip(eye[on, 2], -1.0, 1.0))
+    out[on] = np.where((angle < PUPIL_ANGLE)[:, None], 0.03,
+                       np.where((angle < IRIS_ANGLE)[:, None], IRIS, out[on]))
+    return out
+
+
+def _mouth_shadow(neutral: np.ndarray, part: np.ndarray) -> np.ndarray:
+    """(V,) a darkening of the mouth's inside with depth behind the front of the teeth, a
+    cheap stand-in for the shadow the lips cast (lit like the outer skin, the inside of an
+    open mouth looks lit from within): 1 at the front teeth, 0.25 from 20 mm further back."""
+    out = np.ones(len(neutral))
+    inner = (part >= 1) & (part <= 4)
+    if inner.any():
+        front = neutral[part == 2, 2].max() if (part == 2).any() else neutral[inner, 2].max()
+        out[inner] = np.clip(1.0 - (front - neutral[inner, 2]) / 20.0 * 0.75, 0.25, 1.0)
+    return out
+
+
+def _eye_directions(neutral: np.ndarray, part: np.ndarray) -> np.ndarray:
+    """(V, 4): for eyeball vertices the unit direction from their eyeball's centre and 1,
+    else zeros. The eyeballs are told apart by the side of the face (x > 0 is the left)."""
+    out = np.zeros((len(neutral), 4))
+    for side in (neutral[:, 0] > 0, neutral[:, 0] <= 0):
+        eye = (part == EYE_PART) & side
+        if eye.any():
+            d = neutral[eye] - neutral[eye].mean(0)
+            out[eye, :3] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+            out[eye, 3] = 1.0
+    return out
+
+
+def _render_matplotlib(vertices, normals, faces, view, proj, width, height, points=None,
+                       colours=None):
     """Fallback: project with the same camera and draw Gouraud-shaded triangles, far to near."""
     import matplotlib
 
@@ -289,9 +370,6 @@ def _render_matplotlib(vertices, normals, faces, view, proj, width, height, poin
     key = np.array([-0.45, 0.55, 0.70])
     key /= np.linalg.norm(key)
     shade = np.clip(0.18 + 0.75 * np.clip(n_eye @ key, 0, None), 0, 1)
-    from matplotlib.colors import LinearSegmentedColormap
-
-    skin_map = LinearSegmentedColormap.from_list("skin", [(0, 0, 0), SKIN])
     fig = Figure(figsize=(width / 100, height / 100), dpi=100)
     canvas = FigureCanvasAgg(fig)
     ax = fig.add_axes((0, 0, 1, 1))
@@ -305,9 +383,13 @@ def _render_matplotlib(vertices, normals, faces, view, proj, width, height, poin
     front = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0  # counter-clockwise on screen
     order = np.argsort(tri_eye_z)
     f = faces[order[front[order]]]
-    # triangles are drawn in the order given: far to near is a painter's algorithm
-    ax.tripcolor(ndc[:, 0], ndc[:, 1], shade, triangles=f, shading="gouraud", cmap=skin_map,
-                 vmin=0, vmax=1)
+    # triangles are drawn in the order given: far to near is a painter's algorithm; one
+    # colour per triangle (its corners' mean), shaded flat by its corners' mean light
+    if colours is None:
+        colours = np.broadcast_to(np.asarray(SKIN), (len(vertices), 3))
+    rgb = np.clip(colours[f].mean(1) * shade[f].mean(1)[:, None], 0, 1)
+    ax.tripcolor(ndc[:, 0], ndc[:, 1], triangles=f, facecolors=np.arange(len(f), dtype=float),
+                 cmap=_listed(rgb), vmin=-0.5, vmax=len(f) - 0.5, shading="flat")
     if points is not None and len(points):
         ph = np.hstack([points, np.ones((len(points), 1))]) @ (proj @ view).T
         ax.plot(ph[:, 0] / ph[:, 3], ph[:, 1] / ph[:, 3], "o", color=MARKER_COLOUR, ms=3)
@@ -315,18 +397,25 @@ def _render_matplotlib(vertices, normals, faces, view, proj, width, height, poin
     return np.asarray(canvas.buffer_rgba())[:, :, :3].copy()
 
 
+def _listed(rgb: np.ndarray):
+    from matplotlib.colors import ListedColormap
+
+    return ListedColormap(rgb)
+
+
 def render_png(mesh_vertices: np.ndarray, faces: np.ndarray, path: str | Path, *,
                neutral: np.ndarray | None = None, size: int = DEFAULT_SIZE,
-               points: np.ndarray | None = None, backend: str = "auto") -> Path:
+               points: np.ndarray | None = None, backend: str = "auto",
+               part: np.ndarray | None = None) -> Path:
     """Render one mesh (V, 3) to a PNG file (written atomically).
 
     ``neutral`` (V, 3) frames the camera (default: the mesh itself), so frames of one
-    animation rendered one by one share a view.
+    animation rendered one by one share a view; ``part`` as in :class:`Renderer`.
     """
     from matplotlib.image import imsave
 
     with Renderer(faces, mesh_vertices if neutral is None else neutral, width=size,
-                  height=size, backend=backend) as r:
+                  height=size, backend=backend, part=part) as r:
         image = r.render(mesh_vertices, points=points)
     path = Path(path)
     with atomic_output(path, suffix=".png") as tmp:
@@ -450,6 +539,7 @@ def render_video(
     compare_points: np.ndarray | None = None,
     duration: float | None = None,
     backend: str = "auto",
+    part: np.ndarray | None = None,
 ) -> Path:
     """Render a mesh trajectory into an MP4 with the speech.
 
@@ -475,6 +565,8 @@ def render_video(
         Dots drawn over the left / right face (key points, recorded markers).
     duration : float, optional
         Video duration in seconds; default: the speech's, else T / rate.
+    part : ndarray of shape (V,), optional
+        ``FaceMesh.part`` (see :class:`Renderer`).
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     if vertices.ndim != 3 or vertices.shape[2] != 3:
@@ -490,7 +582,7 @@ def render_video(
                                  f"{compare.shape}")
         cidx = np.minimum(idx, len(compare) - 1)
     normals = vertex_normals(vertices[idx], faces)
-    with Renderer(faces, neutral, width=size, height=size, backend=backend) as r:
+    with Renderer(faces, neutral, width=size, height=size, backend=backend, part=part) as r:
         def frames() -> Iterator[np.ndarray]:
             for n, i in enumerate(idx):
                 img = r.render(vertices[i], normals[n],
