@@ -75,6 +75,29 @@ def test_animate_writes_video_markers_and_glb(tmp_path, model_dir, held_out):
     assert len(scene.geometry) == 1
 
 
+def test_speech_without_labels_is_recognised(tmp_path, model_dir, held_out):
+    from talkface.corpus.formats import read_c3d
+
+    audio, labels, _ = held_out
+    alone = tmp_path / audio.name
+    shutil.copy(audio, alone)  # no label file beside it
+    r = run("animate", alone, "--model", model_dir, "--markers", tmp_path / "rec.c3d")
+    assert r.returncode == 0, r.stderr
+    assert "recognised from the audio" in r.stdout
+    r2 = run("animate", audio, "--model", model_dir, "--markers", tmp_path / "lab.c3d")
+    assert r2.returncode == 0 and f"from {labels}" in r2.stdout
+    rec, lab = read_c3d(tmp_path / "rec.c3d").points, read_c3d(tmp_path / "lab.c3d").points
+    assert rec.shape == lab.shape
+    # recognised phones give a different, but closely related, face
+    assert not np.array_equal(rec, lab)
+    motion_rec, motion_lab = (rec - rec.mean(0)).ravel(), (lab - lab.mean(0)).ravel()
+    assert np.corrcoef(motion_rec, motion_lab)[0, 1] > 0.8  # 0.92 on utt0313
+    r3 = run("animate", audio, "--model", model_dir, "--recognize", "--markers",
+             tmp_path / "rec2.c3d")
+    assert r3.returncode == 0 and "recognised from the audio" in r3.stdout
+    np.testing.assert_array_equal(read_c3d(tmp_path / "rec2.c3d").points, rec)
+
+
 def test_unknown_phone_labels_are_listed(tmp_path, model_dir, held_out, realdata_dir):
     audio = realdata_dir / "speech" / "bobby.wav"
     r = run("animate", audio, "--model", model_dir, "--labels",

@@ -73,6 +73,10 @@ def test_save_load_roundtrip_and_tamper(trained, tmp_path):
     a = synthesize(model, test.lpcc, test.lsp, test.phones)
     b = synthesize(back, test.lpcc, test.lsp, test.phones)
     np.testing.assert_array_equal(a.markers, b.markers)
+    # the phone bigram of the training labels travels with the model
+    assert back.bigram is not None and back.bigram.phones == model.bigram.phones
+    np.testing.assert_array_equal(back.bigram.counts, model.bigram.counts)
+    assert back.bigram.counts.sum() > 0
     model.save(tmp_path / "m")  # overwriting an existing model folder works
     # a changed byte in a component
     raw = bytearray((tmp_path / "m" / "optical.npz").read_bytes())
@@ -89,6 +93,12 @@ def test_save_load_roundtrip_and_tamper(trained, tmp_path):
         TalkingFaceModel.load(tmp_path / "v")
     with pytest.raises(ModelFormatError, match="no model.json"):
         TalkingFaceModel.load(tmp_path)
+    # a bigram that does not fit the model's phones
+    doc["version"] = json.loads((tmp_path / "m" / "model.json").read_text())["version"]
+    doc["phone_bigram"]["phones"] = doc["phone_bigram"]["phones"][:-1]
+    (tmp_path / "v" / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelFormatError, match="phone_bigram"):
+        TalkingFaceModel.load(tmp_path / "v")
 
 
 def test_unknown_phone_is_a_clear_error(trained):

@@ -222,13 +222,15 @@ def cmd_animate(args: argparse.Namespace) -> int:
     res = animate_file(
         model, args.speech, labels_path=args.labels, video=args.output, markers_c3d=args.markers,
         markers_csv=args.csv, glb=args.glb, compare_c3d=args.compare, method=method,
-        trajectory=trajectory, size=args.size,
+        trajectory=trajectory, size=args.size, recognize=args.recognize,
         phone_map=read_phone_map(args.phone_map) if args.phone_map else None)
     for w in res.warnings:
         print(f"talkface: warning: {w}", file=sys.stderr)
     T = len(res.markers)
-    print(f"{args.speech}: {T} frames ({T / 120:.2f} s), {len(res.segments)} phones, "
-          f"{len(res.labels)} markers; wrote {', '.join(map(str, res.outputs))}")
+    source = ("recognised from the audio" if res.labels_from == "recognised"
+              else f"from {res.labels_from}")
+    print(f"{args.speech}: {T} frames ({T / 120:.2f} s), {len(res.segments)} phones "
+          f"({source}), {len(res.labels)} markers; wrote {', '.join(map(str, res.outputs))}")
     return 0
 
 
@@ -391,7 +393,9 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("speech", type=Path, help="WAV or FLAC, any rate (stereo is mixed down)")
     an.add_argument("--model", type=Path, required=True, help="a folder from talkface train")
     an.add_argument("--labels", type=Path, help="phone labels (.TextGrid or .lab); default: "
-                    "beside the speech file")
+                    "beside the speech file, else recognised from the audio")
+    an.add_argument("--recognize", action="store_true",
+                    help="recognise the phones from the audio even if labels exist")
     an.add_argument("-o", "--output", type=Path, help="the MP4 to write")
     an.add_argument("--markers", type=Path, help="also write the markers as C3D")
     an.add_argument("--csv", type=Path, help="also write the markers as CSV")

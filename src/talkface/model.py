@@ -4,8 +4,11 @@
 and neutral face, what was trained on, the SHA-256 of each component) and the components as
 talkface artefacts (npz + versioned JSON header, no pickle): ``dbn.npz`` (the phone DBN set),
 ``optical.npz`` (W_lms and the PCA of its residual) and ``baseline.npz`` (the per-phone
-regression). Loading checks every version and checksum: a changed byte in any file, or a
-component swapped in from another model, is a :class:`ModelFormatError`.
+regression). ``model.json`` also carries the phone bigram counts of the training labels
+(``phone_bigram``), which the phone recogniser uses when speech comes without labels (models
+written before it was added load without one and recognise with a uniform phone loop).
+Loading checks every version and checksum: a changed byte in any file, or a component
+swapped in from another model, is a :class:`ModelFormatError`.
 
 Public API
 ----------
@@ -30,6 +33,7 @@ import numpy as np
 
 from talkface import __version__
 from talkface.dbn import BackoffWarning, DBNConfig, PhoneDBNSet, fit_dbn, load_model
+from talkface.dbn.recognition import PhoneBigram
 from talkface.errors import DataError, ModelFormatError, ParameterError
 from talkface.features.optical import OpticalTransform
 from talkface.synthesis import inversion
@@ -54,6 +58,7 @@ class TalkingFaceModel:
     neutral: np.ndarray  # (M', 3) mm
     visual_deltas: bool = False
     meta: dict[str, Any] = field(default_factory=dict)
+    bigram: PhoneBigram | None = None
 
     @property
     def phones(self) -> tuple[str, ...]:
@@ -73,6 +78,7 @@ class TalkingFaceModel:
                 "format": MODEL_FORMAT, "version": MODEL_VERSION, "talkface_version": __version__,
                 "labels": list(self.labels), "neutral_mm": np.asarray(self.neutral).tolist(),
                 "visual_deltas": bool(self.visual_deltas), "meta": self.meta,
+                "phone_bigram": None if self.bigram is None else self.bigram.to_dict(),
                 "sha256": {n: _sha256(tmp / n) for n in ("dbn.npz", "optical.npz",
                                                         "baseline.npz")},
             }
@@ -120,8 +126,16 @@ class TalkingFaceModel:
         labels = list(doc["labels"])
         if neutral.shape != (len(labels), 3) or transform.components_.shape[1] != 3 * len(labels):
             raise ModelFormatError(path, "marker labels, neutral face and transform disagree")
+        bigram = None
+        if doc.get("phone_bigram") is not None:
+            try:
+                bigram = PhoneBigram.from_dict(doc["phone_bigram"])
+            except (KeyError, TypeError, ValueError, ParameterError) as exc:
+                raise ModelFormatError(doc_path, f"phone_bigram: {exc}") from None
+            if set(bigram.phones) != set(dbn.phones):
+                raise ModelFormatError(doc_path, "phone_bigram: not the DBN set's phones")
         return cls(dbn, transform, baseline, labels, neutral, bool(doc["visual_deltas"]),
-                   dict(doc.get("meta", {})))
+                   dict(doc.get("meta", {})), bigram)
 
 
 def _sha256(p: Path) -> str:
@@ -188,8 +202,9 @@ def train_model(
             "n_frames": int(sum(f.n_frames for f in features)),
             "lms_seconds": lms_seconds, "n_components": transform.n_components,
             "explained_variance_lms": transform.explained_variance_lms}
+    bigram = PhoneBigram.from_sequences(dbn.phones, [[p for p, _, _ in s] for s in segs])
     return TalkingFaceModel(dbn, transform, baseline, labels, np.asarray(neutral), visual_deltas,
-                            meta)
+                            meta, bigram)
 
 
 @dataclass

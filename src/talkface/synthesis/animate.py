@@ -1,6 +1,8 @@
 """Speech in, talking face out: the whole synthesis chain for one utterance.
 
-audio -> LPCC/LSP (120 Hz) -> audio-only DBN decoding with the utterance's phone labels ->
+audio -> LPCC/LSP (120 Hz) -> audio-only DBN decoding with the utterance's phone labels (from
+a label file, or recognised from the audio by the phone loop of
+:mod:`talkface.dbn.recognition` when there is none) ->
 trajectory -> Eq. 2 -> markers -> RBF deformation of the face mesh (surface-distance kernel,
 so the lips part; teeth and tongue ride on the jaw) -> MP4 with the speech;
 optionally markers as C3D / CSV and the mesh animation as glTF (.glb).
@@ -34,6 +36,7 @@ class AnimateResult:
     segments: list[tuple[str, int, int]]
     warnings: list[str] = field(default_factory=list)
     outputs: list[Path] = field(default_factory=list)
+    labels_from: str = ""          # the label file, or "recognised"
 
 
 def phones_from_labels(path: str | Path, model_phones, *, n_frames: int, duration: float,
@@ -81,6 +84,17 @@ def read_phone_map(path: str | Path) -> dict[str, str]:
     return out
 
 
+def recognise(model, lpcc: np.ndarray) -> list[tuple[str, int, int]]:
+    """Phone segments of an utterance from its audio alone (the model's phone loop)."""
+    from talkface.dbn.recognition import recognize_phones
+
+    if model.bigram is None:
+        log.warning("the model has no phone bigram (trained before talkface 0.2?): recognising "
+                    "with a uniform phone loop")
+    segments, _ = recognize_phones(model.dbn, lpcc, model.bigram)
+    return segments
+
+
 def find_labels(audio: Path) -> Path | None:
     for suffix in (".TextGrid", ".lab", ".textgrid"):
         p = audio.with_suffix(suffix)
@@ -104,8 +118,13 @@ def animate_file(
     phone_map: dict[str, str] | None = None,
     size: int = 512,
     backend: str = "auto",
+    recognize: bool = False,
 ) -> AnimateResult:
-    """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`."""
+    """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
+
+    Phone labels come from ``labels_path``, else from a label file beside the audio with the
+    same name, else (or with ``recognize=True``) from the phone recogniser.
+    """
     from talkface.audio import check_audio_quality, load_audio
     from talkface.features.acoustic import acoustic_features, default_n_frames
     from talkface.model import synthesize
@@ -115,13 +134,15 @@ def animate_file(
     warnings = check_audio_quality(y, sr, audio_path)
     T = default_n_frames(len(y), sr)
     ac = acoustic_features(y, sr, n_frames=T)
-    if labels_path is None:
+    if labels_path is None and not recognize:
         labels_path = find_labels(audio_path)
-        if labels_path is None:
-            raise DataError(audio_path, "no phone labels: pass --labels FILE (.TextGrid or .lab)"
-                                        " or put one beside the audio with the same name")
-    segments = phones_from_labels(labels_path, model.phones, n_frames=T,
-                                  duration=len(y) / sr, phone_map=phone_map)
+    if labels_path is None or recognize:
+        segments = recognise(model, ac["lpcc"])
+        labels_from = "recognised"
+    else:
+        segments = phones_from_labels(labels_path, model.phones, n_frames=T,
+                                      duration=len(y) / sr, phone_map=phone_map)
+        labels_from = str(labels_path)
     phones = [p for p, _, _ in segments]
     kw: dict = {"method": method}
     if method == "dbn":
@@ -129,7 +150,8 @@ def animate_file(
     elif method == "baseline":
         kw["segments"] = segments
     res = synthesize(model, ac["lpcc"], ac["lsp"], phones, **kw)
-    out = AnimateResult(res.markers, list(model.labels), segments, warnings)
+    out = AnimateResult(res.markers, list(model.labels), segments, warnings,
+                        labels_from=labels_from)
     if markers_c3d is not None:
         from talkface.synthesis.export import write_markers_c3d
 

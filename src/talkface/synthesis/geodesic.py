@@ -12,8 +12,9 @@ overestimate by up to 41 % on a regular triangulated grid; three rings of chords
 error to a few per cent (tested against closed forms on a plane and a cylinder). Because the
 rings are topological, a chord never joins surfaces that are close in space but far apart on
 the mesh (the two lips); near the end of such a gap (a mouth corner) a chord would cross it,
-so a chord is kept only if it is at least ``CHORD_RATIO`` of the edge path it replaces. A barycentric source point joins
-the graph as an extra node with chords to its triangle's corners and everything they reach.
+so a chord is kept only if it is at least ``CHORD_RATIO`` of the edge path it replaces. A
+barycentric source point joins the graph as an extra node with chords to its triangle's
+corners and everything they reach.
 
 Public API
 ----------
