@@ -125,20 +125,18 @@ def main() -> int:
             return 1
         import synthesis_face as face
 
-        from talkface.synthesis.deform import deform
         from talkface.synthesis.mesh import load_face_mesh, load_face_rig
 
         mesh, rig = load_face_mesh(), load_face_rig()
         k0, k, source = face.workload(mesh, rig)
-        rates, _ = face.bench_deformation(mesh, k0, k)
-        traj = deform(mesh.vertices, k0, k, kernel="euclidean")
+        rates, traj = face.bench_deformation(mesh, rig, k0, k)
         fps_gl, backend = face.bench_egl(mesh, traj)
         fps_mpl = face.bench_trisurf(mesh, traj)
     print(f"rendering: {fps_gl:.1f} frames/s ({backend}, 512x512), {fps_mpl:.1f} frames/s "
           f"matplotlib plot_trisurf ({fps_gl / fps_mpl:.1f}x); workload {source}")
-    # the headline deformation is the Euclidean kernel, which talkface animate uses
+    # the headline deformation is what talkface animate runs: deform_face, geodesic kernel
     print(f"synthesis real-time factor: {t_fast / SECONDS:.4f}")
-    print(f"deformation frames per second: {rates['euclidean']:.0f}")
+    print(f"deformation frames per second: {rates['face']:.0f}")
     print(f"rendering frames per second: {fps_gl:.0f}")
     return 0
 

@@ -2,16 +2,18 @@
 
 Workload: 360 frames of marker motion at 120 Hz (the built-in corpus's first utterance with a
 clean head-fixed recording, repeated or cut to 3 s; a synthetic jaw/lip motion if no corpus is
-found) driving the built-in 2,920-vertex face through its 20 key points; 90 video frames at
-30 fps, 512 x 512.
+found) driving the built-in face model (2,920 skin vertices, plus teeth, tongue and eyes:
+3,426) through its 20 key points; 90 video frames at 30 fps, 512 x 512.
 
 What is timed (one core: BLAS/OpenMP threads pinned to 1 before numpy is imported; best of 3
 wall-clock runs, since the GL driver's work is not all in this process's CPU time):
 
-* **deformation**: ``talkface.synthesis.deform.deform`` (batched over frames, Eq. 3-5) for both
-  kernels, against a plain per-frame numpy loop (per frame: Eq. 5, one ``numpy.linalg.solve``
-  per dimension, the (V, M) kernel matrix and its product with the weights). The two must
-  agree to 1e-9 mm or the script fails.
+* **deformation**: ``talkface.synthesis.deform.deform`` (batched over frames, Eq. 3-5) of the
+  skin for the three kernels, against a plain per-frame numpy loop (per frame: Eq. 5, one
+  ``numpy.linalg.solve`` per dimension, the (V, M) kernel matrix and its product with the
+  weights). The two must agree to 1e-9 mm or the script fails. The geodesic kernel (what
+  ``talkface animate`` uses) is also timed as ``deform_face`` on the whole model (skin, and the
+  rigid jaw parts), and the surface distances it needs once per utterance are timed apart.
 * **rendering**: ``talkface.synthesis.render.Renderer`` (moderngl + EGL, llvmpipe here), per
   video frame including the per-frame vertex normals, against matplotlib's ``plot_trisurf``
   with its own shading on the same mesh and camera direction (timed on 10 frames).
@@ -38,9 +40,11 @@ except ImportError:  # pragma: no cover
 
 from talkface.synthesis.deform import DEFAULT_TAU, deform, rbf_sigma_squared  # noqa: E402
 from talkface.synthesis.mesh import (  # noqa: E402
+    deform_face,
     load_face_mesh,
     load_face_rig,
     markers_to_keypoints,
+    skin_distances,
     vertex_normals,
 )
 from talkface.synthesis.render import Renderer, video_frame_indices  # noqa: E402
@@ -72,11 +76,21 @@ def workload(mesh, rig):
     return k0, k, "synthetic jaw motion"
 
 
-def deform_loop(p0, v0, v, tau, kernel, regularization):
+def deform_loop(p0, v0, v, tau, kernel, regularization, dist=None):
     """The peer: Eq. 3-5 frame by frame with plain numpy (same damped solve)."""
     out = np.empty((len(v),) + p0.shape)
     for t in range(len(v)):
-        s = 0.5 / rbf_sigma_squared(v[t:t + 1], tau)[0]
+        if kernel == "geodesic":  # Eq. 5 on the surface distances, stretched as the chords
+            e = np.linalg.norm(v[t][:, None] - v[t][None], axis=2)
+            e0 = np.linalg.norm(v0[:, None] - v0[None], axis=2)
+            np.fill_diagonal(e0, 1.0)
+            g_t = dist.key_key * e / e0
+            np.fill_diagonal(g_t, np.inf)
+            s = 0.5 / (g_t.min(axis=1) ** 2 / (-2 * np.log(tau)))
+            phi = np.exp(-dist.key_key**2 * s[None])
+            g = np.exp(-dist.vertex_key**2 * s[None])
+        else:
+            s = 0.5 / rbf_sigma_squared(v[t:t + 1], tau)[0]
         if kernel == "euclidean":  # one kernel matrix serves all three dimensions
             phi = np.exp(-((v0[:, None] - v0[None]) ** 2).sum(-1) * s[None])
             g = np.exp(-((p0[:, None] - v0[None]) ** 2).sum(-1) * s[None])
@@ -103,14 +117,19 @@ def best_of(n, fn):
     return min(times), result
 
 
-def bench_deformation(mesh, k0, k):
+def bench_deformation(mesh, rig, k0, k):
     rates = {}
-    for kernel, reg in (("paper", 1e-2), ("euclidean", 0.0)):
-        dt, fast = best_of(3, lambda kernel=kernel, reg=reg: deform(
-            mesh.vertices, k0, k, kernel=kernel, regularization=reg))
+    skin = mesh.vertices[mesh.skin]
+    t0 = time.perf_counter()
+    dist = skin_distances(mesh, rig)
+    print(f"surface distances (once per utterance): {1e3 * (time.perf_counter() - t0):.0f} ms")
+    for kernel, reg in (("paper", 1e-2), ("euclidean", 0.0), ("geodesic", 0.0)):
+        d = dist if kernel == "geodesic" else None
+        dt, fast = best_of(3, lambda kernel=kernel, reg=reg, d=d: deform(
+            skin, k0, k, kernel=kernel, regularization=reg, distances=d))
 
-        dt_loop, slow = best_of(2, lambda kernel=kernel, reg=reg: deform_loop(
-            mesh.vertices, k0, k[:60], DEFAULT_TAU, kernel, reg))
+        dt_loop, slow = best_of(2, lambda kernel=kernel, reg=reg, d=d: deform_loop(
+            skin, k0, k[:60], DEFAULT_TAU, kernel, reg, d))
         err = np.abs(fast[:60] - slow).max()
         if err > 1e-9:
             raise SystemExit(f"batched and per-frame deformation disagree by {err:g} mm")
@@ -118,7 +137,11 @@ def bench_deformation(mesh, k0, k):
         print(f"deformation ({kernel:9s}): {fps:7.0f} frames/s batched, {fps_loop:6.0f} frames/s "
               f"per-frame numpy loop ({fps / fps_loop:.1f}x), max difference {err:.1e} mm")
         rates[kernel] = fps
-    return rates, fast
+    dt, whole = best_of(3, lambda: deform_face(mesh, rig, k0, k, distances=dist))
+    rates["face"] = len(k) / dt
+    print(f"deform_face (geodesic skin + rigid jaw parts, {len(mesh.vertices)} vertices): "
+          f"{rates['face']:7.0f} frames/s")
+    return rates, whole
 
 
 def bench_egl(mesh, traj):
@@ -129,7 +152,7 @@ def bench_egl(mesh, traj):
         for n, i in enumerate(idx):
             r.render(traj[i], normals[n])
 
-    with Renderer(mesh.faces, mesh.vertices) as r:
+    with Renderer(mesh.faces, mesh.vertices, part=mesh.part) as r:
         r.render(mesh.vertices)  # compile shaders, allocate buffers
         dt, _ = best_of(3, run)
     return len(idx) / dt, r.backend
@@ -168,13 +191,12 @@ def main() -> None:
     print(f"workload: {N_FRAMES} frames at {RATE:g} Hz ({source}); mesh {len(mesh.vertices)} "
           f"vertices, {len(mesh.faces)} triangles; {k.shape[1]} key points; one core")
     with threadpool_limits(1):
-        rates, traj = bench_deformation(mesh, k0, k)
-        traj = deform(mesh.vertices, k0, k, kernel="euclidean")
+        rates, traj = bench_deformation(mesh, rig, k0, k)
         fps_gl, backend = bench_egl(mesh, traj)
         fps_mpl = bench_trisurf(mesh, traj)
     print(f"rendering: {fps_gl:.1f} frames/s ({backend}, 512x512, normals per frame), "
           f"{fps_mpl:.1f} frames/s matplotlib plot_trisurf ({fps_gl / fps_mpl:.1f}x)")
-    print(f"deformation frames per second: {rates['paper']:.0f}")
+    print(f"deformation frames per second: {rates['face']:.0f}")
     print(f"rendering frames per second: {fps_gl:.0f}")
 
 

@@ -40,6 +40,7 @@ import numpy as np
 from talkface.corpus.formats import read_c3d
 from talkface.synthesis.geodesic import surface_distances
 from talkface.synthesis.mesh import (
+    DEFAULT_JAW_MARKERS,
     FACE_DIR,
     RIG_FORMAT,
     RIG_VERSION,
@@ -178,7 +179,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=FACE_DIR / "markers.json")
     args = ap.parse_args(argv)
     mesh = load_face_mesh()
-    v, f, n = mesh.vertices, mesh.faces, mesh.normals
+    # markers sit on the skin: the inner parts (teeth, tongue, eyes) come after its vertices
+    n_skin = int(mesh.skin.sum())
+    if not mesh.skin[:n_skin].all():
+        raise SystemExit("expected the skin's vertices first in the mesh")
+    v, n = mesh.vertices[:n_skin], mesh.normals[:n_skin]
+    f = mesh.faces[mesh.skin[mesh.faces].all(axis=1)]
     data = read_c3d(args.neutral)
     neutral = dict(zip(data.labels, np.nanmean(data.points, axis=0), strict=True))
 
@@ -220,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
         "mesh_sha256": hashlib.sha256(mesh_path.read_bytes()).hexdigest(),
         "units": "mm",
         "markers": markers,
+        # the markers whose rigid motion carries the lower teeth and the tongue
+        "jaw": list(DEFAULT_JAW_MARKERS),
         "registration": {
             "model": "x_mesh = scale * rotation @ x_marker + translation",
             "scale": scale, "rotation": rot.tolist(), "translation": trans.tolist(),

@@ -210,7 +210,10 @@ Collection AB, https://www.datacollection.se; Copyright (C) 2020 Joel Palmius; C
 
 Modifications (tools/face_mesh/extract.py): box cut of the `body` group (y in [6.1, 7.8],
 z > 0.75, |x| < 0.72 decimetres), quads split into triangles, largest connected component,
-scaled to millimetres. Result: {n_v} vertices, {n_f} triangles. The marker correspondences in
+scaled to millimetres; the mouth cavity's skin marked; the groups helper-upper-teeth,
+helper-lower-teeth, helper-tongue, helper-l-eye and helper-r-eye of the same file appended as
+separate parts (triangulated, oriented outwards). Result: {n_v} vertices, {n_f} triangles.
+The marker correspondences in
 data/face/markers.json were chosen by the talkface authors and are likewise released under
 CC0 1.0.
 
