@@ -29,7 +29,8 @@ WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
 
 
 def read_glb(path: str) -> dict:
-    """Base positions (V, 3), targets (K, V, 3), names, key times (N,), weights (N, K)."""
+    """Base positions (V, 3), targets (K, V, 3), names, key times (N,), weights (N, K),
+    COLOR_0 (V, 3 or 4) or None."""
     import pygltflib
 
     doc = pygltflib.GLTF2().load(path)
@@ -55,8 +56,13 @@ def read_glb(path: str) -> dict:
     assert sampler.interpolation == "LINEAR"
     times = accessor(sampler.input).astype(np.float64)
     weights = accessor(sampler.output).astype(np.float64).reshape(len(times), len(targets))
+    colours = prim.attributes.COLOR_0
+    if colours is not None:
+        assert doc.accessors[colours].componentType == 5126, "normalized integer colours not handled"
+        colours = accessor(colours).astype(np.float64)
     return {"base": base, "targets": targets, "names": (mesh.extras or {}).get("targetNames"),
-            "indices": accessor(prim.indices), "times": times, "weights": weights}
+            "indices": accessor(prim.indices), "times": times, "weights": weights,
+            "colours": colours}
 
 
 def reference(glb: dict, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -69,7 +75,9 @@ def reference(glb: dict, t: float) -> tuple[np.ndarray, np.ndarray]:
 def main_reference(path: str, times: list[float]) -> None:
     glb = read_glb(path)
     out = {"vertices": len(glb["base"]), "targets": len(glb["targets"]), "names": glb["names"],
-           "duration": float(glb["times"][-1]), "samples": []}
+           "duration": float(glb["times"][-1]), "times": glb["times"].tolist(),
+           "colours": None if glb["colours"] is None else glb["colours"].ravel().tolist(),
+           "samples": []}
     for t in times:
         w, p = reference(glb, t)
         out["samples"].append({"t": t, "weights": w.tolist(), "positions": p.ravel().tolist()})
@@ -147,6 +155,50 @@ def main_blender(path: str) -> int:
     first = min(kp.co[0] for fc in curves.values() for kp in fc.keyframe_points)
     check(abs((f1 - f0) - glb["times"][-1] * fps) < 1e-3,
           f"action length {(f1 - f0) / fps:.4f} s (file {glb['times'][-1]:.4f} s)")
+
+    print(f"      last key at frame {f1:g} = {f1 / fps:.6f} s, "
+          f"interval before it {(glb['times'][-1] - glb['times'][-2]) * fps:g} frames")
+
+    # COLOR_0: the importer makes a BYTE_COLOR attribute on the face corners (8-bit sRGB;
+    # .color reads it back as linear, .color_srgb as sRGB)
+    if glb["colours"] is not None:
+        ca = list(me.color_attributes)
+        check(len(ca) == 1, "color attributes: " + ", ".join(
+            f"{a.name} ({a.data_type}, {a.domain})" for a in ca))
+        c = np.ones((len(glb["colours"]), 4))
+        c[:, :glb["colours"].shape[1]] = glb["colours"]
+        vi = np.empty(len(me.loops), dtype=np.int64)
+        me.loops.foreach_get("vertex_index", vi)
+        lin = np.empty(4 * len(me.loops))
+        srgb = np.empty(4 * len(me.loops))
+        ca[0].data.foreach_get("color", lin)
+        ca[0].data.foreach_get("color_srgb", srgb)
+        lin, srgb, want = lin.reshape(-1, 4), srgb.reshape(-1, 4), c[vi]
+
+        def to_srgb(x):
+            return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.abs(x) ** (1 / 2.4) - 0.055)
+
+        def to_linear(x):
+            return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+        want_srgb = want.copy()
+        want_srgb[:, :3] = to_srgb(want[:, :3])
+        d_lin, d_srgb = np.abs(lin - want).max(), np.abs(srgb - want_srgb).max()
+        byte = np.round(srgb[:, :3] * 255)
+        # Blender's float -> sRGB byte goes through a table, not exact rounding: a few bytes
+        # land one off the nearest, so allow up to one step
+        off = int((byte != np.round(want_srgb[:, :3] * 255)).sum())
+        d_back = np.abs(lin[:, :3] - to_linear(byte / 255)).max()
+        print(f"      colours: {len(lin)} corners, {len(np.unique(want[:, :3], axis=0))} distinct; "
+              f"max |d| linear {d_lin:.2e}, sRGB {d_srgb:.2e} (8-bit step {1 / 255:.2e}); "
+              f"{off} of {byte.size} bytes not the nearest")
+        check(d_srgb < 1 / 255 and d_back < 1e-6 and np.abs(srgb * 255 - np.round(srgb * 255)).max() < 1e-3,
+              f"colours = the file's as 8-bit sRGB (within one step), .color = their linear value "
+              f"(max |d| {d_back:.2e})")
+        mat = obj.active_material
+        nodes = [n.bl_idname for n in mat.node_tree.nodes] if mat and mat.node_tree else []
+        check("ShaderNodeVertexColor" in nodes,
+              f"material {mat.name if mat else None} uses the colour attribute: {sorted(set(nodes))}")
 
     # every frame of the action, and a few between frames
     frames = [(f, 0.0) for f in range(math.floor(f0), math.ceil(f1) + 1)]

@@ -58,7 +58,8 @@ const morphs = geom.morphAttributes.position ?? [];
 const times = [0, 1 / 60, 0.5, 1.0, 1.37, 1.5 + 1 / 90, 2.0, 2.5, 2.7];
 const python = process.env.PYTHON ?? (existsSync('/work/main/.venv/bin/python') ? '/work/main/.venv/bin/python' : 'python3');
 const probe = JSON.parse(execFileSync(python, [path.join(here, 'check_blender.py'), '--reference', file, '0'], { maxBuffer: 1 << 28 }));
-times.push(probe.duration, probe.duration + 0.3); // the last key, and past the end (clamped)
+const [tb, te] = probe.times.slice(-2); // between the last two keys, the last key, past the end
+times.push((tb + te) / 2, probe.duration, probe.duration + 0.3);
 const ref = JSON.parse(execFileSync(python, [path.join(here, 'check_blender.py'), '--reference', file, ...times.map(String)], { maxBuffer: 1 << 28 }));
 
 const k = ref.targets;
@@ -67,7 +68,17 @@ check(mesh.morphTargetInfluences?.length === k, `morphTargetInfluences: ${mesh.m
 check(morphs.length === k && geom.morphTargetsRelative, `morphAttributes.position: ${morphs.length}, relative ${geom.morphTargetsRelative}, normals ${geom.morphAttributes.normal?.length}`);
 const dict = Object.entries(mesh.morphTargetDictionary ?? {}).sort((a, b) => a[1] - b[1]).map((e) => e[0]);
 check(JSON.stringify(dict) === JSON.stringify(ref.names), `morphTargetDictionary: ${dict.join(' ')}`);
-console.log(`      material ${mesh.material.type} "${mesh.material.name}", doubleSided ${mesh.material.side === THREE.DoubleSide}`);
+console.log(`      material ${mesh.material.type} "${mesh.material.name}", doubleSided ${mesh.material.side === THREE.DoubleSide}, colour #${mesh.material.color.getHexString()}, vertexColors ${mesh.material.vertexColors}`);
+if (ref.colours) {
+	const col = geom.attributes.color;
+	const n = ref.colours.length / ref.vertices;
+	let dc = Infinity;
+	if (col && col.itemSize === n && col.count === ref.vertices) {
+		dc = 0;
+		for (let i = 0; i < col.count * n; i++) dc = Math.max(dc, Math.abs(col.array[i] - ref.colours[i]));
+	}
+	check(dc < 1e-7 && mesh.material.vertexColors, `attributes.color (${col?.array.constructor.name}, itemSize ${col?.itemSize}, normalized ${col?.normalized}) vs COLOR_0: max abs difference ${dc.toExponential(2)}`);
+}
 
 check(gltf.animations.length === 1 && gltf.animations[0].name === 'speech', `clips: ${gltf.animations.map((c) => c.name)}`);
 const clip = gltf.animations[0];
