@@ -58,7 +58,8 @@ def read_glb(path: str) -> dict:
     weights = accessor(sampler.output).astype(np.float64).reshape(len(times), len(targets))
     colours = prim.attributes.COLOR_0
     if colours is not None:
-        assert doc.accessors[colours].componentType == 5126, "normalized integer colours not handled"
+        assert doc.accessors[colours].componentType == 5126, \
+            "normalized integer colours not handled"
         colours = accessor(colours).astype(np.float64)
     return {"base": base, "targets": targets, "names": (mesh.extras or {}).get("targetNames"),
             "indices": accessor(prim.indices), "times": times, "weights": weights,
@@ -192,13 +193,15 @@ def main_blender(path: str) -> int:
         print(f"      colours: {len(lin)} corners, {len(np.unique(want[:, :3], axis=0))} distinct; "
               f"max |d| linear {d_lin:.2e}, sRGB {d_srgb:.2e} (8-bit step {1 / 255:.2e}); "
               f"{off} of {byte.size} bytes not the nearest")
-        check(d_srgb < 1 / 255 and d_back < 1e-6 and np.abs(srgb * 255 - np.round(srgb * 255)).max() < 1e-3,
+        on_bytes = np.abs(srgb * 255 - np.round(srgb * 255)).max() < 1e-3
+        check(d_srgb < 1 / 255 and d_back < 1e-6 and on_bytes,
               f"colours = the file's as 8-bit sRGB (within one step), .color = their linear value "
               f"(max |d| {d_back:.2e})")
         mat = obj.active_material
         nodes = [n.bl_idname for n in mat.node_tree.nodes] if mat and mat.node_tree else []
         check("ShaderNodeVertexColor" in nodes,
-              f"material {mat.name if mat else None} uses the colour attribute: {sorted(set(nodes))}")
+              f"material {mat.name if mat else None} uses the colour attribute: "
+              f"{sorted(set(nodes))}")
 
     # every frame of the action, and a few between frames
     frames = [(f, 0.0) for f in range(math.floor(f0), math.ceil(f1) + 1)]
