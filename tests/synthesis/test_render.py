@@ -120,3 +120,18 @@ def test_failed_video_leaves_no_file(tmp_path, face):
         render_video(tmp_path / "x.mp4", mesh.vertices[None], mesh.faces,
                      audio=tmp_path / "missing.wav", duration=0.1, size=64)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_cut_edges_fade_into_the_background():
+    from mesh_helpers import grid
+
+    from talkface.synthesis.render import edge_fade
+
+    v, f, idx = grid(21, 21)
+    part = np.zeros(len(v), np.int8)
+    fade = edge_fade(v, f, part, distance_mm=5.0)
+    assert fade[idx[0, 10]] == 1.0 and fade[idx[10, 10]] == 0.0  # the edge, the middle
+    assert 0 < fade[idx[2, 10]] < 1 and fade[idx[5, 10]] == 0.0  # smooth, and 5 mm in it's over
+    part[idx[10, 10]] = 5  # an inner part never fades
+    assert edge_fade(v, f, part, 50.0)[idx[10, 10]] == 0.0
+    assert not edge_fade(v, f, part, 0.0).any()

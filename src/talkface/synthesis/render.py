@@ -57,6 +57,8 @@ PART_COLOURS = np.array([SKIN, (0.42, 0.12, 0.12), (0.92, 0.90, 0.83), (0.92, 0.
                          (0.72, 0.33, 0.33), (0.94, 0.94, 0.92)])
 EYE_PART = 5
 IRIS = (0.30, 0.20, 0.12)
+#: the skin fades into the background over this distance from the mesh's cut edges
+EDGE_FADE_MM = 12.0
 #: iris and pupil radii as the angle (radians) from the eye's forward axis
 IRIS_ANGLE, PUPIL_ANGLE = 0.42, 0.17
 BACKGROUND = (0.16, 0.17, 0.20)
@@ -70,11 +72,11 @@ uniform mat4 model_view;
 uniform float point_size;
 in vec3 in_pos;
 in vec3 in_normal;
-in vec3 in_colour;
+in vec4 in_colour;
 in vec4 in_eye;
 out vec3 v_normal;
 out vec3 v_pos;
-out vec3 v_colour;
+out vec4 v_colour;
 out vec4 v_eye;
 void main() {
     vec4 p = model_view * vec4(in_pos, 1.0);
@@ -94,15 +96,16 @@ uniform vec3 flat_colour;
 uniform bool use_flat;
 uniform vec3 iris;
 uniform vec2 eye_angles;
+uniform vec3 background;
 in vec3 v_normal;
 in vec3 v_pos;
-in vec3 v_colour;
+in vec4 v_colour;
 in vec4 v_eye;
 out vec4 f_colour;
 void main() {
     if (use_flat) { f_colour = vec4(flat_colour, 1.0); return; }
     vec3 n = normalize(v_normal);
-    vec3 base = v_colour;
+    vec3 base = v_colour.rgb;
     if (v_eye.w > 0.5) {  // an eyeball: iris and pupil around its forward axis
         float a = acos(clamp(normalize(v_eye.xyz).z, -1.0, 1.0));
         if (a < eye_angles.y) base = vec3(0.03);
@@ -115,7 +118,8 @@ void main() {
     float diff = 0.75 * max(dot(n, key), 0.0) + 0.30 * max(dot(n, fill), 0.0);
     float spec = pow(max(dot(n, normalize(key + view)), 0.0), 24.0);
     vec3 c = base * (0.18 + diff) + vec3(0.10) * spec;
-    f_colour = vec4(pow(clamp(c, 0.0, 1.0), vec3(1.0 / 1.2)), 1.0);
+    // v_colour.a: how far the mesh's cut edge fades into the background
+    f_colour = vec4(mix(pow(clamp(c, 0.0, 1.0), vec3(1.0 / 1.2)), background, v_colour.a), 1.0);
 }
 """
 
@@ -171,6 +175,10 @@ class Renderer:
     part : ndarray of shape (V,), optional
         ``FaceMesh.part``: colours the mouth cavity, teeth, tongue and eyes, and frames the
         camera on the skin alone. Default: all skin.
+    edge_fade_mm : float
+        The skin fades into the background over this distance (along the surface) from the
+        mesh's cut edges, so that the zig-zag of the cut along the hair line and the neck
+        does not show; 0 draws the edges hard.
     samples : int
         Multisample anti-aliasing (EGL only; 0 disables).
 
@@ -182,7 +190,8 @@ class Renderer:
 
     def __init__(self, faces: np.ndarray, neutral: np.ndarray, *, width: int = DEFAULT_SIZE,
                  height: int = DEFAULT_SIZE, backend: str = "auto", samples: int = 4,
-                 part: np.ndarray | None = None) -> None:
+                 part: np.ndarray | None = None,
+                 edge_fade_mm: float = EDGE_FADE_MM) -> None:
         if width < 16 or height < 16:
             raise ParameterError(f"width, height: expected >= 16 pixels, got {width}x{height}")
         if backend not in ("auto", "egl", "matplotlib"):
@@ -195,6 +204,7 @@ class Renderer:
             raise ParameterError(f"part: expected shape ({len(neutral)},), got {part.shape}")
         self.colours = PART_COLOURS[part] * _mouth_shadow(neutral, part)[:, None]
         self.eye = _eye_directions(neutral, part)
+        self.fade = edge_fade(neutral, self.faces, part, edge_fade_mm)
         self._baked = vertex_colours(neutral, part)
         self.view, self.proj = camera_matrices(neutral[part <= 1], width, height)
         self._ctx = None
@@ -221,11 +231,13 @@ class Renderer:
         self._prog["eye_angles"].value = (IRIS_ANGLE, PUPIL_ANGLE)
         n_v = len(self.colours)
         self._vbo = ctx.buffer(reserve=n_v * 24)
-        self._cbo = ctx.buffer(np.hstack([self.colours, self.eye]).astype("f4").tobytes())
+        self._prog["background"].value = BACKGROUND
+        self._cbo = ctx.buffer(np.hstack([self.colours, self.fade[:, None], self.eye])
+                               .astype("f4").tobytes())
         self._ibo = ctx.buffer(self.faces.tobytes())
         self._vao = ctx.vertex_array(
             self._prog, [(self._vbo, "3f 3f", "in_pos", "in_normal"),
-                         (self._cbo, "3f 4f", "in_colour", "in_eye")],
+                         (self._cbo, "4f 4f", "in_colour", "in_eye")],
             index_buffer=self._ibo)
         self._pbo = ctx.buffer(reserve=1)
         self._pvao = None
@@ -272,7 +284,8 @@ class Renderer:
             normals = vertex_normals(vertices, self.faces)
         if self.backend == "matplotlib":
             return _render_matplotlib(vertices, normals, self.faces, self.view, self.proj,
-                                      self.width, self.height, points, self._baked)
+                                      self.width, self.height, points, self._baked,
+                                      self.fade)
         import moderngl
 
         ctx = self._ctx
@@ -302,15 +315,42 @@ class Renderer:
         if self._pbo.size != data.nbytes:
             self._pbo.release()
             self._pbo = self._ctx.buffer(reserve=data.nbytes)
-            self._pcbo = self._ctx.buffer(np.zeros((len(data), 7), "f4").tobytes())
+            self._pcbo = self._ctx.buffer(np.zeros((len(data), 8), "f4").tobytes())
             self._pvao = self._ctx.vertex_array(
                 self._prog, [(self._pbo, "3f 3f", "in_pos", "in_normal"),
-                             (self._pcbo, "3f 4f", "in_colour", "in_eye")])
+                             (self._pcbo, "4f 4f", "in_colour", "in_eye")])
         self._pbo.write(data.tobytes())
         self._prog["use_flat"].value = True
         self._prog["flat_colour"].value = MARKER_COLOUR
         self._prog["point_size"].value = max(3.0, self.height / 100)
         self._pvao.render(moderngl.POINTS)
+
+
+def edge_fade(neutral: np.ndarray, faces: np.ndarray, part: np.ndarray,
+              distance_mm: float = EDGE_FADE_MM) -> np.ndarray:
+    """(V,) in [0, 1]: 1 on the skin's boundary (where the face mesh was cut out of a head),
+    falling smoothly to 0 at ``distance_mm`` along the surface; 0 on the inner parts."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from talkface.synthesis.geodesic import surface_graph
+
+    out = np.zeros(len(neutral))
+    if distance_mm <= 0:
+        return out
+    skin_faces = faces[(part[faces] <= 1).all(axis=1)]
+    e = np.sort(np.concatenate([skin_faces[:, [0, 1]], skin_faces[:, [1, 2]],
+                                skin_faces[:, [2, 0]]]), axis=1)
+    edges, count = np.unique(e, axis=0, return_counts=True)
+    boundary = np.unique(edges[count == 1])
+    if boundary.size == 0:  # a closed surface has no cut edge
+        return out
+    # plain edge paths: precision does not matter for a fade, the speed of building does
+    d = dijkstra(surface_graph(neutral, skin_faces, rings=1), directed=False,
+                 indices=boundary, min_only=True, limit=distance_mm)
+    x = np.clip(1.0 - d / distance_mm, 0.0, 1.0)
+    out[:] = x * x * (3 - 2 * x)  # smoothstep
+    out[part > 1] = 0.0
+    return out
 
 
 def vertex_colours(neutral: np.ndarray, part: np.ndarray | None = None) -> np.ndarray:
@@ -354,7 +394,7 @@ def _eye_directions(neutral: np.ndarray, part: np.ndarray) -> np.ndarray:
 
 
 def _render_matplotlib(vertices, normals, faces, view, proj, width, height, points=None,
-                       colours=None):
+                       colours=None, fade=None):
     """Fallback: project with the same camera and draw Gouraud-shaded triangles, far to near."""
     import matplotlib
 
@@ -388,6 +428,9 @@ def _render_matplotlib(vertices, normals, faces, view, proj, width, height, poin
     if colours is None:
         colours = np.broadcast_to(np.asarray(SKIN), (len(vertices), 3))
     rgb = np.clip(colours[f].mean(1) * shade[f].mean(1)[:, None], 0, 1)
+    if fade is not None:
+        a = fade[f].mean(1)[:, None]
+        rgb = (1 - a) * rgb + a * np.asarray(BACKGROUND)
     ax.tripcolor(ndc[:, 0], ndc[:, 1], triangles=f, facecolors=np.arange(len(f), dtype=float),
                  cmap=_listed(rgb), vmin=-0.5, vmax=len(f) - 0.5, shading="flat")
     if points is not None and len(points):
