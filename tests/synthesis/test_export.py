@@ -136,3 +136,18 @@ def test_glb_animation_ends_at_the_last_frame_and_carries_colours(tmp_path, rng)
     np.testing.assert_allclose(np.frombuffer(raw, np.float32).reshape(-1, 3), colours,
                                atol=1e-7)
     assert g.materials[0].pbrMetallicRoughness.baseColorFactor == [1.0, 1.0, 1.0, 1.0]
+
+
+def test_glb_from_keyframes_equals_glb_from_every_frame(tmp_path, rng):
+    from talkface.synthesis.export import glb_key_frames
+
+    mesh, traj = motion(rng, t_n=131)
+    idx, times = glb_key_frames(len(traj))
+    assert idx[-1] == 130 and np.allclose(times[:-1] * 120, idx[:-1])  # every 4th, and the end
+    full = write_glb(tmp_path / "a.glb", traj, mesh.faces, neutral=mesh.vertices)
+    keys = write_glb(tmp_path / "b.glb", traj[idx], mesh.faces, neutral=mesh.vertices,
+                     times=times)
+    np.testing.assert_array_equal(full["times"], keys["times"])
+    np.testing.assert_allclose(full["weights"], keys["weights"], atol=1e-12)
+    with pytest.raises(ParameterError, match="times"):
+        write_glb(tmp_path / "c.glb", traj[idx], mesh.faces, times=times[::-1])

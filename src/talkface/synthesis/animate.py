@@ -174,26 +174,33 @@ def animate_file(
     sub = rig.select(model.labels)
     distances = skin_distances(mesh, sub)  # shared by the synthesis and the recording
     keys0, keys = markers_to_keypoints(res.markers, model.labels, model.neutral, rig, mesh)
-    frames = deform_face(mesh, sub, keys0, keys, distances=distances)
-    compare = None
+    rec_keys = None
     if compare_c3d is not None:
         rec = recorded_markers(model, compare_c3d)
-        n = min(len(rec), len(frames))
-        k0, k = markers_to_keypoints(rec[:n], model.labels, model.neutral, rig, mesh)
-        compare = deform_face(mesh, sub, k0, k, distances=distances)
+        rec_keys = markers_to_keypoints(rec, model.labels, model.neutral, rig, mesh)[1]
+
+    # Eq. 3-5 are per frame, so only the frames a file shows are deformed: the video's 30 fps
+    # and the glb's keys (a quarter of the 120 Hz frames; an hour of speech stays in memory)
+    def face_at(k, idx):
+        return deform_face(mesh, sub, keys0, k[np.minimum(idx, len(k) - 1)],
+                           distances=distances)
+
     if glb is not None:
-        from talkface.synthesis.export import write_glb
+        from talkface.synthesis.export import glb_key_frames, write_glb
         from talkface.synthesis.render import vertex_colours
 
-        write_glb(glb, frames, mesh.faces, neutral=mesh.vertices,
+        idx, times = glb_key_frames(len(keys))
+        write_glb(glb, face_at(keys, idx), mesh.faces, neutral=mesh.vertices, times=times,
                   colours=vertex_colours(mesh.vertices, mesh.part))
         out.outputs.append(Path(glb))
     if video is not None:
-        from talkface.synthesis.render import render_video
+        from talkface.synthesis.render import DEFAULT_FPS, render_video, video_frame_indices
 
-        render_video(video, frames, mesh.faces, audio_samples=y, audio_rate=sr,
-                     neutral=mesh.vertices, compare=compare, size=size, backend=backend,
-                     part=mesh.part)
+        idx = video_frame_indices(len(keys), duration=len(y) / sr)
+        compare = None if rec_keys is None else face_at(rec_keys, idx)
+        render_video(video, face_at(keys, idx), mesh.faces, audio_samples=y, audio_rate=sr,
+                     rate=DEFAULT_FPS, neutral=mesh.vertices, compare=compare, size=size,
+                     backend=backend, part=mesh.part)
         out.outputs.append(Path(video))
     return out
 

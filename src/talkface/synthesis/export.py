@@ -126,6 +126,21 @@ def pca_morph_targets(
     return (vt[:k] * peak[:, None]).reshape(k, v, 3), w / peak, float(cum[k - 1])
 
 
+def glb_key_frames(n_frames: int, rate: float = MARKER_RATE,
+                   sample_rate: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+    """The frames and times of a glb animation's keys: every 1/sample_rate s, plus the last
+    frame when the trajectory ends between two keys. Returns ``(index (N,), times (N,))``;
+    ``index`` is the nearest frame of each key (exact when ``rate / sample_rate`` is whole)."""
+    if sample_rate <= 0 or rate <= 0:
+        raise ParameterError(f"rate, sample_rate: expected > 0, got {rate}, {sample_rate}")
+    last = (n_frames - 1) / rate
+    n_out = max(1, math.floor(last * sample_rate + 1e-9) + 1)
+    times = np.arange(n_out) / sample_rate
+    if last - times[-1] > 1e-9:  # the trajectory ends between two samples: one key at its end
+        times = np.append(times, last)
+    return np.minimum(np.round(times * rate).astype(int), n_frames - 1), times
+
+
 def write_glb(
     path: str | Path,
     vertices: np.ndarray,
@@ -137,6 +152,7 @@ def write_glb(
     variance: float = DEFAULT_VARIANCE,
     max_targets: int = MAX_TARGETS,
     colours: np.ndarray | None = None,
+    times: np.ndarray | None = None,
 ) -> dict:
     """Write the mesh animation as glTF 2.0 binary with PCA morph targets.
 
@@ -164,6 +180,11 @@ def write_glb(
         Rate of the weights animation (30 Hz; pass ``rate`` to keep every frame).
     variance, max_targets
         See :func:`pca_morph_targets`.
+    times : ndarray of shape (T,), optional
+        The key times (s, increasing) of ``vertices``, which are then the keyframes as they
+        are (``rate`` and ``sample_rate`` unused): e.g. the mesh deformed only at
+        :func:`glb_key_frames`, which is what ``talkface animate`` does to keep long speech
+        in memory.
     colours : ndarray of shape (V, 3), optional
         Linear RGB in [0, 1] per vertex (``COLOR_0``; e.g. the face model's parts from
         :func:`talkface.synthesis.render.vertex_colours`); the material is then white so the
@@ -180,19 +201,25 @@ def write_glb(
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces)
     neutral = vertices[0] if neutral is None else np.asarray(neutral, dtype=np.float64)
-    if sample_rate <= 0 or rate <= 0:
-        raise ParameterError(f"rate, sample_rate: expected > 0, got {rate}, {sample_rate}")
-    targets, weights, explained = pca_morph_targets(vertices, neutral, variance=variance,
-                                                    max_targets=max_targets)
+    if times is None:
+        _, times = glb_key_frames(len(vertices), rate, sample_rate)
+        # the trajectory linearly interpolated at the key times (frames of it when the
+        # rates divide, as 120 and 30 Hz do)
+        pos = times * rate
+        lo = np.minimum(np.floor(pos + 1e-9).astype(int), len(vertices) - 1)
+        hi = np.minimum(lo + 1, len(vertices) - 1)
+        frac = np.clip(pos - lo, 0.0, 1.0)[:, None, None]
+        keys = vertices[lo] * (1 - frac) + vertices[hi] * frac
+    else:
+        times = np.asarray(times, dtype=np.float64)
+        if times.shape != (len(vertices),) or np.any(np.diff(times) <= 0):
+            raise ParameterError(f"times: expected {len(vertices)} increasing times, got "
+                                 f"shape {times.shape}")
+        keys = vertices
+    # the PCA is taken over the keyframes: what the file stores is exactly what it explains
+    targets, w_pc, explained = pca_morph_targets(keys, neutral, variance=variance,
+                                                 max_targets=max_targets)
     n_pc = len(targets)
-    last = (len(vertices) - 1) / rate
-    n_out = max(1, math.floor(last * sample_rate + 1e-9) + 1)
-    times = np.arange(n_out) / sample_rate
-    if last - times[-1] > 1e-9:  # the trajectory ends between two samples: one key at its end
-        times = np.append(times, last)
-    # linear interpolation of the weights at the animation's sample times
-    src_t = np.arange(len(vertices)) / rate
-    w_pc = np.stack([np.interp(times, src_t, weights[:, j]) for j in range(n_pc)], axis=1)
     # (pc00+, pc00-, pc01+, ...): targets and the positive / negative parts of the weights
     targets = np.stack([targets, -targets], axis=1).reshape((2 * n_pc,) + targets.shape[1:])
     w_out = np.stack([np.maximum(w_pc, 0.0), np.maximum(-w_pc, 0.0)], axis=2).reshape(

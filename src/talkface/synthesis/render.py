@@ -57,6 +57,8 @@ PART_COLOURS = np.array([SKIN, (0.42, 0.12, 0.12), (0.92, 0.90, 0.83), (0.92, 0.
                          (0.72, 0.33, 0.33), (0.94, 0.94, 0.92)])
 EYE_PART = 5
 IRIS = (0.30, 0.20, 0.12)
+#: video frames whose vertex normals are computed together
+NORMALS_BLOCK = 64
 #: the skin fades into the background over this distance from the mesh's cut edges
 EDGE_FADE_MM = 12.0
 #: iris and pupil radii as the angle (radians) from the eye's forward axis
@@ -624,11 +626,12 @@ def render_video(
             raise ParameterError(f"compare: expected shape (T, {vertices.shape[1]}, 3), got "
                                  f"{compare.shape}")
         cidx = np.minimum(idx, len(compare) - 1)
-    normals = vertex_normals(vertices[idx], faces)
     with Renderer(faces, neutral, width=size, height=size, backend=backend, part=part) as r:
         def frames() -> Iterator[np.ndarray]:
             for n, i in enumerate(idx):
-                img = r.render(vertices[i], normals[n],
+                if n % NORMALS_BLOCK == 0:  # normals in blocks: batched, but bounded memory
+                    normals = vertex_normals(vertices[idx[n:n + NORMALS_BLOCK]], faces)
+                img = r.render(vertices[i], normals[n % NORMALS_BLOCK],
                                None if points is None else points[min(i, len(points) - 1)])
                 if compare is not None:
                     j = cidx[n]
