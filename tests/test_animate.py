@@ -172,4 +172,6 @@ def test_demo_writes_videos_plot_and_table(tmp_path, model_dir):
     files = {p.name for p in (tmp_path / "demo").iterdir()}
     assert "figure4.png" in files and "metrics.md" in files
     assert any(f.endswith(".mp4") for f in files) and any(f.endswith(".c3d") for f in files)
+    assert any(f.endswith(".glb") for f in files)
+    assert "recognised phones" in r.stdout
     assert "| utterance | method | r |" in r.stdout

@@ -2,8 +2,10 @@
 
 Writes to the output folder: one MP4 per sentence (synthesised face on the left, the face
 driven by the recorded markers on the right, the speech on both), the synthesised markers as
-C3D, a Fig. 4-style plot (lip spreading width and lip opening height in mm, recorded against
-synthesised) and ``metrics.md`` (per sentence and method: Pearson r, RMSE in mm).
+C3D, the mesh animation as glTF binary (``.glb``, for Blender or three.js), a Fig. 4-style plot
+(lip spreading width and lip opening height in mm, recorded against synthesised) and
+``metrics.md`` (per sentence and method: Pearson r, RMSE in mm, the paper's distances; one row
+with the phones recognised from the audio instead of the labels).
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
     from talkface.evaluation.metrics import utterance_metrics
     from talkface.features.pipeline import corpus_features
     from talkface.model import TalkingFaceModel, synthesize
-    from talkface.synthesis.animate import animate_file
+    from talkface.synthesis.animate import animate_file, recognise
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -87,17 +89,22 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
     for k, utt in enumerate(held):
         f = feats[utt.id]
         res = animate_file(model, utt.audio, labels_path=utt.labels, video=out / f"{utt.id}.mp4",
-                           markers_c3d=out / f"{utt.id}.c3d", compare_c3d=utt.c3d, size=size)
+                           markers_c3d=out / f"{utt.id}.c3d", glb=out / f"{utt.id}.glb",
+                           compare_c3d=utt.c3d, size=size)
         written += res.outputs
         curves = {}
-        for name, kw in (("C-HMM spline (paper)", {"trajectory": "spline"}),
-                         ("C-HMM posterior mean", {"trajectory": "posterior"}),
-                         ("baseline (true labels)", {"method": "baseline",
-                                                     "segments": f.segments})):
-            r = synthesize(model, f.lpcc, f.lsp, f.phones, **kw)
+        recognised = [p for p, _, _ in recognise(model, f.lpcc)]
+        for name, phones, kw in (
+                ("C-HMM spline (paper)", f.phones, {"trajectory": "spline"}),
+                ("C-HMM posterior mean", f.phones, {"trajectory": "posterior"}),
+                ("C-HMM posterior, recognised phones", recognised, {"trajectory": "posterior"}),
+                ("baseline (true labels)", f.phones, {"method": "baseline",
+                                                      "segments": f.segments})):
+            r = synthesize(model, f.lpcc, f.lsp, phones, **kw)
             m = utterance_metrics(r.vdisp, f.vdisp, lip_idx=lips or None)
             rows.append((utt.id, name, m))
-            curves[name] = r.markers
+            if phones is f.phones:
+                curves[name] = r.markers
         if k == 0:
             written.append(figure4(out / "figure4.png", f"{utt.id}: " + " ".join(f.phones),
                                    f.markers, curves, model.labels, roles))
