@@ -175,3 +175,12 @@ def test_demo_writes_videos_plot_and_table(tmp_path, model_dir):
     assert any(f.endswith(".glb") for f in files)
     assert "recognised phones" in r.stdout
     assert "| utterance | method | r |" in r.stdout
+
+
+def test_demo_figure_draws_the_synthesised_curves(tmp_path, model_dir):
+    from talkface.demo import run_demo
+
+    builtin_or_skip()
+    res = run_demo(tmp_path / "d", n_sentences=1, size=64)
+    assert res["figure"] == ["C-HMM spline (paper)", "C-HMM posterior mean",
+                             "baseline (true labels)"]

@@ -85,7 +85,7 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
     feats, _, _ = corpus_features(corpus, ids=[u.id for u in held])
     roles = corpus.spec.roles
     lips = [model.labels.index(m) for m in roles.get("lips", []) if m in model.labels]
-    rows, written = [], []
+    rows, written, drawn = [], [], []
     for k, utt in enumerate(held):
         f = feats[utt.id]
         res = animate_file(model, utt.audio, labels_path=utt.labels, video=out / f"{utt.id}.mp4",
@@ -94,18 +94,21 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
         written += res.outputs
         curves = {}
         recognised = [p for p, _, _ in recognise(model, f.lpcc)]
-        for name, phones, kw in (
-                ("C-HMM spline (paper)", f.phones, {"trajectory": "spline"}),
-                ("C-HMM posterior mean", f.phones, {"trajectory": "posterior"}),
-                ("C-HMM posterior, recognised phones", recognised, {"trajectory": "posterior"}),
+        # (name, phones, options, drawn in the figure)
+        for name, phones, kw, plot in (
+                ("C-HMM spline (paper)", f.phones, {"trajectory": "spline"}, True),
+                ("C-HMM posterior mean", f.phones, {"trajectory": "posterior"}, True),
+                ("C-HMM posterior, recognised phones", recognised, {"trajectory": "posterior"},
+                 False),
                 ("baseline (true labels)", f.phones, {"method": "baseline",
-                                                      "segments": f.segments})):
+                                                      "segments": f.segments}, True)):
             r = synthesize(model, f.lpcc, f.lsp, phones, **kw)
             m = utterance_metrics(r.vdisp, f.vdisp, lip_idx=lips or None)
             rows.append((utt.id, name, m))
-            if phones is f.phones:
+            if plot:
                 curves[name] = r.markers
         if k == 0:
+            drawn = list(curves)
             written.append(figure4(out / "figure4.png", f"{utt.id}: " + " ".join(f.phones),
                                    f.markers, curves, model.labels, roles))
     table = ["| utterance | method | r | RMSE (mm) | N-M | N-E | K-L |",
@@ -118,4 +121,4 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
     with atomic_output(out / "metrics.md") as tmp:
         tmp.write_text("# talkface demo: held-out sentences\n\n" + "\n".join(table) + "\n")
     written.append(out / "metrics.md")
-    return {"outputs": written, "table": table, "model": str(model_dir)}
+    return {"outputs": written, "table": table, "model": str(model_dir), "figure": drawn}
