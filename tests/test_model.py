@@ -58,6 +58,21 @@ def test_every_method_synthesises(trained):
     assert np.corrcoef(r.vdisp[:, 0], test.vdisp[:, 0])[0, 1] > 0.5
 
 
+def test_smoothing_is_a_post_filter_of_the_displacements(trained):
+    from talkface.synthesis.inversion import low_pass
+
+    model, test = trained
+    raw = synthesize(model, test.lpcc, test.lsp, test.phones)
+    smooth = synthesize(model, test.lpcc, test.lsp, test.phones, smooth_hz=12.0)
+    np.testing.assert_allclose(smooth.vdisp, low_pass(raw.vdisp, 12.0))
+    np.testing.assert_allclose(smooth.markers, model.neutral[None] + smooth.vdisp.reshape(
+        raw.markers.shape))
+    np.testing.assert_array_equal(smooth.vrpc, raw.vrpc)
+    # less frame-to-frame jitter than the paper's output
+    assert np.abs(np.diff(smooth.vdisp, 2, axis=0)).mean() < 0.5 * np.abs(
+        np.diff(raw.vdisp, 2, axis=0)).mean()
+
+
 def test_mlpg_needs_delta_model(trained):
     model, test = trained
     plain = TalkingFaceModel(model.dbn, model.transform, model.baseline, model.labels,

@@ -223,6 +223,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
         model, args.speech, labels_path=args.labels, video=args.output, markers_c3d=args.markers,
         markers_csv=args.csv, glb=args.glb, compare_c3d=args.compare, method=method,
         trajectory=trajectory, size=args.size, recognize=args.recognize,
+        smooth_hz=args.smooth if args.smooth > 0 else None,
         phone_map=read_phone_map(args.phone_map) if args.phone_map else None)
     for w in res.warnings:
         print(f"talkface: warning: {w}", file=sys.stderr)
@@ -389,6 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     tr.set_defaults(func=cmd_train)
 
+    from talkface.synthesis.inversion import DEFAULT_SMOOTH_HZ
+
     an = sub.add_parser("animate", help="speech in, talking face out (MP4, C3D, CSV, glb)")
     an.add_argument("speech", type=Path, help="WAV or FLAC, any rate (stereo is mixed down)")
     an.add_argument("--model", type=Path, required=True, help="a folder from talkface train")
@@ -406,6 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "lsp-map"])
     an.add_argument("--trajectory", default="spline", choices=["spline", "posterior", "mlpg"])
     an.add_argument("--phone-map", type=Path, help="file of 'label phone' lines")
+    an.add_argument("--smooth", type=float, default=DEFAULT_SMOOTH_HZ, metavar="HZ",
+                    help="low-pass the synthesised motion at HZ (zero phase; default "
+                    f"{DEFAULT_SMOOTH_HZ:g}; 0 = off, the paper's raw output)")
     an.add_argument("--size", type=int, default=512, help="video height in pixels")
     an.set_defaults(func=cmd_animate)
 

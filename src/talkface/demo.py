@@ -69,6 +69,7 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
     from talkface.features.pipeline import corpus_features
     from talkface.model import TalkingFaceModel, synthesize
     from talkface.synthesis.animate import animate_file, recognise
+    from talkface.synthesis.inversion import DEFAULT_SMOOTH_HZ
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -90,7 +91,7 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
         f = feats[utt.id]
         res = animate_file(model, utt.audio, labels_path=utt.labels, video=out / f"{utt.id}.mp4",
                            markers_c3d=out / f"{utt.id}.c3d", glb=out / f"{utt.id}.glb",
-                           compare_c3d=utt.c3d, size=size)
+                           compare_c3d=utt.c3d, size=size, smooth_hz=DEFAULT_SMOOTH_HZ)
         written += res.outputs
         curves = {}
         recognised = [p for p, _, _ in recognise(model, f.lpcc)]
@@ -98,6 +99,8 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
         for name, phones, kw, plot in (
                 ("C-HMM spline (paper)", f.phones, {"trajectory": "spline"}, True),
                 ("C-HMM posterior mean", f.phones, {"trajectory": "posterior"}, True),
+                (f"C-HMM spline, {DEFAULT_SMOOTH_HZ:g} Hz low-pass (the videos)", f.phones,
+                 {"trajectory": "spline", "smooth_hz": DEFAULT_SMOOTH_HZ}, False),
                 ("C-HMM posterior, recognised phones", recognised, {"trajectory": "posterior"},
                  False),
                 ("baseline (true labels)", f.phones, {"method": "baseline",

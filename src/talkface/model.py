@@ -236,6 +236,7 @@ def synthesize(
     segments: Sequence[tuple[str, int, int]] | None = None,
     decoder: str = "viterbi",
     spline: str = "natural",
+    smooth_hz: float | None = None,
 ) -> SynthesisResult:
     """Speech features to marker trajectories.
 
@@ -253,7 +254,22 @@ def synthesize(
         The paper's midpoint spline, the posterior mean, or MLPG (needs visual_deltas).
     decoder : {"viterbi", "causal"}
         Audio-only Viterbi (default) or the literal Eq. 12 causal decoder (spline only).
+    smooth_hz : float, optional
+        Low-pass the displacements at this cut-off (zero phase; beyond the paper, see
+        :func:`talkface.synthesis.inversion.low_pass`). None (default) is the paper's output.
     """
+    res = _synthesize(model, lpcc, lsp, phones, method=method, trajectory=trajectory,
+                      segments=segments, decoder=decoder, spline=spline)
+    if smooth_hz is None:
+        return res
+    vdisp = inversion.low_pass(res.vdisp, smooth_hz)
+    M = len(model.labels)
+    return SynthesisResult(vdisp, model.neutral[None] + vdisp.reshape(len(vdisp), M, 3),
+                           res.vrpc, res.decode)
+
+
+def _synthesize(model, lpcc, lsp, phones, *, method, trajectory, segments, decoder,
+                spline) -> SynthesisResult:
     T = len(lpcc)
     if len(lsp) != T:
         raise ParameterError(f"lpcc has {T} frames, lsp {len(lsp)}")

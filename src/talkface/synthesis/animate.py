@@ -119,11 +119,13 @@ def animate_file(
     size: int = 512,
     backend: str = "auto",
     recognize: bool = False,
+    smooth_hz: float | None = None,
 ) -> AnimateResult:
     """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
 
     Phone labels come from ``labels_path``, else from a label file beside the audio with the
-    same name, else (or with ``recognize=True``) from the phone recogniser.
+    same name, else (or with ``recognize=True``) from the phone recogniser. ``smooth_hz``
+    low-pass filters the synthesised displacements (see ``talkface.model.synthesize``).
     """
     from talkface.audio import check_audio_quality, load_audio
     from talkface.features.acoustic import acoustic_features, default_n_frames
@@ -149,7 +151,7 @@ def animate_file(
         kw["trajectory"] = trajectory
     elif method == "baseline":
         kw["segments"] = segments
-    res = synthesize(model, ac["lpcc"], ac["lsp"], phones, **kw)
+    res = synthesize(model, ac["lpcc"], ac["lsp"], phones, smooth_hz=smooth_hz, **kw)
     out = AnimateResult(res.markers, list(model.labels), segments, warnings,
                         labels_from=labels_from)
     if markers_c3d is not None:
