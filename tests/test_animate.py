@@ -184,3 +184,31 @@ def test_demo_figure_draws_the_synthesised_curves(tmp_path, model_dir):
     res = run_demo(tmp_path / "d", n_sentences=1, size=64)
     assert res["figure"] == ["C-HMM spline (paper)", "C-HMM posterior mean",
                              "baseline (true labels)"]
+
+
+def test_markers_the_face_rig_does_not_know(tmp_path, model_dir, held_out):
+    # another lab's marker set: one marker has a name the built-in face does not place
+    audio, labels, _ = held_out
+    other = tmp_path / "model"
+    shutil.copytree(model_dir, other)
+    doc = json.loads((other / "model.json").read_text())
+    doc["labels"] = ["CHEEK_L" if lab == "CKL" else lab for lab in doc["labels"]]
+    (other / "model.json").write_text(json.dumps(doc))
+    r = run("animate", audio, "--model", other, "--labels", labels, "--glb", tmp_path / "a.glb",
+            "--markers", tmp_path / "a.c3d")
+    assert r.returncode == 0, r.stderr
+    assert "do not move it: CHEEK_L" in r.stderr and (tmp_path / "a.glb").is_file()
+    # a rig that places too few of them, and a malformed one: one line each, nothing written
+    rig = json.loads((REPO / "data" / "face" / "markers.json").read_text())
+    rig["markers"] = {k: rig["markers"][k] for k in ("UL", "LL")}
+    (tmp_path / "two.json").write_text(json.dumps(rig))
+    (tmp_path / "bad.json").write_text(json.dumps({"format": rig["format"],
+                                                   "version": rig["version"],
+                                                   "markers": {"UL": {"triangle": [1]}}}))
+    for name, why in (("two.json", "only 2 of the model's markers"),
+                      ("bad.json", "malformed marker correspondences")):
+        r = run("animate", audio, "--model", model_dir, "--labels", labels, "--rig",
+                tmp_path / name, "-o", tmp_path / f"{name}.mp4")
+        assert r.returncode == 1 and why in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and name in r.stderr
+        assert not (tmp_path / f"{name}.mp4").exists()

@@ -223,7 +223,8 @@ def cmd_animate(args: argparse.Namespace) -> int:
         model, args.speech, labels_path=args.labels, video=args.output, markers_c3d=args.markers,
         markers_csv=args.csv, glb=args.glb, compare_c3d=args.compare, method=method,
         trajectory=trajectory, size=args.size, recognize=args.recognize,
-        smooth_hz=args.smooth if args.smooth > 0 else None,
+        smooth_hz=args.smooth if args.smooth > 0 else None, face_mesh=args.mesh,
+        face_rig=args.rig,
         phone_map=read_phone_map(args.phone_map) if args.phone_map else None)
     for w in res.warnings:
         print(f"talkface: warning: {w}", file=sys.stderr)
@@ -413,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="low-pass the synthesised motion at HZ (zero phase; default "
                     f"{DEFAULT_SMOOTH_HZ:g}; 0 = off, the paper's raw output)")
     an.add_argument("--size", type=int, default=512, help="video height in pixels")
+    an.add_argument("--mesh", type=Path, help="a face mesh file (default: the built-in face)")
+    an.add_argument("--rig", type=Path, help="marker correspondences on the mesh, a "
+                    "markers.json (default: the built-in face's)")
     an.set_defaults(func=cmd_animate)
 
     ex = sub.add_parser("experiment", help="the paper's Tables 1-3 and Figure 4 on a corpus")

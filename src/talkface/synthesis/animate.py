@@ -120,12 +120,17 @@ def animate_file(
     backend: str = "auto",
     recognize: bool = False,
     smooth_hz: float | None = None,
+    face_mesh: str | Path | None = None,
+    face_rig: str | Path | None = None,
 ) -> AnimateResult:
     """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
 
     Phone labels come from ``labels_path``, else from a label file beside the audio with the
     same name, else (or with ``recognize=True``) from the phone recogniser. ``smooth_hz``
     low-pass filters the synthesised displacements (see ``talkface.model.synthesize``).
+    ``face_mesh`` / ``face_rig`` replace the built-in face (``data/face/face_mesh.npz``) and
+    its marker correspondences (``markers.json``); markers the rig does not place are left
+    out of the deformation with a warning (at least three must be placed).
     """
     from talkface.audio import check_audio_quality, load_audio
     from talkface.features.acoustic import acoustic_features, default_n_frames
@@ -172,14 +177,27 @@ def animate_file(
         skin_distances,
     )
 
-    mesh, rig = load_face_mesh(), load_face_rig()
-    sub = rig.select(model.labels)
+    mesh = load_face_mesh(face_mesh)
+    rig = load_face_rig(face_rig, n_vertices=len(mesh.vertices))
+    placed = [i for i, lab in enumerate(model.labels) if lab in rig.names]
+    if len(placed) < 3:
+        raise DataError(face_rig or "data/face/markers.json",
+                        f"only {len(placed)} of the model's markers ({', '.join(model.labels)})"
+                        " have a place on the face mesh; give --rig FILE with their "
+                        "correspondences (docs/face.md)")
+    if len(placed) < len(model.labels):
+        left_out = [lab for lab in model.labels if lab not in rig.names]
+        out.warnings.append(f"markers without a place on the face mesh do not move it: "
+                            f"{', '.join(left_out)} (give --rig FILE to place them)")
+    labels = [model.labels[i] for i in placed]
+    sub = rig.select(labels)
     distances = skin_distances(mesh, sub)  # shared by the synthesis and the recording
-    keys0, keys = markers_to_keypoints(res.markers, model.labels, model.neutral, rig, mesh)
+    neutral = model.neutral[placed]
+    keys0, keys = markers_to_keypoints(res.markers[:, placed], labels, neutral, rig, mesh)
     rec_keys = None
     if compare_c3d is not None:
         rec = recorded_markers(model, compare_c3d)
-        rec_keys = markers_to_keypoints(rec, model.labels, model.neutral, rig, mesh)[1]
+        rec_keys = markers_to_keypoints(rec[:, placed], labels, neutral, rig, mesh)[1]
 
     # Eq. 3-5 are per frame, so only the frames a file shows are deformed: the video's 30 fps
     # and the glb's keys (a quarter of the 120 Hz frames; an hour of speech stays in memory)

@@ -172,26 +172,39 @@ def load_face_rig(path: str | Path | None = None, n_vertices: int | None = None)
         raise DataError(path, f"unreadable marker correspondence file ({exc})") from None
     if doc.get("format") != RIG_FORMAT or doc.get("version") != RIG_VERSION:
         raise DataError(path, f"not a {RIG_FORMAT} file of version {RIG_VERSION}")
+    try:
+        rig = _rig_from_doc(doc)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise DataError(path, f"malformed marker correspondences ({type(exc).__name__}: "
+                              f"{exc})") from None
+    if n_vertices is not None and (rig.triangles.min() < 0
+                                   or rig.triangles.max() >= n_vertices):
+        raise DataError(path, "a correspondence refers to a vertex outside the mesh")
+    if not np.allclose(rig.weights.sum(axis=1), 1.0, atol=1e-9):
+        raise DataError(path, "barycentric weights must sum to 1")
+    return rig
+
+
+def _rig_from_doc(doc: dict) -> FaceRig:
     names, tris, wts = [], [], []
+    if not doc["markers"]:
+        raise ValueError("no markers")
     for name, spec in doc["markers"].items():
         names.append(name)
         if "vertex" in spec:
-            tris.append([spec["vertex"]] * 3)
+            tris.append([int(spec["vertex"])] * 3)
             wts.append([1.0, 0.0, 0.0])
         else:
             tris.append(spec["triangle"])
             wts.append(spec["weights"])
-    triangles = np.asarray(tris, dtype=np.int64)
-    weights = np.asarray(wts, dtype=np.float64)
-    if n_vertices is not None and (triangles.min() < 0 or triangles.max() >= n_vertices):
-        raise DataError(path, "a correspondence refers to a vertex outside the mesh")
-    if not np.allclose(weights.sum(axis=1), 1.0, atol=1e-9):
-        raise DataError(path, "barycentric weights must sum to 1")
+    triangles = np.asarray(tris, dtype=np.int64).reshape(len(names), 3)
+    weights = np.asarray(wts, dtype=np.float64).reshape(len(names), 3)
     reg = doc["registration"]
-    jaw = tuple(doc.get("jaw", DEFAULT_JAW_MARKERS))
-    return FaceRig(tuple(names), triangles, weights, float(reg["scale"]),
-                   np.asarray(reg["rotation"], dtype=np.float64),
-                   np.asarray(reg["translation"], dtype=np.float64), jaw)
+    rotation = np.asarray(reg["rotation"], dtype=np.float64).reshape(3, 3)
+    translation = np.asarray(reg["translation"], dtype=np.float64).reshape(3)
+    jaw = tuple(str(j) for j in doc.get("jaw", DEFAULT_JAW_MARKERS))
+    return FaceRig(tuple(names), triangles, weights, float(reg["scale"]), rotation,
+                   translation, jaw)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
