@@ -58,6 +58,29 @@ def test_recogniser_reads_speech_sampled_from_the_models(rng):
     assert max(abs(a[1] - b[1]) for a, b in zip(got, segs, strict=True)) <= 2
 
 
+def test_a_phone_may_follow_itself(rng):
+    # three short "a"s score better than one long one: the segments must say so
+    dbn = random_model("chmm", ["a", "b"], n_states=(2, 2), max_async=1, dims=(2, 2),
+                       rng=np.random.default_rng(0))
+    audio = np.tile(dbn.means_a[0], (3, 1))
+    segs, score = recognize_phones(dbn, audio, None, lm_weight=0.0)
+    phones = [p for p, _, _ in segs]
+    assert score == pytest.approx(dbn.decode_audio_only(audio, phones).log_prob, abs=1e-9)
+    assert phones == ["a", "a", "a"] and [s[1] for s in segs] == [0, 2, 4]
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_returned_segments_score_what_the_recogniser_says(seed):
+    rng = np.random.default_rng(seed)
+    dbn = random_model("phmm", ["a", "b", "c"], n_states=(2, 2), max_async=1, dims=(2, 2),
+                       rng=rng, spread=1.0)
+    audio = rng.normal(size=(int(rng.integers(4, 14)), 2))
+    segs, score = recognize_phones(dbn, audio, None, lm_weight=0.0)
+    phones = [p for p, _, _ in segs]
+    assert score == pytest.approx(dbn.decode_audio_only(audio, phones).log_prob, abs=1e-9)
+    assert segs == dbn.decode_audio_only(audio, phones).segments()
+
+
 def test_bigram_counts_round_trip_and_normalise():
     bg = PhoneBigram.from_sequences(["a", "b"], [["a", "b", "b"], ["b"]])
     assert bg.counts[2].tolist() == [1, 1, 0]  # starts
@@ -69,6 +92,10 @@ def test_bigram_counts_round_trip_and_normalise():
     np.testing.assert_allclose(np.exp(nxt).sum(1) + np.exp(end), 1.0)
     with pytest.raises(ParameterError, match="bigram"):
         PhoneBigram.from_dict({"phones": ["a"], "counts": [[1]]})
+    with pytest.raises(ParameterError, match="smoothing"):
+        PhoneBigram.from_sequences(["a", "b", "c"], [["a", "b"]], smoothing=0.0)
+    frac = PhoneBigram(("a",), np.array([[0.5, 1.0], [2.0, 0.0]]))
+    np.testing.assert_array_equal(PhoneBigram.from_dict(frac.to_dict()).counts, frac.counts)
 
 
 def test_edit_distance():
@@ -82,3 +109,5 @@ def test_recogniser_rejects_bad_audio(rng):
         recognize_phones(dbn, np.zeros((5, 7)))
     with pytest.raises(ParameterError, match="too few"):
         recognize_phones(dbn, np.zeros((1, 2)))
+    with pytest.raises(ParameterError, match="no entry for the model's phones a"):
+        recognize_phones(dbn, np.zeros((5, 2)), PhoneBigram.from_sequences(["b"], []))

@@ -228,3 +228,62 @@ def test_geodesic_kernel_needs_matching_distances(rng):
     far = SurfaceDistances(d.vertex_key, np.where(np.eye(len(v0)), 0, np.inf))
     with pytest.raises(ParameterError, match="not connected"):
         deform(p0, v0, v, kernel="geodesic", distances=far)
+
+
+def pleated_cone(k=5, h=1.0, nr=15, nt=120, radius=1.5):
+    """z = h r cos(k theta): a smooth, pleated surface on which the Gaussian matrix of surface
+    distances goes singular at some tau (it is not positive definite in general)."""
+    rs = np.linspace(0, radius, nr + 1)[1:]
+    th = np.arange(nt) * 2 * np.pi / nt
+    v = np.vstack([[0.0, 0.0, 0.0]] + [[r * np.cos(t), r * np.sin(t), h * r * np.cos(k * t)]
+                                       for r in rs for t in th])
+
+    def idx(i, j):
+        return 1 + i * nt + (j % nt)
+
+    f = [[0, idx(0, j), idx(0, j + 1)] for j in range(nt)]
+    for i in range(nr - 1):
+        for j in range(nt):
+            a, b, c, d = idx(i, j), idx(i, j + 1), idx(i + 1, j + 1), idx(i + 1, j)
+            f += [[a, b, c], [a, c, d]]
+    ring = int(np.argmin(np.abs(rs - 1.0)))
+    keys = [0] + [idx(ring, j * nt // 6) for j in range(6)]
+    return v, np.array(f), keys
+
+
+def test_an_ill_conditioned_geodesic_system_raises_instead_of_blowing_up():
+    from scipy.optimize import brentq
+
+    v, f, keys = pleated_cone()
+    tri = np.array([[q] * 3 for q in keys])
+    dist = surface_distances(v, f, tri, np.tile([1.0, 0.0, 0.0], (len(keys), 1)))
+    v0 = v[keys]
+
+    def det(tau):
+        s = 0.5 / rbf_sigma_squared(v0[None], tau, surface=dist.key_key, keys_neutral=v0)[0]
+        return np.linalg.det(np.exp(-dist.key_key**2 * s[None]))
+
+    taus = np.linspace(0.05, 0.95, 91)
+    signs = np.sign([det(t) for t in taus])
+    cross = np.flatnonzero(signs[1:] != signs[:-1])
+    assert cross.size, "the pleated cone should have a singular tau"
+    tau_bad = brentq(det, taus[cross[0]], taus[cross[0] + 1])
+    moved = (v0 + [0.2, 0.1, 0.0])[None]
+    with pytest.raises(ParameterError, match="ill-conditioned in frame 0.*not positive"):
+        deform(v, v0, moved, tau=tau_bad, kernel="geodesic", distances=dist)
+    # with narrow kernels the same keys deform the surface sensibly
+    out = deform(v, v0, moved, tau=0.05, kernel="geodesic", distances=dist)[0]
+    assert np.abs(out - v).max() <= 0.2237 + 1e-9
+
+
+def test_key_points_that_touch_in_space_are_fine_for_the_geodesic_kernel():
+    # two key points at one place, far apart on the surface (the lips' inner edges)
+    v, f, upper, lower = slit_sheet()
+    keys = [upper, lower, 0, len(v) // 2 - 1]
+    tri = np.array([[k] * 3 for k in keys])
+    dist = surface_distances(v, f, tri, np.tile([1.0, 0.0, 0.0], (4, 1)))
+    v0 = v[keys]
+    s2 = rbf_sigma_squared(v0[None], surface=dist.key_key, keys_neutral=v0)
+    assert np.isfinite(s2).all() and (s2 > 0).all()
+    with pytest.raises(ParameterError, match="keys_neutral"):
+        rbf_sigma_squared(v0[None], surface=dist.key_key)

@@ -36,7 +36,7 @@ def test_plain_edge_paths_would_be_far_worse():
     tri, w = vertex_sources(idx[15, 15])
     exact = np.linalg.norm(v - v[idx[15, 15]], axis=1)
     far = exact > 3
-    rel1 = surface_distances(v, f, tri, w, graph=surface_graph(v, f, rings=1)).vertex_key[:, 0]
+    rel1 = surface_distances(v, f, tri, w, rings=1).vertex_key[:, 0]
     rel3 = surface_distances(v, f, tri, w).vertex_key[:, 0]
     assert (rel1[far] / exact[far]).max() > 1.4  # against the grid's diagonals: sqrt(2)
     assert (rel3[far] / exact[far]).max() < 1.03
@@ -84,3 +84,41 @@ def test_bad_arguments_are_named():
         surface_graph(v, f + 100)
     with pytest.raises(ParameterError, match="rings"):
         surface_graph(v, f, rings=0)
+
+
+def test_points_inside_triangles_do_not_cross_the_slit_or_help_each_other():
+    v, f, upper, lower, a = slit_plane()
+    # a point on an upper-side triangle next to the slit, 1 mm from its end
+    near_end = np.flatnonzero((np.abs(v[:, 1]) < 1e-9) & (np.abs(v[:, 0] + a + 1) < 1e-9))
+    upper_tris = [t for t in range(len(f)) if v[f[t]].mean(0)[1] > 0
+                  and np.abs(v[f[t], 0] + a - 0.5).max() < 1.0 and v[f[t], 1].max() <= 1]
+    tri = f[upper_tris[0]]
+    w = np.array([0.1, 0.8, 0.1])
+    p = w @ v[tri]
+    target = np.flatnonzero((np.abs(v[:, 0] - (-a + 2)) < 1e-9) & (np.abs(v[:, 1]) < 1e-9))
+    target = [t for t in target if t >= len(v) - (2 * a - 1)]  # the lower copy
+    end = np.array([-a, 0.0])
+    exact = np.linalg.norm(p[:2] - end) + np.linalg.norm(v[target[0], :2] - end)
+    d = surface_distances(v, f, tri[None], w[None])
+    assert d.vertex_key[target[0], 0] == pytest.approx(exact, rel=0.05)
+    # a second key point by the slit's end changes nothing for the first
+    tri2, w2 = vertex_sources(int(near_end[0]))
+    both = surface_distances(v, f, np.vstack([tri[None], tri2]), np.vstack([w[None], w2]))
+    np.testing.assert_array_equal(both.vertex_key[:, 0], d.vertex_key[:, 0])
+
+
+def test_close_points_on_one_triangle_are_joined_directly():
+    v, f, _ = grid(10, 10, step=4.0)
+    tri = np.array([f[40], f[40]])
+    w = np.array([[0.30, 0.35, 0.35], [0.40, 0.30, 0.30]])
+    d = surface_distances(v, f, tri, w)
+    pts = np.einsum("mkd,mk->md", v[tri], w)
+    assert d.key_key[0, 1] == pytest.approx(np.linalg.norm(pts[0] - pts[1]), rel=1e-9)
+
+
+def test_weights_are_checked():
+    v, f, _ = grid(4, 4)
+    with pytest.raises(ParameterError, match="weights"):
+        surface_distances(v, f, np.array([f[0]]), np.array([[2.0, -1.0, 0.0]]))
+    with pytest.raises(ParameterError, match="M>=1"):
+        surface_distances(v, f, np.zeros((0, 3), int), np.zeros((0, 3)))

@@ -142,6 +142,11 @@ def test_rigid_fits_recover_a_rotation_and_fall_back_to_a_shift(rng):
     np.testing.assert_allclose(rot[0], q, atol=1e-12)
     np.testing.assert_allclose(c[0], [1.0, 2.0, 3.0], atol=1e-9)
     np.testing.assert_allclose(rot[1], np.eye(3), atol=1e-12)
+    line = np.c_[np.linspace(0, 60, 3), np.zeros(3), [0.0, 1e-3, 0.0]]  # bent by 1 um
+    rot3, _ = rigid_fits(line, line[None] + rng.normal(scale=0.05, size=(1, 3, 3)))
+    np.testing.assert_array_equal(rot3[0], np.eye(3))  # too straight to pin a rotation
+    with pytest.raises(ParameterError, match="finite"):
+        rigid_fits(src, np.full_like(dst, np.nan))
     rot2, c2 = rigid_fits(src[:2], dst[:, :2])  # two points: the mean displacement only
     np.testing.assert_array_equal(rot2, np.broadcast_to(np.eye(3), (2, 3, 3)))
     np.testing.assert_allclose(c2[1], [-4.0] * 3)

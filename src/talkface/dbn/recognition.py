@@ -56,6 +56,15 @@ class PhoneBigram:
     counts: np.ndarray
     smoothing: float = DEFAULT_SMOOTHING
 
+    def __post_init__(self) -> None:
+        n = len(self.phones)
+        if self.counts.shape != (n + 1, n + 1) or not np.all(self.counts >= 0):
+            raise ParameterError(f"phone bigram: expected ({n + 1}, {n + 1}) counts >= 0, got "
+                                 f"shape {np.shape(self.counts)}")
+        if not self.smoothing > 0:
+            # an unseen phone's row would be 0 / 0
+            raise ParameterError(f"phone bigram: smoothing must be > 0, got {self.smoothing}")
+
     @classmethod
     def from_sequences(cls, phones: Sequence[str], sequences: Sequence[Sequence[str]],
                        smoothing: float = DEFAULT_SMOOTHING) -> PhoneBigram:
@@ -69,15 +78,14 @@ class PhoneBigram:
         return cls(tuple(phones), counts, float(smoothing))
 
     def to_dict(self) -> dict:
-        return {"phones": list(self.phones), "counts": self.counts.astype(int).tolist(),
+        whole = np.array_equal(self.counts, np.round(self.counts))
+        counts = self.counts.astype(int) if whole else self.counts
+        return {"phones": list(self.phones), "counts": counts.tolist(),
                 "smoothing": self.smoothing}
 
     @classmethod
     def from_dict(cls, doc: dict) -> PhoneBigram:
         counts = np.asarray(doc["counts"], dtype=np.float64)
-        n = len(doc["phones"])
-        if counts.shape != (n + 1, n + 1) or (counts < 0).any():
-            raise ParameterError(f"phone bigram: expected ({n + 1}, {n + 1}) counts >= 0")
         return cls(tuple(doc["phones"]), counts, float(doc.get("smoothing", DEFAULT_SMOOTHING)))
 
     def log_probs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -139,6 +147,10 @@ def recognize_phones(
         start, nxt, end = np.full(P, -np.log(P)), np.full((P, P), -np.log(P + 1)), \
             np.full(P, -np.log(P + 1))
     else:
+        missing = sorted(set(dbn.phones) - set(bigram.phones))
+        if missing:
+            raise ParameterError(f"phone bigram: no entry for the model's phones "
+                                 f"{' '.join(missing)}")
         order = [bigram.phones.index(p) for p in dbn.phones]
         s0, n0, e0 = bigram.log_probs()
         start, nxt, end = s0[order], n0[np.ix_(order, order)], e0[order]
@@ -174,28 +186,26 @@ def recognize_phones(
     p = int(np.argmax(final))
     k = int(np.argmax(delta[p] + leave[p]))
     score = float(final[p])
+    # walk back, noting each frame's phone and the frames where a phone was entered (a phone
+    # may follow itself, so runs of one phone label are not enough to cut segments)
     phone_at = np.empty(T, dtype=np.int64)
-    for t in range(T - 1, -1, -1):
+    starts = [0]
+    for t in range(T - 1, 0, -1):
         phone_at[t] = p
-        if t == 0:
-            break
         prev = int(back_state[t, p, k])
         if prev < 0:  # entered phone p at t, from the exit of back_phone[t, p] at t - 1
+            starts.append(t)
             q = int(back_phone[t, p])
             k = int(exit_state[t, q])
             p = q
         else:
             k = prev
-    return _segments(phone_at, dbn.phones), score
-
-
-def _segments(phone_at: np.ndarray, phones: Sequence[str]) -> list[tuple[str, int, int]]:
-    """Runs of one phone index -> (phone, start, end_exclusive)."""
-    change = np.flatnonzero(np.diff(phone_at)) + 1
-    starts = np.r_[0, change]
-    ends = np.r_[change, len(phone_at)]
-    return [(phones[int(phone_at[a])], int(a), int(b)) for a, b in zip(starts, ends,
-                                                                        strict=True)]
+    phone_at[0] = p
+    starts = np.array(sorted(starts))
+    ends = np.r_[starts[1:], T]
+    segments = [(dbn.phones[int(phone_at[a])], int(a), int(b))
+                for a, b in zip(starts, ends, strict=True)]
+    return segments, score
 
 
 def edit_distance(ref: Sequence[str], hyp: Sequence[str]) -> int:

@@ -57,6 +57,11 @@ DEFAULT_TAU = 0.5
 DEFAULT_REGULARIZATION = {"paper": 1e-2, "euclidean": 0.0, "geodesic": 0.0}
 #: A solved system whose relative residual exceeds this is reported as ill-conditioned.
 RESIDUAL_TOLERANCE = 1e-8
+#: The radial kernels' (Euclidean, geodesic) exact systems must be better conditioned than
+#: this: the key points' motion can be amplified by up to the condition number between them
+#: (the built-in face: about 12 Euclidean, at most 75 geodesic over the corpus; a pleated
+#: surface with cond 3e4 moved vertices 512 mm for a 0.2 mm shift of the key points).
+CONDITION_LIMIT = 1e4
 #: Frames per block in :func:`deform`: keeps the (block, V, M) kernel array in the L2 cache.
 BLOCK_FRAMES = 2
 
@@ -98,7 +103,8 @@ def rbf_sigma_squared(keys: np.ndarray, tau: float = DEFAULT_TAU, *,
         The kernel value at the nearest neighbour.
     surface : ndarray of shape (M, M), optional
         Surface distances g_lm between the neutral key points (the geodesic kernel). The
-        distance in Eq. 5 is then g_lm ||v_l(t) - v_m(t)|| / ||v_l(0) - v_m(0)||.
+        distance in Eq. 5 is then g_lm ||v_l(t) - v_m(t)|| / ||v_l(0) - v_m(0)||, or g_lm
+        itself for two points that touch in space (at rest or at time t).
     keys_neutral : ndarray of shape (M, 3), optional
         v_m(0); required with ``surface``.
 
@@ -117,11 +123,15 @@ def rbf_sigma_squared(keys: np.ndarray, tau: float = DEFAULT_TAU, *,
     d2 = ((keys[:, :, None, :] - keys[:, None, :, :]) ** 2).sum(-1)  # (T, M, M)
     m = keys.shape[1]
     if surface is not None:
+        if keys_neutral is None:
+            raise ParameterError("rbf_sigma_squared: surface distances need keys_neutral")
         k0 = np.asarray(keys_neutral, dtype=np.float64)
         e0 = ((k0[:, None, :] - k0[None, :, :]) ** 2).sum(-1)
-        np.fill_diagonal(e0, 1.0)
-        # coincident neutral points give 0 here and are reported below as a coincidence
-        d2 = d2 * (np.asarray(surface, dtype=np.float64) ** 2 / np.maximum(e0, 1e-300))[None]
+        g2 = np.asarray(surface, dtype=np.float64) ** 2
+        # the surface distance stretched as the chord stretches; points that touch in space,
+        # at rest or now (the two lips), keep their plain surface distance
+        ratio = np.where((e0[None] > 0) & (d2 > 0), d2 / np.where(e0 > 0, e0, 1.0)[None], 1.0)
+        d2 = g2[None] * ratio
     d2[:, np.arange(m), np.arange(m)] = np.inf
     nearest = d2.min(axis=2)
     scale = np.sqrt(np.maximum(np.abs(keys).max(), 1.0))
@@ -133,7 +143,8 @@ def rbf_sigma_squared(keys: np.ndarray, tau: float = DEFAULT_TAU, *,
     return nearest / (-2.0 * np.log(tau))
 
 
-def _solve(phi: np.ndarray, rhs: np.ndarray, regularization: float) -> np.ndarray:
+def _solve(phi: np.ndarray, rhs: np.ndarray, regularization: float,
+           kernel: str = "paper") -> np.ndarray:
     """Batched solve of phi @ w = rhs, (..., M, M) and (..., M, R) -> (..., M, R)."""
     if regularization > 0:
         # damped least squares: min ||phi w - rhs||^2 + lambda ||w||^2
@@ -141,6 +152,18 @@ def _solve(phi: np.ndarray, rhs: np.ndarray, regularization: float) -> np.ndarra
         a = pt @ phi
         a += regularization * np.eye(phi.shape[-1])
         return np.linalg.solve(a, pt @ rhs)
+    if kernel != "paper":
+        # a backward-stable solve has a small residual even when the weights are wild: the
+        # condition number is what says whether the key points' motion is amplified
+        cond = np.linalg.cond(phi)
+        if (bad := np.flatnonzero(~(cond <= CONDITION_LIMIT))).size:
+            t = int(bad[0])
+            why = ("the Gaussian matrix of surface distances is not positive definite in "
+                   "general" if kernel == "geodesic" else "key points lie too close for tau")
+            raise ParameterError(
+                f"keys: the RBF system of Eq. 4 is ill-conditioned in frame {t} (condition "
+                f"number {cond.reshape(-1)[t]:.3g}; {why}); lower tau for narrower kernels, "
+                "or pass regularization > 0, e.g. 1e-2")
     try:
         w = np.linalg.solve(phi, rhs)
     except np.linalg.LinAlgError:
@@ -210,11 +233,11 @@ def rbf_weights(
         d2 = np.moveaxis(diff**2, -1, 0)  # (3, M, M)
         # column m of Phi^k carries sigma_m(t)
         phi = np.exp(-d2[None] * s[:, None, None, :])  # (T, 3, M, M)
-        w = _solve(phi, np.swapaxes(rhs, 1, 2)[..., None], regularization)[..., 0]
+        w = _solve(phi, np.swapaxes(rhs, 1, 2)[..., None], regularization, kernel)[..., 0]
     else:
         d2 = (diff**2).sum(-1) if surface is None else surface**2  # (M, M)
         phi = np.exp(-d2[None] * s[:, None, :])  # (T, M, M)
-        w = np.swapaxes(_solve(phi, rhs, regularization), 1, 2)
+        w = np.swapaxes(_solve(phi, rhs, regularization, kernel), 1, 2)
     return w, s
 
 

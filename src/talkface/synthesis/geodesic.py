@@ -12,9 +12,12 @@ overestimate by up to 41 % on a regular triangulated grid; three rings of chords
 error to a few per cent (tested against closed forms on a plane and a cylinder). Because the
 rings are topological, a chord never joins surfaces that are close in space but far apart on
 the mesh (the two lips); near the end of such a gap (a mouth corner) a chord would cross it,
-so a chord is kept only if it is at least ``CHORD_RATIO`` of the edge path it replaces. A
-barycentric source point joins the graph as an extra node with chords to its triangle's
-corners and everything they reach.
+so a chord is kept only if it is at least ``CHORD_RATIO`` of the edge path it replaces.
+Chords within about one ring of a gap's end (and across tight folds) can still pass the
+filter: against a 4x subdivided copy of the built-in face, distances are off by a median of
+-1 % and at worst -19 % (a mouth-cavity vertex to a lip marker, across the lip's roll). A
+barycentric source point is an extra node with filtered chords to its triangle's corners and
+what they reach, searched from alone (see :func:`surface_distances`).
 
 Public API
 ----------
@@ -65,16 +68,7 @@ class SurfaceDistances:
         return SurfaceDistances(self.vertex_key[:, index], self.key_key[np.ix_(index, index)])
 
 
-def surface_graph(vertices: np.ndarray, faces: np.ndarray, rings: int = RINGS) -> csr_matrix:
-    """Chords between vertices at most ``rings`` edges apart, weighted by length: (V, V).
-
-    Parameters
-    ----------
-    vertices : ndarray of shape (V, 3)
-    faces : ndarray of shape (F, 3)
-    rings : int >= 1
-        1 is the plain edge graph.
-    """
+def _check_mesh(vertices: np.ndarray, faces: np.ndarray, rings: int):
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
@@ -85,25 +79,54 @@ def surface_graph(vertices: np.ndarray, faces: np.ndarray, rings: int = RINGS) -
         raise ParameterError("faces: vertex index outside the mesh")
     if rings < 1:
         raise ParameterError(f"rings: expected >= 1, got {rings}")
+    return vertices, faces
+
+
+def ring_paths(vertices: np.ndarray, faces: np.ndarray, rings: int = RINGS) -> csr_matrix:
+    """Shortest edge-path lengths between vertices at most ``rings`` edges apart: (V, V).
+
+    A min-plus power of the edge lengths, pruned to the shortest walk per pair after each
+    step (which gives the same result as keeping every walk, at a fraction of the cost).
+    The diagonal is not stored.
+    """
+    vertices, faces = _check_mesh(vertices, faces, rings)
     n = len(vertices)
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     e = np.unique(np.concatenate([e, e[:, ::-1]]), axis=0)
-    edges = coo_matrix((np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1),
-                        (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    # edge-path lengths to everything within `rings` edges: a min-plus power of the edges
-    paths = (e[:, 0], e[:, 1], np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1))
+    length = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
+    edges = coo_matrix((length, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    paths = (e[:, 0], e[:, 1], length)
     best = paths
     for _ in range(rings - 1):
-        paths = _extend(paths, edges)
+        paths = _shortest(_extend(paths, edges))
         best = _shortest(tuple(np.concatenate(x) for x in zip(best, paths, strict=True)))
     r, c, along = best
     off = r != c
-    r, c, along = r[off], c[off], along[off]
-    chord = np.linalg.norm(vertices[r] - vertices[c], axis=1)
+    return coo_matrix((np.maximum(along[off], _ZERO_LENGTH), (r[off], c[off])),
+                      shape=(n, n)).tocsr()
+
+
+def surface_graph(vertices: np.ndarray, faces: np.ndarray, rings: int = RINGS,
+                  paths: csr_matrix | None = None) -> csr_matrix:
+    """Chords between vertices at most ``rings`` edges apart, weighted by length: (V, V).
+
+    Parameters
+    ----------
+    vertices : ndarray of shape (V, 3)
+    faces : ndarray of shape (F, 3)
+    rings : int >= 1
+        1 is the plain edge graph.
+    paths : sparse (V, V), optional
+        :func:`ring_paths` of the mesh for ``rings``, if already computed.
+    """
+    vertices, faces = _check_mesh(vertices, faces, rings)
+    along = ring_paths(vertices, faces, rings) if paths is None else paths
+    a = coo_matrix(along)
+    chord = np.linalg.norm(vertices[a.row] - vertices[a.col], axis=1)
     # a chord much shorter than the surface path it replaces crosses a gap in the surface
-    keep = chord >= CHORD_RATIO * along
-    length = np.maximum(chord[keep], _ZERO_LENGTH)
-    return coo_matrix((length, (r[keep], c[keep])), shape=(n, n)).tocsr()
+    keep = chord >= CHORD_RATIO * a.data
+    return coo_matrix((np.maximum(chord[keep], _ZERO_LENGTH), (a.row[keep], a.col[keep])),
+                      shape=along.shape).tocsr()
 
 
 def _extend(paths, edges: csr_matrix):
@@ -126,14 +149,41 @@ def _shortest(paths):
     return start[first], end[first], length[first]
 
 
+def _point_links(p: np.ndarray, corners: np.ndarray, vertices: np.ndarray,
+                 paths: csr_matrix) -> tuple[np.ndarray, np.ndarray]:
+    """Chords from a point on a triangle to the vertices its corners reach: (targets, lengths).
+
+    A chord is kept, as between vertices, only if it is at least ``CHORD_RATIO`` of the
+    surface path it replaces (from the point to a corner, then the corner's edge path).
+    """
+    to_corner = np.linalg.norm(vertices[corners] - p, axis=1)
+    near = np.union1d(corners, paths[corners].indices)
+    along = np.full(len(near), np.inf)
+    for c, dc in zip(corners, to_corner, strict=True):
+        row = paths[c]
+        pos = np.searchsorted(near, row.indices)
+        along[pos] = np.minimum(along[pos], dc + row.data)
+        along[np.searchsorted(near, c)] = min(along[np.searchsorted(near, c)], dc)
+    chord = np.linalg.norm(vertices[near] - p, axis=1)
+    keep = chord >= CHORD_RATIO * along - 1e-12
+    return near[keep], np.maximum(chord[keep], _ZERO_LENGTH)
+
+
 def surface_distances(
     vertices: np.ndarray,
     faces: np.ndarray,
     triangles: np.ndarray,
     weights: np.ndarray,
-    graph: csr_matrix | None = None,
+    rings: int = RINGS,
 ) -> SurfaceDistances:
     """Shortest surface paths from M barycentric points to every vertex and to each other.
+
+    Each point is a graph node of its own, with chords to its triangle's corners and what they
+    reach (filtered like the vertices' chords), and is searched from alone: one point never
+    offers a shortcut to another. Two points whose triangles share an edge (or are one triangle)
+    are also joined directly, and so are points whose triangles share one corner if the
+    straight line passes the same filter against the path through it, so close key points
+    are not made to detour through a vertex.
 
     Parameters
     ----------
@@ -142,39 +192,57 @@ def surface_distances(
     triangles : ndarray of shape (M, 3)
         The corners carrying each point (a point on a vertex repeats its index).
     weights : ndarray of shape (M, 3)
-        Barycentric weights, rows summing to 1.
-    graph : sparse (V, V), optional
-        :func:`surface_graph` of the mesh, if already built.
+        Barycentric weights, >= 0, rows summing to 1.
+    rings : int
+        See :func:`surface_graph`.
 
     Returns
     -------
     SurfaceDistances
     """
-    vertices = np.asarray(vertices, dtype=np.float64)
+    vertices, faces = _check_mesh(vertices, faces, rings)
     triangles = np.asarray(triangles, dtype=np.int64)
     weights = np.asarray(weights, dtype=np.float64)
-    if triangles.ndim != 2 or triangles.shape[1] != 3 or weights.shape != triangles.shape:
-        raise ParameterError(f"triangles, weights: expected two (M, 3) arrays, got "
+    if (triangles.ndim != 2 or triangles.shape[1] != 3 or weights.shape != triangles.shape
+            or len(triangles) == 0):
+        raise ParameterError(f"triangles, weights: expected two (M>=1, 3) arrays, got "
                              f"{triangles.shape}, {weights.shape}")
     if triangles.min() < 0 or triangles.max() >= len(vertices):
         raise ParameterError("triangles: vertex index outside the mesh")
-    if graph is None:
-        graph = surface_graph(vertices, faces)
+    if (weights < -1e-9).any() or not np.allclose(weights.sum(axis=1), 1.0, atol=1e-6):
+        raise ParameterError("weights: barycentric weights must be >= 0 and sum to 1")
+    paths = ring_paths(vertices, faces, rings)
+    graph = coo_matrix(surface_graph(vertices, faces, rings, paths=paths))
     n, m = len(vertices), len(triangles)
     points = np.einsum("mkd,mk->md", vertices[triangles], weights)  # (M, 3)
-    # a point is tied by chords to its corners and to everything they reach by a chord
-    rows, cols, vals = [], [], []
-    for i, (tri, p) in enumerate(zip(triangles, points, strict=True)):
-        corners = np.unique(tri)
-        near = np.union1d(corners, graph[corners].indices)
-        rows.append(np.full(len(near), n + i))
-        cols.append(near)
-        vals.append(np.maximum(np.linalg.norm(vertices[near] - p, axis=1), _ZERO_LENGTH))
-    rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    tie = coo_matrix((vals, (rows, cols)), shape=(n + m, n + m)).tocsr()
-    g = coo_matrix(graph)
-    full = coo_matrix((g.data, (g.row, g.col)), shape=(n + m, n + m)).tocsr() + tie + tie.T
-    d = dijkstra(full, directed=False, indices=np.arange(n, n + m))  # (M, V + M)
-    key_key = 0.5 * (d[:, n:] + d[:, n:].T)
-    np.fill_diagonal(key_key, 0.0)
-    return SurfaceDistances(np.ascontiguousarray(d[:, :n].T), key_key)
+    links = [_point_links(p, np.unique(tri), vertices, paths)
+             for tri, p in zip(triangles, points, strict=True)]
+    vertex_key = np.empty((n, m))
+    for i, (targets, lengths) in enumerate(links):
+        rows = np.concatenate([graph.row, np.full(len(targets), n), targets])
+        cols = np.concatenate([graph.col, targets, np.full(len(targets), n)])
+        vals = np.concatenate([graph.data, lengths, lengths])
+        g = coo_matrix((vals, (rows, cols)), shape=(n + 1, n + 1)).tocsr()
+        vertex_key[:, i] = dijkstra(g, directed=True, indices=n)[:n]
+    key_key = np.zeros((m, m))
+    for i in range(m):
+        for j in range(m):
+            if i != j:
+                targets, lengths = links[j]
+                key_key[i, j] = (vertex_key[targets, i] + lengths).min()
+    # direct chords between points whose triangles touch: across a shared edge (or inside one
+    # triangle) the chord lies on the surface or next to it; across a single shared corner it
+    # must pass the filter against the path through that corner (the two sides of a slit
+    # meet only in a corner)
+    for i in range(m):
+        for j in range(i + 1, m):
+            shared = np.intersect1d(triangles[i], triangles[j])
+            if shared.size:
+                via = (np.linalg.norm(vertices[shared] - points[i], axis=1)
+                       + np.linalg.norm(vertices[shared] - points[j], axis=1)).min()
+                chord = float(np.linalg.norm(points[i] - points[j]))
+                if shared.size >= 2 or chord >= CHORD_RATIO * via - 1e-12:
+                    key_key[i, j] = min(key_key[i, j], chord)
+                    key_key[j, i] = min(key_key[j, i], chord)
+    key_key = np.minimum(key_key, key_key.T)
+    return SurfaceDistances(vertex_key, key_key)

@@ -45,6 +45,8 @@ SKIN, MOUTH_CAVITY, UPPER_TEETH, LOWER_TEETH, TONGUE, EYES = range(6)
 PART_NAMES = ("skin", "mouth-cavity", "upper-teeth", "lower-teeth", "tongue", "eyes")
 #: the parts carried by the jaw (rigidly); the other inner parts sit in the skull
 JAW_PARTS = (LOWER_TEETH, TONGUE)
+#: rigid_fits needs points spread at least this much (relative) off their main line
+COLLINEAR_RATIO = 1e-2
 #: markers whose motion is the jaw's, if the rig does not name its own ("jaw" in markers.json)
 DEFAULT_JAW_MARKERS = ("CH", "JWL", "JWR", "MLS")
 RIG_FORMAT = "talkface-face-markers"
@@ -305,16 +307,26 @@ def markers_to_keypoints(
 def rigid_fits(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares proper rotations and translations ``dst[t] ~ R[t] src + c[t]``.
 
-    (J, 3), (T, J, 3) -> R (T, 3, 3), c (T, 3). With fewer than three points (or collinear
-    ones) the rotation is the identity and only the mean displacement is kept.
+    (J, 3), (T, J, 3) -> R (T, 3, 3), c (T, 3). With fewer than three points (or nearly
+    collinear ones: the second singular value of the centred points below
+    ``COLLINEAR_RATIO`` of the first) the rotation is the identity and only the mean
+    displacement is kept.
     """
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 3 or len(src) == 0 or dst.shape[1:] != src.shape:
+        raise ParameterError(f"src, dst: expected (J>=1, 3) and (T, J, 3), got {src.shape}, "
+                             f"{dst.shape}")
+    if not (np.isfinite(src).all() and np.isfinite(dst).all()):
+        raise ParameterError("src, dst: points must be finite")
     mu_s, mu_d = src.mean(0), dst.mean(1)  # (3,), (T, 3)
     n_t = len(dst)
     rot = np.broadcast_to(np.eye(3), (n_t, 3, 3)).copy()
     a = src - mu_s
-    if len(src) >= 3 and np.linalg.matrix_rank(a, tol=1e-6 * max(np.abs(a).max(), 1.0)) >= 2:
+    sv = np.linalg.svd(a, compute_uv=False) if len(src) >= 3 else np.zeros(1)
+    # nearly collinear points pin no rotation about their line: a 1 um bend of a 60 mm line
+    # gave rotations of 70-157 degrees from 0.05 mm of noise; 1 % of the spread is required
+    if len(src) >= 3 and sv[1] >= COLLINEAR_RATIO * sv[0]:
         cov = np.einsum("tjd,je->tde", dst - mu_d[:, None], a)  # (T, 3, 3)
         u, _, vt = np.linalg.svd(cov)
         d = np.ones((n_t, 3))
