@@ -151,3 +151,34 @@ def test_glb_from_keyframes_equals_glb_from_every_frame(tmp_path, rng):
     np.testing.assert_allclose(full["weights"], keys["weights"], atol=1e-12)
     with pytest.raises(ParameterError, match="times"):
         write_glb(tmp_path / "c.glb", traj[idx], mesh.faces, times=times[::-1])
+
+
+class Lazy:
+    """A lazy frame source over an array that records which frames were asked for."""
+
+    def __init__(self, frames):
+        self.frames, self.asked = frames, []
+
+    def __len__(self):
+        return len(self.frames)
+
+    def __getitem__(self, index):
+        self.asked.extend(np.atleast_1d(index).tolist())
+        return self.frames[index]
+
+
+def test_glb_from_a_lazy_source_fetches_only_keyframes(tmp_path, rng, monkeypatch):
+    import talkface.synthesis.export as export
+
+    mesh, traj = motion(rng, t_n=121)
+    full = write_glb(tmp_path / "a.glb", traj, mesh.faces, neutral=mesh.vertices)
+    lazy = Lazy(traj)
+    again = write_glb(tmp_path / "b.glb", lazy, mesh.faces, neutral=mesh.vertices)
+    np.testing.assert_allclose(again["weights"], full["weights"], atol=1e-12)
+    assert set(lazy.asked) <= set(range(0, 121, 4))  # the 30 Hz keys of a 120 Hz trajectory
+    # long animations: components from a spread subset of keys, every key projected
+    monkeypatch.setattr(export, "PCA_MAX_KEYS", 12)
+    monkeypatch.setattr(export, "PCA_BLOCK", 5)
+    capped = write_glb(tmp_path / "c.glb", Lazy(traj), mesh.faces, neutral=mesh.vertices)
+    assert capped["components"] <= 12 and capped["explained"] > 0.99
+    assert 0 <= capped["weights"].min() and capped["weights"].max() <= 1 + 1e-12

@@ -135,3 +135,27 @@ def test_cut_edges_fade_into_the_background():
     part[idx[10, 10]] = 5  # an inner part never fades
     assert edge_fade(v, f, part, 50.0)[idx[10, 10]] == 0.0
     assert not edge_fade(v, f, part, 0.0).any()
+
+
+def test_video_from_a_lazy_source_fetches_only_the_frames_it_shows(tmp_path, face):
+    mesh = face[0]
+    traj = np.repeat(mesh.vertices[None], 24, axis=0)
+    traj[:, :, 1] += np.linspace(0, 3, 24)[:, None]
+
+    class Lazy:
+        asked: list = []
+
+        def __len__(self):
+            return len(traj)
+
+        def __getitem__(self, index):
+            self.asked.extend(np.atleast_1d(index).tolist())
+            return traj[index]
+
+    src = Lazy()
+    out = render_video(tmp_path / "lazy.mp4", src, mesh.faces, size=64, neutral=mesh.vertices,
+                       part=mesh.part)
+    assert probe_media(out)["video_duration"] == pytest.approx(24 / 120, abs=1 / 30 + 1e-3)
+    assert sorted(set(src.asked) - {0}) == [4, 8, 12, 16, 20]  # the 30 fps samples (+ probe)
+    with pytest.raises(ParameterError, match="no frames"):
+        render_video(tmp_path / "none.mp4", traj[:0], mesh.faces)

@@ -9,7 +9,7 @@ optionally markers as C3D / CSV and the mesh animation as glTF (.glb).
 
 Public API
 ----------
-phones_from_labels, animate_file, AnimateResult
+phones_from_labels, animate_file, AnimateResult, DeformedFace
 """
 
 from __future__ import annotations
@@ -82,6 +82,29 @@ def read_phone_map(path: str | Path) -> dict[str, str]:
             raise DataError(path, f"line {n}: expected 'label phone'")
         out[parts[0]] = parts[1]
     return out
+
+
+class DeformedFace:
+    """The face model deformed on demand by key-point trajectories (a lazy frame source).
+
+    ``len()`` is the number of frames T; ``face[index_array]`` deforms just those frames,
+    (n, V, 3) mm (Eq. 3-5 are per frame). See :func:`talkface.synthesis.mesh.deform_face`.
+    """
+
+    def __init__(self, mesh, rig, keys_neutral: np.ndarray, keys: np.ndarray,
+                 distances=None) -> None:
+        self.mesh, self.rig, self.distances = mesh, rig, distances
+        self.keys_neutral, self.keys = keys_neutral, keys
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def __getitem__(self, index) -> np.ndarray:
+        from talkface.synthesis.mesh import deform_face
+
+        index = np.atleast_1d(np.asarray(index, dtype=np.int64))
+        return deform_face(self.mesh, self.rig, self.keys_neutral, self.keys[index],
+                           distances=self.distances)
 
 
 def recognise(model, lpcc: np.ndarray) -> list[tuple[str, int, int]]:
@@ -170,7 +193,6 @@ def animate_file(
     if video is None and glb is None:
         return out
     from talkface.synthesis.mesh import (
-        deform_face,
         load_face_mesh,
         load_face_rig,
         markers_to_keypoints,
@@ -194,33 +216,27 @@ def animate_file(
     distances = skin_distances(mesh, sub)  # shared by the synthesis and the recording
     neutral = model.neutral[placed]
     keys0, keys = markers_to_keypoints(res.markers[:, placed], labels, neutral, rig, mesh)
-    rec_keys = None
+    frames = DeformedFace(mesh, sub, keys0, keys, distances)
+    compare = None
     if compare_c3d is not None:
         rec = recorded_markers(model, compare_c3d)
         rec_keys = markers_to_keypoints(rec[:, placed], labels, neutral, rig, mesh)[1]
-
-    # Eq. 3-5 are per frame, so only the frames a file shows are deformed: the video's 30 fps
-    # and the glb's keys (a quarter of the 120 Hz frames; an hour of speech stays in memory)
-    def face_at(k, idx):
-        return deform_face(mesh, sub, keys0, k[np.minimum(idx, len(k) - 1)],
-                           distances=distances)
-
+        compare = DeformedFace(mesh, sub, keys0, rec_keys, distances)
+    # the outputs fetch only the frames they show (the video's 30 fps, the glb's keys) and in
+    # blocks, so long speech never holds every deformed frame in memory
     if glb is not None:
-        from talkface.synthesis.export import glb_key_frames, write_glb
+        from talkface.synthesis.export import write_glb
         from talkface.synthesis.render import vertex_colours
 
-        idx, times = glb_key_frames(len(keys))
-        write_glb(glb, face_at(keys, idx), mesh.faces, neutral=mesh.vertices, times=times,
+        write_glb(glb, frames, mesh.faces, neutral=mesh.vertices,
                   colours=vertex_colours(mesh.vertices, mesh.part))
         out.outputs.append(Path(glb))
     if video is not None:
-        from talkface.synthesis.render import DEFAULT_FPS, render_video, video_frame_indices
+        from talkface.synthesis.render import render_video
 
-        idx = video_frame_indices(len(keys), duration=len(y) / sr)
-        compare = None if rec_keys is None else face_at(rec_keys, idx)
-        render_video(video, face_at(keys, idx), mesh.faces, audio_samples=y, audio_rate=sr,
-                     rate=DEFAULT_FPS, neutral=mesh.vertices, compare=compare, size=size,
-                     backend=backend, part=mesh.part)
+        render_video(video, frames, mesh.faces, audio_samples=y, audio_rate=sr,
+                     neutral=mesh.vertices, compare=compare, size=size, backend=backend,
+                     part=mesh.part)
         out.outputs.append(Path(video))
     return out
 

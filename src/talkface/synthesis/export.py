@@ -41,6 +41,9 @@ log = logging.getLogger(__name__)
 MARKER_RATE = 120.0
 DEFAULT_VARIANCE = 0.999
 MAX_TARGETS = 32
+#: keyframes decomposed at once by the glb's PCA (more are projected, see ``_key_pca``)
+PCA_MAX_KEYS = 4000
+PCA_BLOCK = 256
 
 
 def _check_markers(points: np.ndarray, labels) -> np.ndarray:
@@ -126,6 +129,37 @@ def pca_morph_targets(
     return (vt[:k] * peak[:, None]).reshape(k, v, 3), w / peak, float(cum[k - 1])
 
 
+def _key_pca(keys_at, n_keys: int, neutral: np.ndarray, variance: float,
+             max_targets: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`pca_morph_targets` of ``n_keys`` keyframes fetched by ``keys_at(index)``.
+
+    Up to ``PCA_MAX_KEYS`` keyframes are decomposed at once. Beyond that (over two minutes of
+    speech at 30 Hz) the components come from that many keyframes spread evenly over the
+    animation, and every keyframe's weights are its projection onto them, computed in blocks:
+    memory stays bounded and ``explained`` is measured on all keyframes.
+    """
+    if n_keys <= PCA_MAX_KEYS:
+        return pca_morph_targets(keys_at(np.arange(n_keys)), neutral, variance=variance,
+                                 max_targets=max_targets)
+    sub = np.unique(np.linspace(0, n_keys - 1, PCA_MAX_KEYS).round().astype(int))
+    targets, _, _ = pca_morph_targets(keys_at(sub), neutral, variance=variance,
+                                      max_targets=max_targets)
+    flat = targets.reshape(len(targets), -1)
+    norm = np.linalg.norm(flat, axis=1)
+    basis = flat / np.where(norm > 0, norm, 1.0)[:, None]  # orthonormal rows
+    weights = np.empty((n_keys, len(targets)))
+    total = 0.0
+    for start in range(0, n_keys, PCA_BLOCK):
+        sel = np.arange(start, min(start + PCA_BLOCK, n_keys))
+        d = (keys_at(sel) - neutral).reshape(len(sel), -1)
+        weights[sel] = d @ basis.T
+        total += float((d**2).sum())
+    explained = float((weights**2).sum() / total) if total > 0 else 1.0
+    peak = np.abs(weights).max(axis=0)
+    peak = np.where(peak > 0, peak, 1.0)
+    return (basis * peak[:, None]).reshape(targets.shape), weights / peak, explained
+
+
 def glb_key_frames(n_frames: int, rate: float = MARKER_RATE,
                    sample_rate: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
     """The frames and times of a glb animation's keys: every 1/sample_rate s, plus the last
@@ -168,9 +202,11 @@ def write_glb(
     ----------
     path : str or Path
         The ``.glb`` file (written atomically).
-    vertices : ndarray of shape (T, V, 3)
-        Animated mesh at ``rate`` Hz, mm. glTF's unit is the metre: positions are written in
-        metres so the face has its real size in Blender and three.js.
+    vertices : ndarray of shape (T, V, 3), or a lazy source of frames
+        Animated mesh at ``rate`` Hz, mm (a lazy source: see
+        :func:`talkface.synthesis.render.frame_source`; only the keyframes are fetched). glTF's
+        unit is the metre: positions are written in metres so the face has its real size in
+        Blender and three.js.
     faces : ndarray of shape (F, 3)
     neutral : ndarray of shape (V, 3), optional
         The base mesh; defaults to the first frame.
@@ -183,8 +219,7 @@ def write_glb(
     times : ndarray of shape (T,), optional
         The key times (s, increasing) of ``vertices``, which are then the keyframes as they
         are (``rate`` and ``sample_rate`` unused): e.g. the mesh deformed only at
-        :func:`glb_key_frames`, which is what ``talkface animate`` does to keep long speech
-        in memory.
+        :func:`glb_key_frames`.
     colours : ndarray of shape (V, 3), optional
         Linear RGB in [0, 1] per vertex (``COLOR_0``; e.g. the face model's parts from
         :func:`talkface.synthesis.render.vertex_colours`); the material is then white so the
@@ -198,27 +233,38 @@ def write_glb(
     """
     import pygltflib as g
 
-    vertices = np.asarray(vertices, dtype=np.float64)
+    from talkface.synthesis.render import frame_source
+
+    vertices = frame_source(vertices, "vertices")
     faces = np.asarray(faces)
-    neutral = vertices[0] if neutral is None else np.asarray(neutral, dtype=np.float64)
+    n_frames = len(vertices)
+    neutral = (vertices[np.array([0])][0] if neutral is None
+               else np.asarray(neutral, dtype=np.float64))
     if times is None:
-        _, times = glb_key_frames(len(vertices), rate, sample_rate)
+        _, times = glb_key_frames(n_frames, rate, sample_rate)
         # the trajectory linearly interpolated at the key times (frames of it when the
         # rates divide, as 120 and 30 Hz do)
         pos = times * rate
-        lo = np.minimum(np.floor(pos + 1e-9).astype(int), len(vertices) - 1)
-        hi = np.minimum(lo + 1, len(vertices) - 1)
-        frac = np.clip(pos - lo, 0.0, 1.0)[:, None, None]
-        keys = vertices[lo] * (1 - frac) + vertices[hi] * frac
+        lo = np.minimum(np.floor(pos + 1e-9).astype(int), n_frames - 1)
+        hi = np.minimum(lo + 1, n_frames - 1)
+        frac = np.clip(pos - lo, 0.0, 1.0)
+
+        def keys_at(sel: np.ndarray) -> np.ndarray:
+            a = np.asarray(vertices[lo[sel]], dtype=np.float64)
+            if not frac[sel].any():
+                return a
+            f = frac[sel][:, None, None]
+            return a * (1 - f) + np.asarray(vertices[hi[sel]], dtype=np.float64) * f
     else:
         times = np.asarray(times, dtype=np.float64)
-        if times.shape != (len(vertices),) or np.any(np.diff(times) <= 0):
-            raise ParameterError(f"times: expected {len(vertices)} increasing times, got "
+        if times.shape != (n_frames,) or np.any(np.diff(times) <= 0):
+            raise ParameterError(f"times: expected {n_frames} increasing times, got "
                                  f"shape {times.shape}")
-        keys = vertices
-    # the PCA is taken over the keyframes: what the file stores is exactly what it explains
-    targets, w_pc, explained = pca_morph_targets(keys, neutral, variance=variance,
-                                                 max_targets=max_targets)
+
+        def keys_at(sel: np.ndarray) -> np.ndarray:
+            return np.asarray(vertices[sel], dtype=np.float64)
+    # the PCA is taken over the keyframes: what the file stores is what it explains
+    targets, w_pc, explained = _key_pca(keys_at, len(times), neutral, variance, max_targets)
     n_pc = len(targets)
     # (pc00+, pc00-, pc01+, ...): targets and the positive / negative parts of the weights
     targets = np.stack([targets, -targets], axis=1).reshape((2 * n_pc,) + targets.shape[1:])

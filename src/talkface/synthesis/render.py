@@ -25,6 +25,7 @@ render_png        one mesh to a PNG file
 video_frame_indices  which 120 Hz samples the 30 fps frames show
 write_mp4         frames (N, H, W, 3) or an iterable + speech -> MP4
 render_video      mesh trajectory (T, V, 3) [+ a second one side by side] + speech -> MP4
+frame_source      check an array of frames, or a lazy source of them
 probe_media       streams and durations of a media file (parsed from ``ffmpeg -i``)
 """
 
@@ -591,7 +592,7 @@ def render_video(
     Parameters
     ----------
     path : str or Path
-    vertices : ndarray of shape (T, V, 3)
+    vertices : ndarray of shape (T, V, 3), or a lazy source (see :func:`frame_source`)
         The animated mesh at ``rate`` Hz (e.g. from :func:`talkface.synthesis.deform.deform`).
     faces : ndarray of shape (F, 3)
     audio, audio_samples, audio_rate
@@ -604,7 +605,7 @@ def render_video(
         Height and width of each face panel in pixels.
     neutral : ndarray of shape (V, 3), optional
         Frames the camera; defaults to the first frame.
-    compare : ndarray of shape (T2, V, 3), optional
+    compare : ndarray of shape (T2, V, 3) or a lazy source, optional
         A second trajectory (e.g. the mesh driven by the recorded markers) shown on the right.
     points, compare_points : ndarray of shape (T, P, 3), optional
         Dots drawn over the left / right face (key points, recorded markers).
@@ -613,37 +614,58 @@ def render_video(
     part : ndarray of shape (V,), optional
         ``FaceMesh.part`` (see :class:`Renderer`).
     """
-    vertices = np.asarray(vertices, dtype=np.float64)
-    if vertices.ndim != 3 or vertices.shape[2] != 3:
-        raise ParameterError(f"vertices: expected shape (T, V, 3), got {vertices.shape}")
+    vertices = frame_source(vertices, "vertices")
+    first = vertices[np.array([0])][0]
     if duration is None:
         duration = _speech_duration(audio, audio_samples, audio_rate)
     idx = video_frame_indices(len(vertices), rate, fps, duration)
-    neutral = vertices[0] if neutral is None else np.asarray(neutral, float)
+    neutral = first if neutral is None else np.asarray(neutral, float)
     if compare is not None:
-        compare = np.asarray(compare, dtype=np.float64)
-        if compare.ndim != 3 or compare.shape[1:] != vertices.shape[1:]:
-            raise ParameterError(f"compare: expected shape (T, {vertices.shape[1]}, 3), got "
-                                 f"{compare.shape}")
+        compare = frame_source(compare, "compare")
+        if compare[np.array([0])].shape[1:] != first.shape:
+            raise ParameterError(f"compare: expected frames of shape {first.shape}")
         cidx = np.minimum(idx, len(compare) - 1)
     with Renderer(faces, neutral, width=size, height=size, backend=backend, part=part) as r:
         def frames() -> Iterator[np.ndarray]:
-            for n, i in enumerate(idx):
-                if n % NORMALS_BLOCK == 0:  # normals in blocks: batched, but bounded memory
-                    normals = vertex_normals(vertices[idx[n:n + NORMALS_BLOCK]], faces)
-                img = r.render(vertices[i], normals[n % NORMALS_BLOCK],
-                               None if points is None else points[min(i, len(points) - 1)])
+            # frames are fetched (and, from a lazy source, computed) in blocks: batched
+            # normals, bounded memory
+            for start in range(0, len(idx), NORMALS_BLOCK):
+                block = np.asarray(vertices[idx[start:start + NORMALS_BLOCK]], dtype=np.float64)
+                normals = vertex_normals(block, faces)
                 if compare is not None:
-                    j = cidx[n]
-                    pts = None if compare_points is None else compare_points[
-                        min(j, len(compare_points) - 1)]
-                    img = np.hstack([img, r.render(compare[j], points=pts)])
-                yield img
+                    cblock = np.asarray(compare[cidx[start:start + NORMALS_BLOCK]], np.float64)
+                for n in range(len(block)):
+                    i = idx[start + n]
+                    img = r.render(block[n], normals[n],
+                                   None if points is None else points[min(i, len(points) - 1)])
+                    if compare is not None:
+                        j = cidx[start + n]
+                        pts = None if compare_points is None else compare_points[
+                            min(j, len(compare_points) - 1)]
+                        img = np.hstack([img, r.render(cblock[n], points=pts)])
+                    yield img
 
         write_mp4(path, frames(), fps=fps, audio=audio, audio_samples=audio_samples,
                   audio_rate=audio_rate)
     log.info("wrote %s: %d frames at %g fps (%s)", path, len(idx), fps, r.backend)
     return Path(path)
+
+
+def frame_source(frames, name: str = "vertices"):
+    """An array (T, V, 3), or a lazy source of frames: anything with ``len()`` whose
+    ``source[index_array]`` returns those frames as (n, V, 3) (e.g. a deformation computed on
+    demand, so that long speech never holds every frame in memory)."""
+    if isinstance(frames, np.ndarray) or not (hasattr(frames, "__len__")
+                                              and hasattr(frames, "__getitem__")):
+        frames = np.asarray(frames, dtype=np.float64)
+        if frames.ndim != 3 or frames.shape[2] != 3:
+            raise ParameterError(f"{name}: expected shape (T, V, 3), got {frames.shape}")
+    if len(frames) == 0:
+        raise ParameterError(f"{name}: no frames")
+    probe = np.asarray(frames[np.array([0])])
+    if probe.ndim != 3 or probe.shape[0] != 1 or probe.shape[2] != 3:
+        raise ParameterError(f"{name}: frames must come as (n, V, 3), got {probe.shape}")
+    return frames
 
 
 def _speech_duration(audio, audio_samples, audio_rate) -> float | None:
