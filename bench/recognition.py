@@ -63,9 +63,9 @@ def dense_loop_score(dbn, lpcc, bigram, lm_weight):
 
 
 def main() -> int:
+    from talkface.app.demo import default_model_dir
     from talkface.corpus import builtin_corpus_dir, load_corpus
     from talkface.dbn.recognition import PhoneBigram, edit_distance, recognize_phones
-    from talkface.demo import default_model_dir
     from talkface.evaluation.metrics import utterance_metrics
     from talkface.features.pipeline import corpus_features
     from talkface.model import TalkingFaceModel, synthesize

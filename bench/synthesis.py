@@ -33,8 +33,8 @@ SECONDS = 3.0
 
 
 def load_workload():
+    from talkface.app.demo import default_model_dir
     from talkface.corpus import builtin_corpus_dir, load_corpus
-    from talkface.demo import default_model_dir
     from talkface.features.pipeline import corpus_features
     from talkface.model import TalkingFaceModel
 

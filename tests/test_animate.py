@@ -178,7 +178,7 @@ def test_demo_writes_videos_plot_and_table(tmp_path, model_dir):
 
 
 def test_demo_figure_draws_the_synthesised_curves(tmp_path, model_dir):
-    from talkface.demo import run_demo
+    from talkface.app.demo import run_demo
 
     builtin_or_skip()
     res = run_demo(tmp_path / "d", n_sentences=1, size=64)

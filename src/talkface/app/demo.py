@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 
 def default_model_dir() -> Path:
-    return Path(__file__).resolve().parents[2] / "data" / "models" / "chmm-3x3-a1"
+    return Path(__file__).resolve().parents[3] / "data" / "models" / "chmm-3x3-a1"
 
 
 def _lip_curves(markers: np.ndarray, labels: list[str], roles: dict) -> tuple[np.ndarray, ...]:
@@ -64,11 +64,11 @@ def figure4(path: Path, title: str, recorded: np.ndarray, curves: dict[str, np.n
 
 def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path | None = None,
              corpus_dir: str | Path | None = None, size: int = 384) -> dict:
+    from talkface.app.animate import animate_file, recognise
     from talkface.corpus import builtin_corpus_dir, load_corpus
     from talkface.evaluation.metrics import utterance_metrics
     from talkface.features.pipeline import corpus_features
     from talkface.model import TalkingFaceModel, synthesize
-    from talkface.synthesis.animate import animate_file, recognise
     from talkface.synthesis.inversion import DEFAULT_SMOOTH_HZ
 
     out = Path(out_dir)

@@ -1,0 +1,473 @@
+"""talkface command line: one subcommand per pipeline stage.
+
+Thin by design: parse, call the library, write, summarise, set the exit status. Every error a
+user can cause is one line on stderr (``talkface: <file>: <problem>``), never a traceback.
+Exit status: 0 success, 1 failure, 2 usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from talkface import __version__
+from talkface.errors import TalkfaceError
+
+log = logging.getLogger("talkface")
+
+
+class UsageError(TalkfaceError):
+    """A command line that parses but makes no sense; exit status 2."""
+
+
+def _repo_dir() -> Path:
+    return Path(__file__).resolve().parents[3]
+
+
+def generator_script() -> Path:
+    """The GPL-3.0 corpus generator, a separate program that talkface runs and never imports."""
+    env = os.environ.get("TALKFACE_VTL_GENERATOR")
+    return Path(env) if env else _repo_dir() / "tools" / "vtl_corpus" / "generate.py"
+
+
+# ----------------------------------------------------------------------------------------------
+# corpus
+
+
+def cmd_corpus_check(args: argparse.Namespace) -> int:
+    from talkface.corpus import builtin_corpus_dir, check_corpus
+
+    report = check_corpus(args.dir or builtin_corpus_dir())
+    for p in report.problems:
+        print(p, file=sys.stderr)
+    print(report.format_summary())
+    if report.problems:
+        print(f"corpus check: {len(report.problems)} problem(s)", file=sys.stderr)
+        return 1
+    print("corpus check: ok")
+    return 0
+
+
+def cmd_corpus_build(args: argparse.Namespace) -> int:
+    from talkface.corpus import check_corpus
+
+    script = generator_script()
+    if not script.is_file():
+        raise TalkfaceError(f"{script}: corpus generator not found (it ships in the source "
+                            "checkout under tools/vtl_corpus)")
+    cmd = [sys.executable, str(script), str(args.out), "--sentences", str(args.sentences),
+           "--seed", str(args.seed), "--jobs", str(args.jobs)]
+    for flag in ("no_timing_variation", "no_visual_only", "no_recording"):
+        if getattr(args, flag):
+            cmd.append("--" + flag.replace("_", "-"))
+    if args.noise != "none":
+        cmd += ["--noise", args.noise, "--snr", str(args.snr)]
+    log.info("running %s", " ".join(cmd))
+    rc = subprocess.call(cmd)
+    if rc != 0:
+        raise TalkfaceError(f"{args.out}: corpus generator failed (exit status {rc})")
+    report = check_corpus(args.out)
+    for p in report.problems:
+        print(p, file=sys.stderr)
+    print(report.format_summary())
+    return 0 if report.ok else 1
+
+
+# ----------------------------------------------------------------------------------------------
+# features
+
+
+def cmd_features(args: argparse.Namespace) -> int:
+    if args.target[0] == "extract":
+        if len(args.target) != 2 or args.output is None:
+            raise UsageError("usage: talkface features extract AUDIO -o OUT.npz")
+        args.audio = Path(args.target[1])
+        return cmd_features_extract(args)
+    if len(args.target) != 1:
+        raise UsageError("usage: talkface features CORPUS [--jobs J]")
+    return cmd_features_corpus(args)
+
+
+def cmd_features_corpus(args: argparse.Namespace) -> int:
+    from talkface.corpus import load_corpus
+    from talkface.features.pipeline import corpus_features
+
+    corpus = load_corpus(args.target[0])
+    feats, failures, n_cached = corpus_features(
+        corpus, n_jobs=args.jobs, cache_dir=args.cache_dir, use_cache=not args.no_cache,
+        progress=sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS")))
+    for msg in failures.values():
+        print(msg, file=sys.stderr)
+    frames = sum(f.n_frames for f in feats.values())
+    filled = sum(int(f.filled.sum()) for f in feats.values())
+    samples = sum(f.filled.size for f in feats.values())
+    dims = next(iter(feats.values())).vdisp.shape[1] if feats else 0
+    print(f"features: {len(feats)} utterances, {frames} frames ({frames / 120 / 60:.1f} min), "
+          f"lpcc 15 + lsp 17 dims, V_disp {dims} dims; {n_cached} from the cache")
+    if samples:
+        print(f"gap fill: {filled} of {samples} marker samples reconstructed "
+              f"({100 * filled / samples:.2f} %)")
+    total = len(corpus.utterances)
+    print(f"done {len(feats)} of {total}")
+    return 0 if len(feats) == total else 1
+
+
+def cmd_features_extract(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from talkface.audio import load_audio
+    from talkface.features.acoustic import AcousticConfig, acoustic_features
+    from talkface.io import atomic_output
+
+    y, sr = load_audio(args.audio)
+    cfg = AcousticConfig(deltas=args.deltas, log_energy=args.log_energy)
+    feats = acoustic_features(y, sr, config=cfg)
+    with atomic_output(args.output, suffix=".npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **feats, sample_rate=np.array(sr), frame_rate=np.array(cfg.frame_rate))
+    shapes = ", ".join(f"{k} {v.shape}" for k, v in feats.items())
+    print(f"{args.output}: {shapes} at {cfg.frame_rate:g} Hz from {args.audio} ({sr} Hz)")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# train
+
+
+def _split_ids(corpus, exclude: str, holdout: int) -> tuple[list[str], list[str]]:
+    ids = [u.id for u in corpus.utterances]
+    held = [i for i in exclude.split(",") if i] if exclude else []
+    unknown = sorted(set(held) - set(ids))
+    if unknown:
+        raise UsageError(f"--exclude names utterances not in the corpus: {', '.join(unknown)}")
+    if holdout:
+        if not 0 < holdout < len(ids):
+            raise UsageError(f"--holdout must be between 1 and {len(ids) - 1}")
+        held += [i for i in ids[-holdout:] if i not in held]
+    return [i for i in ids if i not in held], held
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import time
+
+    import numpy as np
+
+    from talkface.corpus import load_corpus
+    from talkface.dbn import DBNConfig
+    from talkface.features.pipeline import corpus_features
+    from talkface.model import train_model
+
+    corpus = load_corpus(args.corpus)
+    train_ids, held = _split_ids(corpus, args.exclude, args.holdout)
+    progress = sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS"))
+    feats, failures, _ = corpus_features(corpus, ids=train_ids, n_jobs=args.jobs,
+                                         progress=progress)
+    for msg in failures.values():
+        print(msg, file=sys.stderr)
+    if not feats:
+        raise TalkfaceError(f"{corpus.root}: no usable training utterance")
+    config = DBNConfig(kind=args.model, n_states=tuple(args.states), max_async=args.max_async,
+                       n_iter_init=args.iter_init, n_iter_isolated=args.iter_isolated,
+                       n_iter_embedded=args.iter_embedded)
+    t0 = time.perf_counter()
+    model = train_model(list(feats.values()), config, lms_seconds=args.lms_seconds,
+                        n_components=None if args.variance else args.components,
+                        variance=args.variance, visual_deltas=args.visual_deltas,
+                        phone_set=corpus.spec.inventory, n_jobs=args.jobs, progress=progress)
+    neutral = corpus.neutral()
+    roles = dict(corpus.spec.roles, labels=corpus.spec.markers)
+    model.meta.update({"corpus": corpus.spec.name, "corpus_root": str(corpus.root),
+                       "held_out": held, "marker_roles": roles,
+                       "recorded_neutral_mm": np.nanmedian(
+                           neutral.select(corpus.spec.markers), axis=0).round(4).tolist(),
+                       "train_seconds": round(time.perf_counter() - t0, 2),
+                       "command": " ".join(["talkface", *sys.argv[1:]])})
+    model.save(args.output)
+    hist = model.dbn.meta.get("history", {})
+    last = {k: v[-1] for k, v in hist.items() if v}
+    ll = "; ".join(f"{k} {v:.3f}" for k, v in last.items())
+    print(f"{args.output}: {args.model} [{args.states[0]},{args.states[1]}] async "
+          f"{args.max_async}, {config.topology.n_states} joint states, "
+          f"{len(model.phones)} phones, {len(feats)} utterances "
+          f"({model.meta['n_frames'] / 120 / 60:.1f} min), V_rpc {model.transform.n_components} "
+          f"dims, trained in {model.meta['train_seconds']:.1f} s")
+    if ll:
+        print(f"log-likelihood per frame: {ll}")
+    print(f"done {len(feats)} of {len(train_ids)}")
+    return 0 if len(feats) == len(train_ids) else 1
+
+
+# ----------------------------------------------------------------------------------------------
+# animate
+
+
+def cmd_animate(args: argparse.Namespace) -> int:
+    from talkface.app.animate import animate_file, read_phone_map
+    from talkface.model import TalkingFaceModel
+
+    model = TalkingFaceModel.load(args.model)
+    method, trajectory = args.method, args.trajectory
+    if method in ("ihmm", "chmm", "phmm"):
+        if method != model.dbn.kind:
+            raise UsageError(f"{args.model} holds a {model.dbn.kind} model; train a {method} "
+                             f"with: talkface train CORPUS --model {method} -o MODEL")
+        method = "dbn"
+    outputs = [p for p in (args.output, args.markers, args.csv, args.glb) if p is not None]
+    if not outputs:
+        raise UsageError("nothing to write: give -o OUT.mp4 and/or --markers/--csv/--glb")
+    res = animate_file(
+        model, args.speech, labels_path=args.labels, video=args.output, markers_c3d=args.markers,
+        markers_csv=args.csv, glb=args.glb, compare_c3d=args.compare, method=method,
+        trajectory=trajectory, size=args.size, recognize=args.recognize,
+        smooth_hz=args.smooth if args.smooth > 0 else None, face_mesh=args.mesh,
+        face_rig=args.rig,
+        phone_map=read_phone_map(args.phone_map) if args.phone_map else None)
+    for w in res.warnings:
+        print(f"talkface: warning: {w}", file=sys.stderr)
+    T = len(res.markers)
+    source = ("recognised from the audio" if res.labels_from == "recognised"
+              else f"from {res.labels_from}")
+    print(f"{args.speech}: {T} frames ({T / 120:.2f} s), {len(res.segments)} phones "
+          f"({source}), {len(res.labels)} markers; wrote {', '.join(map(str, res.outputs))}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# experiment
+
+
+def _grid(text: str) -> tuple[tuple[int, int, int], ...]:
+    """'3x3/1,3x3/2,4x4/1' -> ((3, 3, 1), (3, 3, 2), (4, 4, 1))."""
+    out = []
+    for item in text.split(","):
+        try:
+            states, a = item.strip().split("/")
+            na, nv = states.lower().split("x")
+            out.append((int(na), int(nv), int(a)))
+        except ValueError:
+            raise UsageError(f"--grid: expected items like 3x3/1, got {item!r}") from None
+    return tuple(out)
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    import time
+    from dataclasses import replace
+
+    from talkface.corpus import load_corpus
+    from talkface.evaluation.experiment import ExperimentConfig, run_experiment
+    from talkface.evaluation.report import write_results
+
+    tables = ("1", "2", "3") if args.table == "all" else (args.table,)
+    cfg = ExperimentConfig(tables=tables, seed=args.seed)
+    if args.ratio is not None:
+        cfg = replace(cfg, ratio_table1=args.ratio, ratio_table3=args.ratio)
+    if args.folds is not None:
+        cfg = replace(cfg, n_sets_table1=args.folds, n_sets_table3=args.folds)
+    if args.grid:
+        cfg = replace(cfg, grid=_grid(args.grid))
+    if args.kinds:
+        cfg = replace(cfg, kinds=tuple(args.kinds.split(",")))
+    if args.iterations:
+        cfg = replace(cfg, n_iter=tuple(args.iterations))
+    corpus = load_corpus(args.corpus)
+    t0 = time.perf_counter()
+    progress = sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS"))
+    if args.report_only:  # whatever tasks have finished, e.g. of an interrupted run
+        import json
+
+        results = [json.loads(p.read_text())
+                   for p in sorted((args.output / "tasks").glob("*.json"))]
+        if not results:
+            raise TalkfaceError(f"{args.output / 'tasks'}: no finished task to report")
+    else:
+        results = run_experiment(corpus.root, args.output, cfg, n_jobs=args.jobs,
+                                 scheduler=args.scheduler, progress=progress,
+                                 limit=args.utterances)
+    doc = write_results(results, args.output, config=cfg.to_dict(),
+                        corpus={"name": corpus.spec.name, "root": str(corpus.root),
+                                "utterances": min(len(corpus.utterances),
+                                                  args.utterances or len(corpus.utterances)),
+                                "timing_variation": corpus.spec.provenance.get(
+                                    "timing_variation")},
+                        run_seconds=time.perf_counter() - t0, table2_config=cfg.table2_config)
+    for study, s in doc["studies"].items():
+        best = sorted(s["methods"].items(), key=lambda kv: -kv[1]["metrics"]["r"]["mean"])
+        print(f"{study}: " + "; ".join(f"{n} r={m['metrics']['r']['mean']:.3f}"
+                                       for n, m in best[:8]))
+    print(f"wrote {args.output / 'results.json'}, {args.output / 'report.md'} "
+          f"({len(results)} tasks, {doc['run_seconds']:.0f} s)")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# demo
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    import time
+
+    from talkface.app.demo import run_demo
+    from talkface.corpus import builtin_corpus_dir, check_corpus
+
+    t0 = time.perf_counter()
+    report = check_corpus(builtin_corpus_dir())
+    print(report.format_summary())
+    for p in report.problems:
+        print(p, file=sys.stderr)
+    if report.problems:
+        return 1
+    res = run_demo(args.output, n_sentences=args.sentences, model_dir=args.model)
+    print()
+    print("\n".join(res["table"]))
+    print(f"\ndemo: {len(res['outputs'])} files in {args.output} "
+          f"({time.perf_counter() - t0:.0f} s): " + ", ".join(p.name for p in res["outputs"]))
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="talkface", description="Speech in, talking 3-D face out.")
+    ap.add_argument("--version", action="version", version=f"talkface {__version__}")
+    ap.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    corpus = sub.add_parser("corpus", help="check or build an audio-visual corpus")
+    csub = corpus.add_subparsers(dest="corpus_command", required=True)
+    chk = csub.add_parser("check", help="validate a corpus folder and print its summary")
+    chk.add_argument("dir", nargs="?", type=Path, help="corpus folder (default: built-in)")
+    chk.set_defaults(func=cmd_corpus_check)
+    bld = csub.add_parser("build", help="generate a corpus by articulatory synthesis (VTL)")
+    bld.add_argument("out", type=Path)
+    bld.add_argument("--sentences", type=int, default=320)
+    bld.add_argument("--seed", type=int, default=1)
+    bld.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    bld.add_argument("--no-timing-variation", action="store_true",
+                     help="plain VTL gesture timing (no lip lead/lag or jitter)")
+    bld.add_argument("--no-visual-only", action="store_true",
+                     help="no smile/jaw-posture/eyebrow motion beyond VTL's geometry")
+    bld.add_argument("--no-recording", action="store_true",
+                     help="no head motion, jitter or gaps: recorded = truth")
+    bld.add_argument("--noise", choices=["none", "white", "pink", "babble"], default="none")
+    bld.add_argument("--snr", type=float, default=20.0, help="SNR in dB for --noise")
+    bld.set_defaults(func=cmd_corpus_build)
+
+    feats = sub.add_parser(
+        "features", help="acoustic and optical features",
+        usage="talkface features CORPUS [--jobs J] [--no-cache]\n"
+              "       talkface features extract AUDIO -o OUT.npz [--deltas] [--log-energy]")
+    feats.add_argument("target", nargs="+", metavar="CORPUS | extract AUDIO")
+    feats.add_argument("-o", "--output", type=Path, help="output .npz (extract)")
+    feats.add_argument("--deltas", action="store_true", help="also LPCC deltas (extract)")
+    feats.add_argument("--log-energy", action="store_true", help="also log energy (extract)")
+    feats.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    feats.add_argument("--no-cache", action="store_true", help="recompute everything")
+    feats.add_argument("--cache-dir", type=Path, default=None)
+    feats.set_defaults(func=cmd_features)
+
+    tr = sub.add_parser("train", help="train a talking-face model (DBN + optical transform)")
+    tr.add_argument("corpus", type=Path)
+    tr.add_argument("--model", choices=["ihmm", "chmm", "phmm"], default="chmm")
+    tr.add_argument("--states", type=int, nargs=2, default=[3, 3], metavar=("NA", "NV"))
+    tr.add_argument("--max-async", type=int, default=1)
+    tr.add_argument("-o", "--output", type=Path, required=True, help="model folder to write")
+    tr.add_argument("--components", type=int, default=20, help="PCA dimensions of V_rpc")
+    tr.add_argument("--variance", type=float, default=None,
+                    help="choose the PCA size by variance fraction instead (e.g. 0.99)")
+    tr.add_argument("--lms-seconds", type=float, default=120.0,
+                    help="training speech for W_lms (the paper: 2 minutes)")
+    tr.add_argument("--visual-deltas", action="store_true",
+                    help="train the visual stream with deltas (needed by --trajectory mlpg)")
+    tr.add_argument("--iter-init", type=int, default=10)
+    tr.add_argument("--iter-isolated", type=int, default=20)
+    tr.add_argument("--iter-embedded", type=int, default=10)
+    tr.add_argument("--exclude", default="", help="comma-separated utterance ids to hold out")
+    tr.add_argument("--holdout", type=int, default=0, help="hold out the last N utterances")
+    tr.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    tr.set_defaults(func=cmd_train)
+
+    from talkface.synthesis.inversion import DEFAULT_SMOOTH_HZ
+
+    an = sub.add_parser("animate", help="speech in, talking face out (MP4, C3D, CSV, glb)")
+    an.add_argument("speech", type=Path, help="WAV or FLAC, any rate (stereo is mixed down)")
+    an.add_argument("--model", type=Path, required=True, help="a folder from talkface train")
+    an.add_argument("--labels", type=Path, help="phone labels (.TextGrid or .lab); default: "
+                    "beside the speech file, else recognised from the audio")
+    an.add_argument("--recognize", action="store_true",
+                    help="recognise the phones from the audio even if labels exist")
+    an.add_argument("-o", "--output", type=Path, help="the MP4 to write")
+    an.add_argument("--markers", type=Path, help="also write the markers as C3D")
+    an.add_argument("--csv", type=Path, help="also write the markers as CSV")
+    an.add_argument("--glb", type=Path, help="also write the mesh animation as glTF binary")
+    an.add_argument("--compare", type=Path, help="a recorded C3D shown beside the synthesis")
+    an.add_argument("--method", default="dbn",
+                    choices=["dbn", "ihmm", "chmm", "phmm", "baseline", "baseline-aligned",
+                             "lsp-map"])
+    an.add_argument("--trajectory", default="spline", choices=["spline", "posterior", "mlpg"])
+    an.add_argument("--phone-map", type=Path, help="file of 'label phone' lines")
+    an.add_argument("--smooth", type=float, default=DEFAULT_SMOOTH_HZ, metavar="HZ",
+                    help="low-pass the synthesised motion at HZ (zero phase; default "
+                    f"{DEFAULT_SMOOTH_HZ:g}; 0 = off, the paper's raw output)")
+    an.add_argument("--size", type=int, default=512, help="video height in pixels")
+    an.add_argument("--mesh", type=Path, help="a face mesh file (default: the built-in face)")
+    an.add_argument("--rig", type=Path, help="marker correspondences on the mesh, a "
+                    "markers.json (default: the built-in face's)")
+    an.set_defaults(func=cmd_animate)
+
+    ex = sub.add_parser("experiment", help="the paper's Tables 1-3 and Figure 4 on a corpus")
+    ex.add_argument("corpus", type=Path)
+    ex.add_argument("-o", "--output", type=Path, required=True, help="report folder")
+    ex.add_argument("--table", choices=["1", "2", "3", "all"], default="all")
+    ex.add_argument("--ratio", type=float, default=None,
+                    help="training:testing ratio (default: 1.875 for Table 1, 7 for Table 3)")
+    ex.add_argument("--folds", type=int, default=None, help="number of test sets")
+    ex.add_argument("--grid", default=None,
+                    help="Table 3 grid, e.g. 3x3/1,3x3/2,4x4/1,4x4/2,4x4/3,3x3/0")
+    ex.add_argument("--kinds", default=None, help="comma-separated: ihmm,chmm,phmm")
+    ex.add_argument("--iterations", type=int, nargs=3, default=None,
+                    metavar=("INIT", "ISOLATED", "EMBEDDED"), help="training iteration caps")
+    ex.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    ex.add_argument("--scheduler", default=None, help="a Dask scheduler address (tcp://...)")
+    ex.add_argument("--seed", type=int, default=0)
+    ex.add_argument("--report-only", action="store_true",
+                    help="write results.json and report.md from the finished tasks only")
+    ex.add_argument("--utterances", type=int, default=None,
+                    help="use only the first N utterances of the corpus")
+    ex.set_defaults(func=cmd_experiment)
+
+    demo = sub.add_parser("demo", help="the main job on the built-in corpus")
+    demo.add_argument("-o", "--output", type=Path, default=Path("demo-output"))
+    demo.add_argument("--sentences", type=int, default=2, help="held-out sentences to animate")
+    demo.add_argument("--model", type=Path, default=None, help="default: the shipped C-HMM")
+    demo.set_defaults(func=cmd_demo)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="talkface: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"talkface: {exc}", file=sys.stderr)
+        return 2
+    except TalkfaceError as exc:
+        print(f"talkface: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("talkface: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # output piped into head & co.
+        sys.stderr.close()
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""The layering of docs/architecture.md: no module imports from a layer above its own.
+
+Every import is read from the source (function-level imports included), so a lazy import that
+climbs a layer fails here as surely as a top-level one.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "talkface"
+
+# Lowest first. A module may import its own layer and any layer below it.
+LAYERS: dict[str, int] = {
+    "base": 0,  # errors, io, _random, audio, the package root and other cross-cutting helpers
+    "corpus": 1,
+    "features": 2,
+    "dbn": 3,
+    "synthesis": 4,
+    "model": 5,
+    "evaluation": 6,
+    "app": 7,
+}
+TOP_LEVEL = {"model": "model", "cli": "app"}
+
+
+def layer_of(module: str) -> str:
+    """The layer of a dotted ``talkface.x.y`` module name."""
+    parts = module.split(".")
+    if len(parts) == 1:
+        return "base"
+    head = parts[1]
+    if head in LAYERS and head not in ("base", "model"):
+        return head
+    return TOP_LEVEL.get(head, "base")
+
+
+def module_name(path: Path) -> str:
+    rel = path.relative_to(SRC.parent).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def imports_of(source: str, module: str, is_package: bool = False) -> list[tuple[int, str]]:
+    """(line, absolute module) for every talkface import in ``source``, relative ones resolved."""
+    here = module.split(".")
+    package = here if is_package else here[:-1]
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names if a.name.startswith("talkface")]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package[: len(package) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if target.startswith("talkface"):
+                found.append((node.lineno, target))
+                # ``from talkface import model`` names a module in the import list
+                if target == "talkface":
+                    found += [(node.lineno, f"talkface.{a.name}") for a in node.names]
+    return found
+
+
+def upward_imports(source: str, module: str, is_package: bool = False) -> list[str]:
+    own = LAYERS[layer_of(module)]
+    return [f"line {line}: {target} ({layer_of(target)})"
+            for line, target in imports_of(source, module, is_package)
+            if LAYERS[layer_of(target)] > own]
+
+
+SOURCES = sorted(SRC.rglob("*.py"))
+
+
+def test_layer_table_covers_every_package():
+    packages = {p.name for p in SRC.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    assert packages <= set(LAYERS), packages - set(LAYERS)
+
+
+@pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(SRC)))
+def test_no_upward_import(path: Path):
+    module = module_name(path)
+    upward = upward_imports(path.read_text(), module, path.name == "__init__.py")
+    assert not upward, f"{module} ({layer_of(module)}) imports upward: {upward}"
+
+
+def test_the_checker_sees_upward_imports():
+    """The checker itself: lazy, relative and ``from talkface import`` forms are all caught."""
+    source = ("def f():\n    from talkface.app.animate import animate_file\n"
+              "    from ..model import x\n    from talkface import evaluation\n"
+              "    from . import deform\n    from talkface.dbn import fit_dbn\n")
+    found = upward_imports(source, "talkface.synthesis.probe")
+    assert [f.split(": ")[1].split(" ")[0] for f in found] == [
+        "talkface.app.animate", "talkface.model", "talkface.evaluation"]
