@@ -1,0 +1,148 @@
+"""MP4 encoding and media probing with the ffmpeg binary of ``imageio-ffmpeg``."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import tempfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from talkface.errors import DataError, ParameterError, TalkfaceError
+from talkface.io import atomic_output
+
+DEFAULT_FPS = 30.0
+
+
+def _ffmpeg() -> str:
+    try:
+        import imageio_ffmpeg
+    except ImportError as exc:
+        raise TalkfaceError("video needs imageio-ffmpeg: pip install 'talkface[render]'") from exc
+    return imageio_ffmpeg.get_ffmpeg_exe()
+
+
+def write_mp4(path: str | Path, frames: Iterable[np.ndarray], *, fps: float = DEFAULT_FPS,
+              audio: str | Path | None = None, audio_samples: np.ndarray | None = None,
+              audio_rate: int | None = None) -> Path:
+    """Encode RGB frames (H, W, 3) uint8 and the speech into an MP4 (H.264 + AAC, yuv420p).
+
+    Parameters
+    ----------
+    path : str or Path
+        Written to a temporary name beside it and renamed on success.
+    frames : iterable of ndarray of shape (H, W, 3), uint8
+        All of one size; H and W must be even (yuv420p).
+    fps : float
+    audio : str or Path, optional
+        A speech file ffmpeg reads (wav, flac, ...).
+    audio_samples : ndarray of shape (S,) or (S, C), optional
+        Speech as samples instead of a file, with ``audio_rate``.
+    """
+    if audio is not None and audio_samples is not None:
+        raise ParameterError("audio, audio_samples: give one of them, not both")
+    path = Path(path)
+    it = iter(frames)
+    try:
+        first = np.asarray(next(it))
+    except StopIteration:
+        raise ParameterError("frames: expected at least one frame") from None
+    if first.ndim != 3 or first.shape[2] != 3 or first.dtype != np.uint8:
+        raise ParameterError(f"frames: expected (H, W, 3) uint8, got {first.shape} {first.dtype}")
+    h, w = first.shape[:2]
+    if h % 2 or w % 2:
+        raise ParameterError(f"frames: H and W must be even for yuv420p, got {w}x{h}")
+    with tempfile.TemporaryDirectory() as tmpdir:
+        if audio_samples is not None:
+            if not audio_rate:
+                raise ParameterError("audio_rate: required with audio_samples")
+            import soundfile
+
+            audio = Path(tmpdir) / "speech.wav"
+            soundfile.write(audio, np.asarray(audio_samples, dtype=np.float32), int(audio_rate))
+        with atomic_output(path, suffix=".mp4") as tmp:
+            cmd = [_ffmpeg(), "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+                   "-s", f"{w}x{h}", "-r", f"{fps:g}", "-i", "-"]
+            if audio is not None:
+                if not Path(audio).exists():
+                    raise DataError(audio, "speech file not found")
+                cmd += ["-i", str(audio), "-c:a", "aac", "-b:a", "160k", "-ac", "1"]
+            cmd += ["-c:v", "libx264", "-preset", "veryfast", "-crf", "20", "-pix_fmt", "yuv420p",
+                    "-movflags", "+faststart", "-f", "mp4", str(tmp)]
+            _pipe_frames(cmd, first, it, (h, w))
+    return path
+
+
+def _pipe_frames(cmd: list[str], first: np.ndarray, rest: Iterator[np.ndarray],
+                 shape: tuple[int, int]) -> None:
+    """Run ffmpeg with raw frames on stdin; a failure raises with ffmpeg's own message."""
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=err)
+        try:
+            proc.stdin.write(first.tobytes())
+            for frame in rest:
+                frame = np.asarray(frame)
+                if frame.shape[:2] != shape:
+                    raise ParameterError(f"frames: all frames must be {shape}, got {frame.shape}")
+                proc.stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).tobytes())
+        except BrokenPipeError:
+            pass  # ffmpeg died; its exit status and message are reported below
+        finally:
+            proc.stdin.close()
+            code = proc.wait()
+        if code != 0:
+            err.seek(0)
+            msg = err.read().decode(errors="replace").strip().splitlines()
+            raise TalkfaceError(f"ffmpeg failed ({code}): {msg[-1] if msg else 'no message'}")
+
+
+def _speech_duration(audio, audio_samples, audio_rate) -> float | None:
+    if audio_samples is not None:
+        if not audio_rate:
+            raise ParameterError("audio_rate: required with audio_samples")
+        return len(audio_samples) / float(audio_rate)
+    if audio is not None:
+        import soundfile
+
+        try:
+            return soundfile.info(str(audio)).duration
+        except RuntimeError as exc:
+            raise DataError(audio, f"unreadable speech file ({exc})") from None
+    return None
+
+
+_STREAM = re.compile(r"Stream #\d+:\d+.*?: (Video|Audio): (\w+)")
+_DURATION = re.compile(r"Duration: (\d+):(\d+):(\d+\.\d+)")
+
+
+def probe_media(path: str | Path) -> dict:
+    """Streams and durations of a media file, from ``ffmpeg -i`` and a decode pass.
+
+    Returns
+    -------
+    dict
+        ``{"duration": s, "streams": [("video", "h264"), ("audio", "aac")],
+        "video_frames": n, "video_duration": s, "audio_duration": s}``.
+    """
+    ffmpeg = _ffmpeg()
+    info = subprocess.run([ffmpeg, "-hide_banner", "-i", str(path)], capture_output=True,
+                          text=True).stderr
+    m = _DURATION.search(info)
+    if m is None:
+        raise DataError(path, "not a media file ffmpeg can read")
+    h, mi, sec = m.groups()
+    streams = [(kind.lower(), codec) for kind, codec in _STREAM.findall(info)]
+    out = {"duration": int(h) * 3600 + int(mi) * 60 + float(sec), "streams": streams}
+    for kind, flag in (("video", "-an"), ("audio", "-vn")):
+        if any(k == kind for k, _ in streams):
+            dec = subprocess.run([ffmpeg, "-hide_banner", "-i", str(path), flag, "-f", "null",
+                                  "-"], capture_output=True, text=True).stderr
+            times = re.findall(r"time=(\d+):(\d+):(\d+\.\d+)", dec)
+            hh, mm, ss = times[-1]
+            out[f"{kind}_duration"] = int(hh) * 3600 + int(mm) * 60 + float(ss)
+            if kind == "video":
+                frames = re.findall(r"frame=\s*(\d+)", dec)
+                out["video_frames"] = int(frames[-1])
+    return out
