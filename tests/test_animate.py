@@ -81,9 +81,10 @@ def test_speech_without_labels_is_recognised(tmp_path, model_dir, held_out):
     audio, labels, _ = held_out
     alone = tmp_path / audio.name
     shutil.copy(audio, alone)  # no label file beside it
-    r = run("animate", alone, "--model", model_dir, "--markers", tmp_path / "rec.c3d")
+    r = run("animate", alone, "--model", model_dir, "--phones", "loop", "--markers",
+            tmp_path / "rec.c3d")
     assert r.returncode == 0, r.stderr
-    assert "recognised from the audio" in r.stdout
+    assert "recognised from the audio by the model's phone loop" in r.stdout
     r2 = run("animate", audio, "--model", model_dir, "--markers", tmp_path / "lab.c3d")
     assert r2.returncode == 0 and f"from {labels}" in r2.stdout
     rec, lab = read_c3d(tmp_path / "rec.c3d").points, read_c3d(tmp_path / "lab.c3d").points
@@ -92,10 +93,52 @@ def test_speech_without_labels_is_recognised(tmp_path, model_dir, held_out):
     assert not np.array_equal(rec, lab)
     motion_rec, motion_lab = (rec - rec.mean(0)).ravel(), (lab - lab.mean(0)).ravel()
     assert np.corrcoef(motion_rec, motion_lab)[0, 1] > 0.8  # 0.92 on utt0313
-    r3 = run("animate", audio, "--model", model_dir, "--recognize", "--markers",
-             tmp_path / "rec2.c3d")
-    assert r3.returncode == 0 and "recognised from the audio" in r3.stdout
+    r3 = run("animate", audio, "--model", model_dir, "--recognize", "--phones", "loop",
+             "--markers", tmp_path / "rec2.c3d")
+    assert r3.returncode == 0 and "phone loop" in r3.stdout
     np.testing.assert_array_equal(read_c3d(tmp_path / "rec2.c3d").points, rec)
+    # speech that is not English keeps the loop by default
+    r4 = run("animate", alone, "--model", model_dir, "--language", "de", "--markers",
+             tmp_path / "rec3.c3d")
+    assert r4.returncode == 0 and "phone loop" in r4.stdout
+    np.testing.assert_array_equal(read_c3d(tmp_path / "rec3.c3d").points, rec)
+
+
+def test_english_speech_gets_pocketsphinx_phones_or_its_aligned_words(tmp_path, model_dir):
+    from talkface.corpus.formats import read_c3d
+
+    arctic = REPO / "tests" / "fixtures" / "arctic"
+    audio = tmp_path / "a0009.wav"
+    shutil.copy(arctic / "arctic_a0009.wav", audio)
+    r = run("animate", audio, "--model", model_dir, "--markers", tmp_path / "ps.c3d")
+    assert r.returncode == 0, r.stderr
+    assert "by pocketsphinx, English, ARPAbet map" in r.stdout
+    (tmp_path / "words.txt").write_text("He turned sharply, and faced Gregson across the table.\n")
+    r2 = run("animate", audio, "--model", model_dir, "--transcript", tmp_path / "words.txt",
+             "--markers", tmp_path / "al.c3d")
+    assert r2.returncode == 0 and "the words aligned by pocketsphinx" in r2.stdout, r2.stderr
+    r3 = run("animate", audio, "--model", model_dir, "--text", "He turned sharply, and faced "
+             "Gregson across the table", "--markers", tmp_path / "al2.c3d")
+    assert r3.returncode == 0, r3.stderr
+    al = read_c3d(tmp_path / "al.c3d").points
+    np.testing.assert_array_equal(read_c3d(tmp_path / "al2.c3d").points, al)
+    # the labels beside the audio, once there, win; the ARCTIC labels map through ARPAbet
+    shutil.copy(arctic / "arctic_a0009_phone.lab", tmp_path / "a0009.lab")
+    r4 = run("animate", audio, "--model", model_dir, "--markers", tmp_path / "lab.c3d")
+    assert r4.returncode == 0 and "a0009.lab, ARPAbet map" in r4.stdout, r4.stderr
+    lab, ps = read_c3d(tmp_path / "lab.c3d").points, read_c3d(tmp_path / "ps.c3d").points
+    # aligned words are nearer the hand labels' face than free recognition is
+    def dist(a):
+        return float(np.sqrt(np.mean((a - lab) ** 2)))
+
+    assert dist(al) < dist(ps)
+    bad = run("animate", audio, "--model", model_dir, "--text", "he turned zqxv",
+              "--markers", tmp_path / "bad.c3d")
+    assert bad.returncode == 1 and "zqxv" in bad.stderr and "Traceback" not in bad.stderr
+    assert not (tmp_path / "bad.c3d").exists()
+    both = run("animate", audio, "--model", model_dir, "--text", "he", "--labels",
+               tmp_path / "a0009.lab", "--markers", tmp_path / "both.c3d")
+    assert both.returncode != 0 and "not both" in both.stderr
 
 
 def test_unknown_phone_labels_are_listed(tmp_path, model_dir, held_out, realdata_dir):
@@ -104,8 +147,9 @@ def test_unknown_phone_labels_are_listed(tmp_path, model_dir, held_out, realdata
             realdata_dir / "speech" / "bobby_phones.TextGrid", "-o", tmp_path / "x.mp4")
     assert r.returncode == 1 and "Traceback" not in r.stderr
     line = r.stderr.strip().splitlines()[-1]
-    assert "phone labels not in the model's phone set" in line and "AA1" in line
-    assert "--phone-map" in line
+    # the shipped ARPAbet map covers every label but the hand labeller's "PT" (p + t)
+    assert "phone labels not in the model's phone set: PT (the ARPAbet map" in line
+    assert "AA1" not in line and "--phone-map" in line
     assert not (tmp_path / "x.mp4").exists()
 
 

@@ -1,15 +1,15 @@
 """Speech in, talking face out: the whole synthesis chain for one utterance.
 
-audio -> LPCC/LSP (120 Hz) -> audio-only DBN decoding with the utterance's phone labels (from
-a label file, or recognised from the audio by the phone loop of
-:mod:`talkface.dbn.recognition` when there is none) ->
+audio -> LPCC/LSP (120 Hz) -> audio-only DBN decoding with the utterance's phone labels (see
+:func:`phone_source` for where they come from: a label file, the words aligned by pocketsphinx,
+English phones recognised by pocketsphinx, or the model's own phone loop) ->
 trajectory -> Eq. 2 -> markers -> RBF deformation of the face mesh (surface-distance kernel,
 so the lips part; teeth and tongue ride on the jaw) -> MP4 with the speech;
 optionally markers as C3D / CSV and the mesh animation as glTF (.glb).
 
 Public API
 ----------
-phones_from_labels, animate_file, AnimateResult, DeformedFace
+phones_from_labels, phone_source, animate_file, AnimateResult, DeformedFace, PHONE_SOURCES
 """
 
 from __future__ import annotations
@@ -22,11 +22,13 @@ import numpy as np
 
 from talkface.corpus.formats import Segment, read_c3d, read_labels
 from talkface.errors import DataError, ParameterError
+from talkface.features.phones import SILENCE_LABELS, map_segments, read_phone_map  # noqa: F401
 
 log = logging.getLogger(__name__)
 
-SILENCE_LABELS = ("", "sil", "SIL", "sp", "pau", "<p:>", "#", "h#", "silence")
 LABEL_TOLERANCE_S = 0.010
+#: Where speech without labels gets its phones (``--phones``); see :func:`phone_source`.
+PHONE_SOURCES = ("auto", "pocketsphinx", "loop")
 
 
 @dataclass
@@ -36,52 +38,37 @@ class AnimateResult:
     segments: list[tuple[str, int, int]]
     warnings: list[str] = field(default_factory=list)
     outputs: list[Path] = field(default_factory=list)
-    labels_from: str = ""          # the label file, or "recognised"
+    labels_from: str = ""          # the label file, "aligned", "pocketsphinx" or "recognised"
+    phone_map_used: str = ""       # the shipped map applied to the labels (ARPAbet, IPA) or ""
 
 
 def phones_from_labels(path: str | Path, model_phones, *, n_frames: int, duration: float,
                        phone_map: dict[str, str] | None = None, tier: str | None = None,
                        frame_rate: float = 120.0) -> list[tuple[str, int, int]]:
-    """Read a label file and map it onto the model's phone set.
+    """Read a label file and map it onto the model's phone set (frame segments).
 
-    Silence labels (empty, sil, sp, pau, ...) become the model's silence phone; labels outside
-    the model's phones are an error that lists all of them and says how to map them.
+    Silence labels (empty, sil, sp, pau, ...) become the model's silence phone; other labels go
+    through ``phone_map`` and, when they are not model phones, the shipped ARPAbet or IPA map
+    (:func:`talkface.features.phones.map_segments`); labels none of them covers are an error
+    that lists all of them and says how to map them.
     """
-    from talkface.features.pipeline import frame_segments
+    return _framed(_read_mapped(path, model_phones, duration, phone_map, tier)[0], n_frames,
+                   frame_rate)
 
+
+def _read_mapped(path, model_phones, duration, phone_map, tier=None):
     segs = read_labels(path, tier=tier)
     if segs[-1].end > duration + LABEL_TOLERANCE_S:
         raise DataError(path, f"labels run past the audio ({segs[-1].end:.3f} s > "
                               f"{duration:.3f} s)")
-    phones = set(model_phones)
-    silence = next((s for s in ("sil", "sp", "pau") if s in phones), None)
-    mapping = dict(phone_map or {})
-    out = []
-    for s in segs:
-        lab = mapping.get(s.label, s.label)
-        if lab in SILENCE_LABELS and lab not in phones and silence is not None:
-            lab = silence
-        out.append(Segment(lab, s.start, min(s.end, duration)))
-    unknown = sorted({s.label for s in out} - phones)
-    if unknown:
-        raise DataError(path, f"phone labels not in the model's phone set: {' '.join(unknown)}"
-                              f" (the model knows: {' '.join(sorted(phones))}); map them with "
-                              "--phone-map FILE (lines 'label phone')")
-    return frame_segments(out, n_frames, frame_rate)
+    segs = [Segment(s.label, s.start, min(s.end, duration)) for s in segs]
+    return map_segments(segs, model_phones, user_map=phone_map, source=path)
 
 
-def read_phone_map(path: str | Path) -> dict[str, str]:
-    """A phone map file: one ``label phone`` pair per line (# comments)."""
-    out = {}
-    for n, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        parts = line.split()
-        if len(parts) != 2:
-            raise DataError(path, f"line {n}: expected 'label phone'")
-        out[parts[0]] = parts[1]
-    return out
+def _framed(segs, n_frames: int, frame_rate: float = 120.0) -> list[tuple[str, int, int]]:
+    from talkface.features.pipeline import frame_segments
+
+    return frame_segments(segs, n_frames, frame_rate)
 
 
 class DeformedFace:
@@ -118,6 +105,58 @@ def recognise(model, lpcc: np.ndarray) -> list[tuple[str, int, int]]:
     return segments
 
 
+def phone_source(model, y: np.ndarray, sr: int, lpcc: np.ndarray, *, audio_path: Path,
+                 labels_path: str | Path | None = None, text: str | None = None,
+                 text_source: str | Path = "--text", recognize: bool = False,
+                 phones: str = "auto", language: str = "en",
+                 phone_map: dict[str, str] | None = None
+                 ) -> tuple[list[tuple[str, int, int]], str, str]:
+    """The utterance's phone segments in the model's phone set, and where they came from.
+
+    In order: the label file given; the transcript ``text`` force-aligned by pocketsphinx
+    through the CMU dictionary; a label file beside the audio (``NAME.TextGrid``/``.lab``);
+    else recognised from the audio (also with ``recognize=True``, which ignores label files):
+    ``phones="pocketsphinx"`` (English, speaker-independent), ``"loop"`` (the model's phone
+    loop, which knows the voices it was trained on), or ``"auto"``: pocketsphinx when the
+    speech is English (``language``) and the model's phones cover the ARPAbet map's, else the
+    loop. Labels in ARPAbet or IPA are mapped with the shipped maps. Returns ``(segments
+    (phone, start, end_exclusive) in 120 Hz frames, "path" | "aligned" | "pocketsphinx" |
+    "recognised", shipped map used)``.
+    """
+    from talkface.features.phones import PhoneMap, align_english, recognize_english
+
+    if phones not in PHONE_SOURCES:
+        raise ParameterError(f"phones: expected one of {', '.join(PHONE_SOURCES)}, got {phones!r}")
+    if labels_path is not None and text is not None:
+        raise ParameterError("give phone labels or a transcript, not both")
+    T, duration = len(lpcc), len(y) / sr
+    if labels_path is None and text is None and not recognize:
+        labels_path = find_labels(audio_path)
+    if labels_path is not None and not recognize:
+        segs, used = _read_mapped(labels_path, model.phones, duration, phone_map)
+        return _framed(segs, T), str(labels_path), used
+    english = language.lower().split("-")[0].split("_")[0] == "en"
+    sphinx_fits = PhoneMap.arpabet().targets() <= set(model.phones)
+    if text is not None:
+        if not sphinx_fits:
+            raise ParameterError("forced alignment gives ARPAbet phones, which the shipped map "
+                                 "cannot put onto this model's phone set")
+        segs = align_english(y, sr, text, source=text_source)
+        how = "aligned"
+    elif phones == "pocketsphinx" or (phones == "auto" and english and sphinx_fits):
+        if not sphinx_fits:
+            raise ParameterError("pocketsphinx gives ARPAbet phones, which the shipped map "
+                                 "cannot put onto this model's phone set; use --phones loop")
+        segs = recognize_english(y, sr)
+        how = "pocketsphinx"
+    else:
+        return recognise(model, lpcc), "recognised", ""
+    mapped, used = map_segments(segs, model.phones, user_map=phone_map,
+                                maps=[PhoneMap.arpabet()], source=text_source
+                                if text is not None else audio_path)
+    return _framed(mapped, T), how, used
+
+
 def find_labels(audio: Path) -> Path | None:
     for suffix in (".TextGrid", ".lab", ".textgrid"):
         p = audio.with_suffix(suffix)
@@ -142,14 +181,19 @@ def animate_file(
     size: int = 512,
     backend: str = "auto",
     recognize: bool = False,
+    phones: str = "auto",
+    language: str = "en",
+    text: str | None = None,
+    text_source: str | Path = "--text",
     smooth_hz: float | None = None,
     face_mesh: str | Path | None = None,
     face_rig: str | Path | None = None,
 ) -> AnimateResult:
     """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
 
-    Phone labels come from ``labels_path``, else from a label file beside the audio with the
-    same name, else (or with ``recognize=True``) from the phone recogniser. ``smooth_hz``
+    Phone labels come from ``labels_path``, the transcript ``text`` (force-aligned), a label
+    file beside the audio with the same name, else (or with ``recognize=True``) from a phone
+    recogniser chosen by ``phones`` and ``language`` (:func:`phone_source`). ``smooth_hz``
     low-pass filters the synthesised displacements (see ``talkface.model.synthesize``).
     ``face_mesh`` / ``face_rig`` replace the built-in face (``data/face/face_mesh.npz``) and
     its marker correspondences (``markers.json``); markers the rig does not place are left
@@ -164,15 +208,10 @@ def animate_file(
     warnings = check_audio_quality(y, sr, audio_path)
     T = default_n_frames(len(y), sr)
     ac = acoustic_features(y, sr, n_frames=T)
-    if labels_path is None and not recognize:
-        labels_path = find_labels(audio_path)
-    if labels_path is None or recognize:
-        segments = recognise(model, ac["lpcc"])
-        labels_from = "recognised"
-    else:
-        segments = phones_from_labels(labels_path, model.phones, n_frames=T,
-                                      duration=len(y) / sr, phone_map=phone_map)
-        labels_from = str(labels_path)
+    segments, labels_from, map_used = phone_source(
+        model, y, sr, ac["lpcc"], audio_path=audio_path, labels_path=labels_path, text=text,
+        text_source=text_source, recognize=recognize, phones=phones, language=language,
+        phone_map=phone_map)
     phones = [p for p, _, _ in segments]
     kw: dict = {"method": method}
     if method == "dbn":
@@ -181,7 +220,7 @@ def animate_file(
         kw["segments"] = segments
     res = synthesize(model, ac["lpcc"], ac["lsp"], phones, smooth_hz=smooth_hz, **kw)
     out = AnimateResult(res.markers, list(model.labels), segments, warnings,
-                        labels_from=labels_from)
+                        labels_from=labels_from, phone_map_used=map_used)
     if markers_c3d is not None:
         from talkface.synthesis.export import write_markers_c3d
 

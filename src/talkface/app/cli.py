@@ -224,16 +224,33 @@ def cmd_animate(args: argparse.Namespace) -> int:
         markers_csv=args.csv, glb=args.glb, compare_c3d=args.compare, method=method,
         trajectory=trajectory, size=args.size, recognize=args.recognize,
         smooth_hz=args.smooth if args.smooth > 0 else None, face_mesh=args.mesh,
-        face_rig=args.rig,
+        face_rig=args.rig, phones=args.phones, language=args.language, **_transcript(args),
         phone_map=read_phone_map(args.phone_map) if args.phone_map else None)
     for w in res.warnings:
         print(f"talkface: warning: {w}", file=sys.stderr)
     T = len(res.markers)
-    source = ("recognised from the audio" if res.labels_from == "recognised"
-              else f"from {res.labels_from}")
+    source = {"recognised": "recognised from the audio by the model's phone loop",
+              "pocketsphinx": "recognised from the audio by pocketsphinx, English",
+              "aligned": "the words aligned by pocketsphinx"}.get(res.labels_from,
+                                                                  f"from {res.labels_from}")
+    if res.phone_map_used:
+        source += f", {res.phone_map_used} map"
     print(f"{args.speech}: {T} frames ({T / 120:.2f} s), {len(res.segments)} phones "
           f"({source}), {len(res.labels)} markers; wrote {', '.join(map(str, res.outputs))}")
     return 0
+
+
+def _transcript(args: argparse.Namespace) -> dict:
+    """--text / --transcript as animate_file's text and text_source."""
+    if args.text is not None and args.transcript is not None:
+        raise UsageError("give --text or --transcript, not both")
+    if (args.text is not None or args.transcript is not None) and args.labels is not None:
+        raise UsageError("give --labels or a transcript (--text/--transcript), not both")
+    if args.transcript is not None:
+        from talkface.features.phones import read_transcript
+
+        return {"text": read_transcript(args.transcript), "text_source": args.transcript}
+    return {"text": args.text} if args.text is not None else {}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -396,10 +413,20 @@ def build_parser() -> argparse.ArgumentParser:
     an = sub.add_parser("animate", help="speech in, talking face out (MP4, C3D, CSV, glb)")
     an.add_argument("speech", type=Path, help="WAV or FLAC, any rate (stereo is mixed down)")
     an.add_argument("--model", type=Path, required=True, help="a folder from talkface train")
-    an.add_argument("--labels", type=Path, help="phone labels (.TextGrid or .lab); default: "
-                    "beside the speech file, else recognised from the audio")
+    an.add_argument("--labels", type=Path, help="phone labels (.TextGrid or .lab; ARPAbet and IPA "
+                    "are mapped); default: beside the speech file, else recognised")
     an.add_argument("--recognize", action="store_true",
                     help="recognise the phones from the audio even if labels exist")
+    an.add_argument("--text", help="the words spoken (English): force-aligned through the CMU "
+                    "dictionary by pocketsphinx")
+    an.add_argument("--transcript", type=Path, help="a text file of the words spoken, as --text")
+    an.add_argument("--phones", default="auto", choices=["auto", "pocketsphinx", "loop"],
+                    help="recogniser for speech without labels or words: pocketsphinx "
+                    "(English, any speaker), the model's phone loop (the voices it was trained "
+                    "on), or auto: pocketsphinx for English (--language), else the loop "
+                    "(docs/phones.md)")
+    an.add_argument("--language", default="en", help="language of the speech (default en); "
+                    "--phones auto uses the model's phone loop for any other")
     an.add_argument("-o", "--output", type=Path, help="the MP4 to write")
     an.add_argument("--markers", type=Path, help="also write the markers as C3D")
     an.add_argument("--csv", type=Path, help="also write the markers as CSV")
