@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -219,6 +220,13 @@ def test_demo_writes_videos_plot_and_table(tmp_path, model_dir):
     assert any(f.endswith(".glb") for f in files)
     assert "recognised phones" in r.stdout
     assert "| utterance | method | r |" in r.stdout
+    # the real English recording, animated from its audio alone (pocketsphinx phones)
+    assert {"arctic_a0009.mp4", "arctic_a0009.c3d", "arctic_a0009.glb"} <= files
+    row = next(line for line in r.stdout.splitlines() if line.startswith("| arctic_a0009"))
+    assert "pocketsphinx phones" in row and row.endswith("| - | - | - | - | - |")
+    per = re.search(r"pocketsphinx phone error rate ([0-9.]+) \((\d+) / (\d+)\)", r.stdout)
+    assert per and int(per[3]) == 38 and float(per[1]) <= 0.5  # bench/phones.py: 15 / 38
+    assert (tmp_path / "demo" / "metrics.md").read_text().count("arctic_a0009") >= 3
 
 
 def test_demo_figure_draws_the_synthesised_curves(tmp_path, model_dir):

@@ -6,6 +6,13 @@ C3D, the mesh animation as glTF binary (``.glb``, for Blender or three.js), a Fi
 (lip spreading width and lip opening height in mm, recorded against synthesised) and
 ``metrics.md`` (per sentence and method: Pearson r, RMSE in mm, the paper's distances; one row
 with the phones recognised from the audio instead of the labels).
+
+Beside the built-in sentences it animates one real English recording, CMU ARCTIC a0009 (a
+speaker the model never heard, ``tests/fixtures/arctic``) exactly as ``talkface animate`` does
+with no labels: phones from pocketsphinx. It has no recorded face, so its table row has no r or
+RMSE; the notes under the table give its phone error rate against the hand labels, the face's
+range of lip opening against the built-in sentences', and how close its motion is to the motion
+from the hand labels.
 """
 
 from __future__ import annotations
@@ -22,6 +29,47 @@ log = logging.getLogger(__name__)
 
 def default_model_dir() -> Path:
     return Path(__file__).resolve().parents[3] / "data" / "models" / "chmm-3x3-a1"
+
+
+#: The real English recording the demo animates, and its hand-placed phone labels.
+REAL_ENGLISH = (Path(__file__).resolve().parents[3] / "tests" / "fixtures" / "arctic" /
+                "arctic_a0009.wav")
+REAL_ENGLISH_LABELS = REAL_ENGLISH.with_name("arctic_a0009_phone.lab")
+
+
+def _real_english(model, out: Path, roles: dict, size: int, smooth_hz: float,
+                  real: Path) -> tuple[list, list[str], list[Path]]:
+    """Animate the real recording as a user would (no labels): table rows and notes."""
+    from talkface.app.animate import animate_file
+    from talkface.corpus.formats import Segment
+    from talkface.evaluation.phones import phone_error_rate
+    from talkface.features.phones import map_segments
+
+    res = animate_file(model, real, video=out / f"{real.stem}.mp4",
+                       markers_c3d=out / f"{real.stem}.c3d", glb=out / f"{real.stem}.glb",
+                       size=size, smooth_hz=smooth_hz, phones="pocketsphinx")
+    name = f"{real.stem} (real English, CMU ARCTIC)"
+    rows = [(name, "C-HMM spline, pocketsphinx phones (the video)", None)]
+    notes = []
+    labels = real.with_name(f"{real.stem}_phone.lab")
+    w, h = _lip_curves(res.markers, list(model.labels), roles)
+    notes.append(f"{real.stem}: no recorded face; lip opening {h.min():.1f}-{h.max():.1f} mm, "
+                 f"lip width {w.min():.1f}-{w.max():.1f} mm")
+    if labels.is_file():
+        ref = animate_file(model, real, labels_path=labels, smooth_hz=smooth_hz)
+        segs = [Segment(p, a / 120.0, b / 120.0) for p, a, b in res.segments]
+        truth = [Segment(p, a / 120.0, b / 120.0) for p, a, b in ref.segments]
+        errors, n = phone_error_rate(truth, map_segments(segs, model.phones)[0])
+        motion = [(m.markers - m.markers.mean(0)).ravel() for m in (res, ref)]
+        notes.append(f"{real.stem}: pocketsphinx phone error rate {errors / n:.2f} "
+                     f"({errors} / {n}) against the hand labels ({labels.name}, ARPAbet map); "
+                     f"r of its motion against the motion from the hand labels "
+                     f"{np.corrcoef(*motion)[0, 1]:.3f}")
+    return rows, notes, res.outputs
+
+
+def _cell(m: dict | None, key: str, fmt: str) -> str:
+    return "-" if m is None else format(m[key], fmt)
 
 
 def _lip_curves(markers: np.ndarray, labels: list[str], roles: dict) -> tuple[np.ndarray, ...]:
@@ -63,7 +111,8 @@ def figure4(path: Path, title: str, recorded: np.ndarray, curves: dict[str, np.n
 
 
 def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path | None = None,
-             corpus_dir: str | Path | None = None, size: int = 384) -> dict:
+             corpus_dir: str | Path | None = None, size: int = 384,
+             real_recording: str | Path | None = REAL_ENGLISH) -> dict:
     from talkface.app.animate import animate_file, recognise
     from talkface.corpus import builtin_corpus_dir, load_corpus
     from talkface.evaluation.metrics import utterance_metrics
@@ -114,14 +163,30 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
             drawn = list(curves)
             written.append(figure4(out / "figure4.png", f"{utt.id}: " + " ".join(f.phones),
                                    f.markers, curves, model.labels, roles))
+    notes: list[str] = []
+    if real_recording is not None and Path(real_recording).is_file():
+        real_rows, real_notes, real_out = _real_english(model, out, roles, size,
+                                                        DEFAULT_SMOOTH_HZ, Path(real_recording))
+        rows += real_rows
+        notes += real_notes
+        written += real_out
+        lips_mm = [_lip_curves(f.markers, model.labels, roles) for f in feats.values()]
+        w = np.concatenate([c[0] for c in lips_mm])
+        h = np.concatenate([c[1] for c in lips_mm])
+        notes.append(f"built-in sentences (recorded): lip opening {h.min():.1f}-{h.max():.1f} "
+                     f"mm, lip width {w.min():.1f}-{w.max():.1f} mm")
+    # rows: (utterance, method, metrics or None where there is no recorded face)
     table = ["| utterance | method | r | RMSE (mm) | N-M | N-E | K-L |",
              "|---|---|---|---|---|---|---|"]
     for uid, name, m in rows:
-        table.append(f"| {uid} | {name} | {m['r']:.3f} | {m['rmse']:.2f} | "
-                     f"{m['nm']:.3f} | {m['ne']:.3f} | {m['kl']:.3f} |")
+        table.append(f"| {uid} | {name} | {_cell(m, 'r', '.3f')} | {_cell(m, 'rmse', '.2f')} | "
+                     f"{_cell(m, 'nm', '.3f')} | {_cell(m, 'ne', '.3f')} | "
+                     f"{_cell(m, 'kl', '.3f')} |")
+    table += [""] + [f"- {n}" for n in notes] if notes else []
     from talkface.io import atomic_output
 
     with atomic_output(out / "metrics.md") as tmp:
-        tmp.write_text("# talkface demo: held-out sentences\n\n" + "\n".join(table) + "\n")
+        tmp.write_text("# talkface demo: held-out sentences and a real English recording\n\n"
+                       + "\n".join(table) + "\n")
     written.append(out / "metrics.md")
     return {"outputs": written, "table": table, "model": str(model_dir), "figure": drawn}
