@@ -9,6 +9,7 @@ phones of
 * pocketsphinx allphone (en-US acoustic model + phone LM, ``talkface.features.phones``),
 * pocketsphinx forced alignment of the words (the CMU dictionary; the recording's text),
 
+(and the ARCTIC sentence degraded: telephone band, white noise at 20 and 10 dB SNR)
 are scored against the labels after mapping everything onto one common set, the model's
 phones (labels and pocketsphinx's ARPAbet through ``data/phones/*.map``): PER = (S + D + I) /
 N with silence removed. For ARPAbet references pocketsphinx is also scored in ARPAbet (39
@@ -103,8 +104,24 @@ def main() -> int:
     seconds = 0.0
     real = [r for r in RECORDINGS if r[1].is_file() and r[2].is_file()]
     missing = [r[0] for r in RECORDINGS if r not in real]
-    for name, audio, labels, words, alphabet in real:
-        y, sr = load_audio(audio)
+    cases = [(name, load_audio(audio), labels, words, alphabet)
+             for name, audio, labels, words, alphabet in real]
+    # the same ARCTIC speech degraded: telephone band, white noise (seeded) at 20 and 10 dB SNR
+    degraded = []
+    if ARCTIC.is_dir():
+        import soxr
+
+        y, sr = load_audio(ARCTIC / "arctic_a0009.wav")
+        rng = np.random.default_rng(10)
+        noise = rng.standard_normal(len(y))
+        degraded.append(("  8 kHz telephone", (soxr.resample(y, sr, 8000), 8000)))
+        for snr in (20, 10):
+            gain = np.sqrt(np.mean(y ** 2) / np.mean(noise ** 2) / 10 ** (snr / 10))
+            degraded.append((f"  white noise {snr} dB", (y + gain * noise, sr)))
+        labels, words = ARCTIC / "arctic_a0009_phone.lab", RECORDINGS[-1][3]
+        cases += [(name, ysr, labels, words, "ARPAbet") for name, ysr in degraded]
+    degraded_names = {name for name, _ in degraded}
+    for name, (y, sr), labels, words, alphabet in cases:
         seconds += len(y) / sr
         ref_native = reference(labels)
         ref = to_model(ref_native, phones)
@@ -121,15 +138,17 @@ def main() -> int:
         for key, hyp in (("loop", loop), ("pocketsphinx", sphinx), ("aligned", aligned)):
             e, n = phone_error_rate(ref, hyp)
             row[key] = e / n
-            totals[key][0] += e
-            totals[key][1] += n
+            if name not in degraded_names:  # the totals are over the recordings as they are
+                totals[key][0] += e
+                totals[key][1] += n
         if alphabet == "ARPAbet":
             e, n = phone_error_rate(arpabet39(ref_native), arpabet39(sphinx_native))
             row["arpabet"] = e / n
         b = boundary_errors(ref, aligned)
         row["bound_ms"] = 1000 * float(np.median(b))
         row["within20"] = float(np.mean(b <= 0.020))
-        bounds.append(b)
+        if name not in degraded_names:
+            bounds.append(b)
         rows.append(row)
     # the built-in voice (the only one the phone loop was trained on), held-out sentences
     from talkface.corpus import builtin_corpus_dir, load_corpus
@@ -169,7 +188,7 @@ def main() -> int:
         print("no real recordings found")
         return 1
     allb = np.concatenate(bounds)
-    print(f"speed over the real recordings ({seconds:.1f} s of speech): pocketsphinx / loop "
+    print(f"speed over the rows above ({seconds:.1f} s of speech): pocketsphinx / loop "
           f"time = {timing['pocketsphinx'] / timing['loop']:.2f}")
     print(f"aligned phone starts within 20 ms of the hand labels: {np.mean(allb <= 0.02):.0%} "
           f"of {len(allb)}")

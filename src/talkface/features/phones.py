@@ -307,7 +307,9 @@ def align_english(y: np.ndarray, sr: int, text: str, *,
             dec.end_utt()
         alignment = dec.get_alignment()
     except RuntimeError as exc:
-        raise DataError(source, f"the words could not be aligned to the audio ({exc})") from None
+        raise DataError(source, f"the words could not be aligned to the audio (pocketsphinx: "
+                                f"{str(exc).strip() or 'no alignment'}; is it the right text, and "
+                                "is the speech long enough for it?)") from None
     if alignment is None:
         raise DataError(source, "the words could not be aligned to the audio (no path through "
                                 "them reaches the end of the speech; is it the right text?)")
