@@ -59,12 +59,12 @@ def test_every_method_synthesises(trained):
 
 
 def test_smoothing_is_a_post_filter_of_the_displacements(trained):
-    from talkface.synthesis.inversion import low_pass
+    from talkface.signal import lowpass
 
     model, test = trained
     raw = synthesize(model, test.lpcc, test.lsp, test.phones)
     smooth = synthesize(model, test.lpcc, test.lsp, test.phones, smooth_hz=12.0)
-    np.testing.assert_allclose(smooth.vdisp, low_pass(raw.vdisp, 12.0))
+    np.testing.assert_allclose(smooth.vdisp, lowpass(raw.vdisp, 12.0))
     np.testing.assert_allclose(smooth.markers, model.neutral[None] + smooth.vdisp.reshape(
         raw.markers.shape))
     np.testing.assert_array_equal(smooth.vrpc, raw.vrpc)

@@ -36,6 +36,7 @@ from talkface.dbn import BackoffWarning, DBNConfig, PhoneDBNSet, fit_dbn, load_m
 from talkface.dbn.recognition import PhoneBigram
 from talkface.errors import DataError, ModelFormatError, ParameterError
 from talkface.features.optical import OpticalTransform
+from talkface.signal import lowpass
 from talkface.synthesis import inversion
 from talkface.synthesis.baseline import PhoneRegression
 
@@ -256,13 +257,13 @@ def synthesize(
         Audio-only Viterbi (default) or the literal Eq. 12 causal decoder (spline only).
     smooth_hz : float, optional
         Low-pass the displacements at this cut-off (zero phase; beyond the paper, see
-        :func:`talkface.synthesis.inversion.low_pass`). None (default) is the paper's output.
+        :func:`talkface.signal.lowpass`). None (default) is the paper's output.
     """
     res = _synthesize(model, lpcc, lsp, phones, method=method, trajectory=trajectory,
                       segments=segments, decoder=decoder, spline=spline)
     if smooth_hz is None:
         return res
-    vdisp = inversion.low_pass(res.vdisp, smooth_hz)
+    vdisp = lowpass(res.vdisp, smooth_hz)
     M = len(model.labels)
     return SynthesisResult(vdisp, model.neutral[None] + vdisp.reshape(len(vdisp), M, 3),
                            res.vrpc, res.decode)

@@ -18,14 +18,14 @@ from talkface.features.optical import (
     compensate_head_motion,
     displacements,
     fill_gaps,
-    kabsch,
-    lowpass,
     marker_errors,
     neutral_frame,
     smooth_pose,
     spatial_denoise,
     truth_errors,
 )
+from talkface.geometry import kabsch
+from talkface.signal import lowpass
 
 LABELS = ("UL", "LL", "LCL", "LCR", "CH", "JWL", "JWR", "CKL", "CKR", "EBL", "EBR",
           "NR", "FH", "ZYL", "ZYR")
@@ -56,38 +56,6 @@ def random_motion(rng: np.random.Generator, T: int) -> tuple[np.ndarray, np.ndar
 
 def move(r: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.einsum("tij,tmj->tmi", r, x) + t[:, None, :]
-
-
-# ------------------------------------------------------------------------------- Kabsch
-
-
-def test_kabsch_recovers_a_known_motion(rng):
-    p = rng.normal(0.0, 50.0, (100, 6, 3))
-    r, t = random_motion(rng, 100)
-    q = move(r, t, p)
-    r_hat, t_hat = kabsch(p, q)
-    assert np.abs(r_hat - r).max() < 1e-12
-    assert np.abs(t_hat - t).max() < 1e-9
-    assert np.allclose(np.linalg.det(r_hat), 1.0)
-
-
-def test_kabsch_equals_scipy_align_vectors(rng):
-    for _ in range(20):
-        p = rng.normal(0.0, 30.0, (7, 3))
-        q = rng.normal(0.0, 30.0, (7, 3))  # unrelated clouds: a real least-squares problem
-        w = rng.uniform(0.1, 2.0, 7)
-        r_hat, t_hat = kabsch(p, q, w)
-        pc, qc = np.average(p, axis=0, weights=w), np.average(q, axis=0, weights=w)
-        ref, _ = Rotation.align_vectors(q - qc, p - pc, weights=w)
-        assert np.abs(r_hat - ref.as_matrix()).max() < 1e-10
-        assert np.abs(t_hat - (qc - ref.as_matrix() @ pc)).max() < 1e-9
-
-
-def test_kabsch_never_reflects(rng):
-    p = rng.normal(0.0, 10.0, (5, 3))
-    q = p * np.array([1.0, 1.0, -1.0])  # a mirror image: the best proper rotation is not it
-    r, _ = kabsch(p, q)
-    assert np.linalg.det(r) == pytest.approx(1.0)
 
 
 def test_rigid_motion_is_removed_to_numerical_precision(rng):

@@ -115,19 +115,3 @@ def test_mlpg_bad_shapes():
         mlpg(np.zeros((5, 4)), np.ones((5, 4)))
     with pytest.raises(ParameterError):
         mlpg(np.zeros((5, 3)), -np.ones((5, 3)))
-
-
-def test_low_pass_keeps_slow_motion_removes_jitter_without_lag():
-    from talkface.synthesis.inversion import low_pass
-
-    t = np.arange(600) / 120.0
-    slow = np.sin(2 * np.pi * 3 * t)
-    fast = 0.5 * np.sin(2 * np.pi * 40 * t)
-    out = low_pass(np.c_[slow + fast, 2 * slow], 12.0)
-    mid = slice(60, -60)  # away from the padded ends
-    np.testing.assert_allclose(out[mid, 0], slow[mid], atol=0.01)  # 3 Hz through, 40 Hz gone
-    np.testing.assert_allclose(out[mid, 1], 2 * slow[mid], atol=0.01)  # zero phase: no lag
-    assert low_pass(np.ones((3, 2)), 12.0).shape == (3, 2)  # short input is fine
-    np.testing.assert_array_equal(low_pass(slow[:, None], 60.0), slow[:, None])  # >= Nyquist
-    with pytest.raises(ParameterError, match="cutoff"):
-        low_pass(slow[:, None], 0.0)

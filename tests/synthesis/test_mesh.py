@@ -19,7 +19,6 @@ from talkface.synthesis.mesh import (
     TONGUE,
     UPPER_TEETH,
     deform_face,
-    fit_similarity,
     load_face_mesh,
     load_face_rig,
     markers_to_keypoints,
@@ -177,19 +176,6 @@ def test_rig_registration_is_a_similarity():
     assert 0.8 < rig.scale < 1.5
     doc = json.loads((FACE_DIR / "markers.json").read_text())
     assert doc["registration"]["fit_rms_mm"] < 10
-
-
-def test_fit_similarity_recovers_a_known_transform(rng):
-    src = rng.normal(size=(12, 3)) * 40
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    q *= np.sign(np.linalg.det(q))
-    dst = 1.3 * src @ q.T + [5.0, -600.0, 100.0]
-    s, r, t = fit_similarity(src, dst)
-    assert s == pytest.approx(1.3, rel=1e-12)
-    np.testing.assert_allclose(r, q, atol=1e-12)
-    np.testing.assert_allclose(t, [5.0, -600.0, 100.0], atol=1e-9)
-    with pytest.raises(ParameterError, match="src, dst"):
-        fit_similarity(src[:2], dst[:2])
 
 
 def test_markers_to_keypoints_carries_displacements(rng):

@@ -38,13 +38,13 @@ from pathlib import Path
 import numpy as np
 
 from talkface.corpus.formats import read_c3d
+from talkface.geometry import fit_similarity
 from talkface.synthesis.geodesic import surface_distances
 from talkface.synthesis.mesh import (
     DEFAULT_JAW_MARKERS,
     FACE_DIR,
     RIG_FORMAT,
     RIG_VERSION,
-    fit_similarity,
     load_face_mesh,
 )
 

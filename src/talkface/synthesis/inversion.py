@@ -16,11 +16,12 @@ Three trajectory generators for the residual optical features V_rpc (T, K):
 Then Eq. 2 maps V_rpc back to displacements and marker positions (:func:`markers_from_vrpc`).
 
 Eq. 2 adds the frame-wise LSP map ``[lsp, 1] W_lms``, which carries the LSPs' frame-to-frame
-jitter into the face. :func:`low_pass` (beyond the paper, off unless asked for) is a
-zero-phase Butterworth low-pass for the final displacements; ``talkface animate`` applies it
-at ``DEFAULT_SMOOTH_HZ`` = 12 Hz, the upper end of the band in which lip and jaw kinematics
-carry their energy (articulography studies low-pass at 10-20 Hz). The cut-off is taken from
-there, not tuned on the built-in corpus; the paper's tables are computed without it.
+jitter into the face. ``synthesize(smooth_hz=...)`` (beyond the paper, off unless asked for)
+runs the zero-phase Butterworth low-pass :func:`talkface.signal.lowpass` over the final
+displacements; ``talkface animate`` applies it at ``DEFAULT_SMOOTH_HZ`` = 12 Hz, the upper end
+of the band in which lip and jaw kinematics carry their energy (articulography studies
+low-pass at 10-20 Hz). The cut-off is taken from there, not tuned on the built-in corpus; the
+paper's tables are computed without it.
 
 Spline choice. The paper says "cubic polynomial interpolation". We use a natural cubic spline
 (C2, passes through every knot; scipy's CubicSpline with bc_type="natural") between the first
@@ -41,8 +42,6 @@ from talkface.errors import ParameterError
 
 #: Cut-off (Hz) of the post-filter ``talkface animate`` applies (see the module docstring).
 DEFAULT_SMOOTH_HZ = 12.0
-#: Order of the Butterworth low-pass (run forwards and backwards: twice this, zero phase).
-LOW_PASS_ORDER = 4
 
 # Delta windows as data (left/right extent and coefficients), as in HTS.
 DELTA_WINDOWS: tuple[np.ndarray, ...] = (
@@ -242,22 +241,3 @@ def markers_from_vrpc(transform, lsp: np.ndarray, vrpc: np.ndarray,
         raise ParameterError(f"the transform gives {vdisp.shape[1]} columns, the neutral face "
                              f"has {M} markers")
     return vdisp, neutral[None] + vdisp.reshape(len(vdisp), M, 3)
-
-
-def low_pass(x: np.ndarray, cutoff_hz: float, rate: float = 120.0) -> np.ndarray:
-    """Zero-phase Butterworth low-pass along time: ``(T, D) -> (T, D)``.
-
-    Forward-backward filtering (``scipy.signal.sosfiltfilt``) of order ``LOW_PASS_ORDER``, so
-    nothing lags; the ends are padded by odd reflection (scipy's default), shortened for
-    short utterances. A cut-off at or above the Nyquist rate returns the input.
-    """
-    from scipy.signal import butter, sosfiltfilt
-
-    x = np.asarray(x, dtype=np.float64)
-    if cutoff_hz <= 0:
-        raise ParameterError(f"cutoff_hz: expected > 0, got {cutoff_hz}")
-    if cutoff_hz >= rate / 2 or len(x) < 2:
-        return x.copy()
-    sos = butter(LOW_PASS_ORDER, cutoff_hz, fs=rate, output="sos")
-    pad = min(3 * (2 * len(sos) + 1), len(x) - 1)
-    return sosfiltfilt(sos, x, axis=0, padlen=pad)

@@ -15,9 +15,9 @@ FaceRig                  marker names, triangles (M, 3), weights (M, 3), the sim
 load_face_mesh           read ``face_mesh.npz`` (the built-in one by default)
 load_face_rig            read ``markers.json`` (the built-in one by default)
 vertex_normals           area-weighted unit normals of one mesh (V, 3) or many (T, V, 3)
-fit_similarity           least-squares scale, rotation and translation (Umeyama)
 markers_to_keypoints     corpus markers (T, M, 3) -> key points v_m(0), v_m(t) in mesh space
-rigid_fits               per-frame least-squares rotation and translation (Kabsch)
+rigid_fits               per-frame rotation and translation (talkface.geometry.kabsch), or
+                         only the shift where the points are nearly collinear
 deform_face              key points -> the whole face (T, V, 3): skin by RBF, jaw parts rigid
 skin_distances           surface distances from the skin's vertices to a rig's key points
 """
@@ -32,6 +32,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 
 from talkface.errors import DataError, ParameterError
+from talkface.geometry import kabsch
 from talkface.io import load_artifact
 from talkface.synthesis.geodesic import SurfaceDistances, surface_distances
 
@@ -228,38 +229,6 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out / np.where(norm > 0, norm, 1.0)
 
 
-def fit_similarity(
-    src: np.ndarray, dst: np.ndarray
-) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity ``dst ~ s R src + t`` (Umeyama 1991), a proper rotation.
-
-    Parameters
-    ----------
-    src, dst : ndarray of shape (N, 3)
-        Corresponding points, N >= 3 and not collinear.
-
-    Returns
-    -------
-    scale : float
-    rotation : ndarray of shape (3, 3)
-    translation : ndarray of shape (3,)
-    """
-    src = np.asarray(src, dtype=np.float64)
-    dst = np.asarray(dst, dtype=np.float64)
-    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
-        raise ParameterError(f"src, dst: expected two (N>=3, 3) arrays, got {src.shape}, "
-                             f"{dst.shape}")
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    u, sv, vt = np.linalg.svd(b.T @ a / len(src))
-    d = np.ones(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        d[2] = -1.0  # a reflection would fit better; force a proper rotation
-    rotation = u @ np.diag(d) @ vt
-    scale = float((sv * d).sum() / (a**2).sum(axis=1).mean())
-    return scale, rotation, mu_d - scale * rotation @ mu_s
-
-
 def markers_to_keypoints(
     markers: np.ndarray,
     labels: list[str] | tuple[str, ...],
@@ -319,20 +288,13 @@ def rigid_fits(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray
                              f"{dst.shape}")
     if not (np.isfinite(src).all() and np.isfinite(dst).all()):
         raise ParameterError("src, dst: points must be finite")
-    mu_s, mu_d = src.mean(0), dst.mean(1)  # (3,), (T, 3)
-    n_t = len(dst)
-    rot = np.broadcast_to(np.eye(3), (n_t, 3, 3)).copy()
-    a = src - mu_s
-    sv = np.linalg.svd(a, compute_uv=False) if len(src) >= 3 else np.zeros(1)
+    sv = np.linalg.svd(src - src.mean(0), compute_uv=False) if len(src) >= 3 else np.zeros(1)
     # nearly collinear points pin no rotation about their line: a 1 um bend of a 60 mm line
     # gave rotations of 70-157 degrees from 0.05 mm of noise; 1 % of the spread is required
     if len(src) >= 3 and sv[1] >= COLLINEAR_RATIO * sv[0]:
-        cov = np.einsum("tjd,je->tde", dst - mu_d[:, None], a)  # (T, 3, 3)
-        u, _, vt = np.linalg.svd(cov)
-        d = np.ones((n_t, 3))
-        d[:, 2] = np.sign(np.linalg.det(u @ vt))  # no reflections
-        rot = u @ (d[:, :, None] * vt)
-    return rot, mu_d - np.einsum("tde,e->td", rot, mu_s)
+        return kabsch(src, dst)
+    rot = np.broadcast_to(np.eye(3), (len(dst), 3, 3)).copy()
+    return rot, dst.mean(1) - src.mean(0)
 
 
 def deform_face(

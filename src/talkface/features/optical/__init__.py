@@ -19,8 +19,9 @@ linear map ``W_lms`` from ``[lsp, 1]`` (Eq. 1) and the PCA of the residual (``W_
 See docs/features-optical.md.
 
 Modules: ``roles`` (MarkerRoles), ``config`` (OpticalConfig), ``gaps`` (step 1), ``head``
-(steps 3 and 5), ``noise`` (step 4), ``clean`` (the five steps, V_disp), ``transform``
-(W_lms + PCA), ``truth`` (errors against a clean truth).
+(steps 3 and 5), ``noise`` (step 4; the low-pass itself is :func:`talkface.signal.lowpass`),
+``clean`` (the five steps, V_disp), ``transform`` (W_lms + PCA), ``truth`` (errors against a
+clean truth).
 
 Public API
 ----------
@@ -29,11 +30,9 @@ OpticalConfig        frozen preprocessing settings
 CleanResult          markers, labels, neutral, fill mask and report of :func:`clean_markers`
 MarkerFill           per-marker fill report entry
 fill_gaps            (T, M, 3) with NaN -> (T, M, 3) filled, report
-kabsch               rigid (rotation + translation) least-squares fit, batched over frames
 compensate_head_motion  (T, M, 3) -> (T, M, 3) in the neutral head frame, R (T,3,3), t (T,3)
 smooth_pose          low-pass of a (R, t) track, re-projected onto rotations
 neutral_frame        (N, M, 3) recorded neutral take -> (M, 3) one neutral face
-lowpass              zero-phase Butterworth low-pass along time
 spatial_denoise      Wiener shrinkage of the markers' principal components
 normalise_head_size  scale markers and neutral so that the head-size pair has a given length
 clean_markers        the five steps
@@ -48,12 +47,11 @@ from talkface.features.optical.config import OpticalConfig
 from talkface.features.optical.gaps import MarkerFill, fill_gaps
 from talkface.features.optical.head import (
     compensate_head_motion,
-    kabsch,
     neutral_frame,
     normalise_head_size,
     smooth_pose,
 )
-from talkface.features.optical.noise import lowpass, spatial_denoise
+from talkface.features.optical.noise import spatial_denoise
 from talkface.features.optical.roles import MarkerRoles
 from talkface.features.optical.transform import OpticalTransform
 from talkface.features.optical.truth import marker_errors, truth_errors
@@ -68,8 +66,6 @@ __all__ = [
     "compensate_head_motion",
     "displacements",
     "fill_gaps",
-    "kabsch",
-    "lowpass",
     "marker_errors",
     "neutral_frame",
     "normalise_head_size",

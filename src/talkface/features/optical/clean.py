@@ -11,15 +11,11 @@ from talkface.errors import ParameterError
 from talkface.features.optical._checks import _check_labels, _check_markers, _missing
 from talkface.features.optical.config import OpticalConfig
 from talkface.features.optical.gaps import MarkerFill, fill_gaps
-from talkface.features.optical.head import (
-    _apply,
-    kabsch,
-    neutral_frame,
-    normalise_head_size,
-    smooth_pose,
-)
-from talkface.features.optical.noise import lowpass, spatial_denoise
+from talkface.features.optical.head import neutral_frame, normalise_head_size, smooth_pose
+from talkface.features.optical.noise import spatial_denoise
 from talkface.features.optical.roles import MarkerRoles
+from talkface.geometry import apply_rigid, kabsch
+from talkface.signal import lowpass
 
 
 @dataclass(frozen=True)
@@ -70,11 +66,11 @@ def clean_markers(
     1. :func:`fill_gaps`;
     2. eyebrow markers dropped (``config.drop_eyebrows``);
     3. head-motion compensation onto :func:`neutral_frame` of ``neutral``: per-frame
-       :func:`kabsch` of the head references (a filled reference gets weight 0 in frames where 3
-       others were seen), the pose track smoothed by :func:`smooth_pose` at
-       ``config.head_pose_hz``, applied to all markers; then the nose ridge is dropped
-       (``config.drop_nose_ridge``);
-    4. :func:`lowpass` at ``config.lowpass_hz``, then :func:`spatial_denoise`
+       :func:`talkface.geometry.kabsch` of the head references (a filled reference gets
+       weight 0 in frames where 3 others were seen), the pose track smoothed by
+       :func:`smooth_pose` at ``config.head_pose_hz``, applied to all markers; then the nose
+       ridge is dropped (``config.drop_nose_ridge``);
+    4. :func:`talkface.signal.lowpass` at ``config.lowpass_hz``, then :func:`spatial_denoise`
        (``config.spatial_denoise``);
     5. :func:`normalise_head_size` to ``config.head_size_mm``.
 
@@ -114,7 +110,7 @@ def clean_markers(
     r, t = kabsch(filled[:, ref], n[ref], w)
     if config.head_pose_hz is not None:
         r, t = smooth_pose(r, t, config.head_pose_hz, config.frame_rate, config.lowpass_order)
-    moved = _apply(r, t, filled)
+    moved = apply_rigid(r, t, filled)
     if config.drop_nose_ridge and roles.nose_ridge is not None:
         keep = [m for m in keep if labels[m] != roles.nose_ridge]
 

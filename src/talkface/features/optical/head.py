@@ -12,58 +12,9 @@ from talkface.errors import DataError, ParameterError
 from talkface.features.optical._checks import _check_labels, _check_markers, _missing
 from talkface.features.optical.config import OpticalConfig
 from talkface.features.optical.gaps import fill_gaps
-from talkface.features.optical.noise import lowpass
 from talkface.features.optical.roles import MarkerRoles
-
-
-def kabsch(
-    source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares rigid motion (rotation, translation; no scaling, no reflection).
-
-    ``(..., K, 3), (..., K, 3) -> R (..., 3, 3), t (..., 3)`` minimising
-    ``sum_k w_k |R source_k + t - target_k|^2`` (Kabsch 1976: SVD of the weighted
-    cross-covariance, with the sign of the last singular vector fixed so that det R = +1).
-
-    Parameters
-    ----------
-    source : ndarray of shape (..., K, 3)
-        Points to move, e.g. the head references of every frame, (T, K, 3).
-    target : ndarray of shape (K, 3) or (..., K, 3)
-        Where they should go (broadcast against ``source``), e.g. the neutral references.
-    weights : ndarray of shape (..., K), optional
-        Non-negative point weights; default all 1.  At least 3 non-collinear points need a
-        positive weight for the rotation to be unique.
-
-    Returns
-    -------
-    R : ndarray of shape (..., 3, 3)
-    t : ndarray of shape (..., 3)
-        ``target ≈ source @ R.swapaxes(-1, -2) + t[..., None, :]``.
-    """
-    p = np.asarray(source, dtype=np.float64)
-    q = np.broadcast_to(np.asarray(target, dtype=np.float64), p.shape)
-    w = np.ones(p.shape[:-1]) if weights is None else np.broadcast_to(
-        np.asarray(weights, dtype=np.float64), p.shape[:-1])
-    wn = w / np.sum(w, axis=-1, keepdims=True)
-    pc = np.einsum("...k,...ki->...i", wn, p)
-    qc = np.einsum("...k,...ki->...i", wn, q)
-    h = np.einsum("...k,...ki,...kj->...ij", wn, p - pc[..., None, :], q - qc[..., None, :])
-    u, _, vt = np.linalg.svd(h)
-    v = np.swapaxes(vt, -1, -2)
-    ut = np.swapaxes(u, -1, -2)
-    d = np.sign(np.linalg.det(v @ ut))
-    d = np.where(d == 0, 1.0, d)
-    v = v.copy()
-    v[..., :, 2] *= d[..., None]
-    r = v @ ut
-    t = qc - np.einsum("...ij,...j->...i", r, pc)
-    return r, t
-
-
-def _apply(r: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """R (T, 3, 3), t (T, 3) applied to x (T, M, 3)."""
-    return np.einsum("tij,tmj->tmi", r, x) + t[:, None, :]
+from talkface.geometry import apply_rigid, kabsch, nearest_rotation
+from talkface.signal import FRAME_RATE, lowpass
 
 
 def compensate_head_motion(
@@ -96,26 +47,23 @@ def compensate_head_motion(
     if len(idx) < 3:
         raise ParameterError(f"ref_index needs at least 3 markers; got {idx}")
     r, t = kabsch(x[:, idx], n[idx], weights)
-    return _apply(r, t, x), r, t
+    return apply_rigid(r, t, x), r, t
 
 
 def smooth_pose(
-    rotation: np.ndarray, translation: np.ndarray, cutoff_hz: float, frame_rate: float = 120.0,
-    order: int = 4,
+    rotation: np.ndarray, translation: np.ndarray, cutoff_hz: float,
+    frame_rate: float = FRAME_RATE, order: int = 4,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Low-pass a rigid-motion track: ``(T, 3, 3), (T, 3) -> (T, 3, 3), (T, 3)``.
 
-    The 12 entries of (R, t) are filtered by :func:`lowpass` (a linear operation on the affine
-    map, accurate for the few degrees a head turns) and each R is projected back onto the
-    nearest rotation (SVD, det +1).
+    The 12 entries of (R, t) are filtered by :func:`talkface.signal.lowpass` (a linear
+    operation on the affine map, accurate for the few degrees a head turns) and each R is
+    projected back onto the nearest rotation (SVD, det +1).
     """
     r = lowpass(np.asarray(rotation, dtype=np.float64).reshape(-1, 9), cutoff_hz, frame_rate,
                 order).reshape(-1, 3, 3)
     t = lowpass(np.asarray(translation, dtype=np.float64), cutoff_hz, frame_rate, order)
-    u, _, vt = np.linalg.svd(r)
-    d = np.sign(np.linalg.det(u @ vt))
-    u[..., :, 2] *= d[..., None]
-    return u @ vt, t
+    return nearest_rotation(r), t
 
 
 def neutral_frame(

@@ -6,7 +6,7 @@ import numpy as np
 
 from talkface.errors import ParameterError
 from talkface.features.optical._checks import _check_markers
-from talkface.features.optical.head import kabsch
+from talkface.geometry import kabsch
 
 
 def marker_errors(
