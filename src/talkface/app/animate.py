@@ -212,13 +212,13 @@ def animate_file(
         model, y, sr, ac["lpcc"], audio_path=audio_path, labels_path=labels_path, text=text,
         text_source=text_source, recognize=recognize, phones=phones, language=language,
         phone_map=phone_map)
-    phones = [p for p, _, _ in segments]
+    phone_seq = [p for p, _, _ in segments]
     kw: dict = {"method": method}
     if method == "dbn":
         kw["trajectory"] = trajectory
     elif method == "baseline":
         kw["segments"] = segments
-    res = synthesize(model, ac["lpcc"], ac["lsp"], phones, smooth_hz=smooth_hz, **kw)
+    res = synthesize(model, ac["lpcc"], ac["lsp"], phone_seq, smooth_hz=smooth_hz, **kw)
     out = AnimateResult(res.markers, list(model.labels), segments, warnings,
                         labels_from=labels_from, phone_map_used=map_used)
     if markers_c3d is not None:

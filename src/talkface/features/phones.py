@@ -157,9 +157,10 @@ def map_segments(segments: Sequence[Segment], model_phones: Iterable[str], *,
         elif m is None:
             lab = label
         else:
-            lab = m.lookup(label)
-            if lab is None:
+            found = m.lookup(label)
+            if found is None:
                 return None
+            lab = found
         if is_silence(lab) and lab not in phones and silence is not None:
             lab = silence
         return lab if lab in phones else None
