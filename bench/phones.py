@@ -14,7 +14,9 @@ are scored against the labels after mapping everything onto one common set, the 
 phones (labels and pocketsphinx's ARPAbet through ``data/phones/*.map``): PER = (S + D + I) /
 N with silence removed. For ARPAbet references pocketsphinx is also scored in ARPAbet (39
 phones, stress removed), which shows what the map merges. The aligner's phone start times are
-compared with the hand-placed boundaries (phones paired by a minimum-edit alignment).
+compared with the hand-placed boundaries (phones paired by a minimum-edit alignment). What a
+phone source costs the face: the RMS distance of the markers synthesised from its phones from
+those synthesised from the hand labels (same audio, shipped model and path as ``animate``).
 
 Run: ``PYTHONPATH=src .venv/bin/python bench/phones.py``; the last lines are the headline.
 """
@@ -78,14 +80,28 @@ def arpabet39(segs):
     return [Segment(s.label.upper().rstrip("012"), s.start, s.end) for s in segs]
 
 
-def loop_segments(model, y, sr):
+def features(y, sr):
+    from talkface.features.acoustic import acoustic_features, default_n_frames
+
+    return acoustic_features(y, sr, n_frames=default_n_frames(len(y), sr))
+
+
+def loop_segments(model, ac):
     """The phone loop's segments in seconds (frames at 120 Hz, as animate decodes them)."""
     from talkface.app.animate import recognise
     from talkface.corpus.formats import Segment
-    from talkface.features.acoustic import acoustic_features, default_n_frames
 
-    ac = acoustic_features(y, sr, n_frames=default_n_frames(len(y), sr))
     return [Segment(p, a / 120.0, b / 120.0) for p, a, b in recognise(model, ac["lpcc"])]
+
+
+def face(model, ac, segs):
+    """The markers animate synthesises from these phones (C-HMM spline, default low-pass)."""
+    from talkface.features.pipeline import frame_segments
+    from talkface.model import synthesize
+    from talkface.synthesis.inversion import DEFAULT_SMOOTH_HZ
+
+    phones = [p for p, _, _ in frame_segments(segs, len(ac["lpcc"]))]
+    return synthesize(model, ac["lpcc"], ac["lsp"], phones, smooth_hz=DEFAULT_SMOOTH_HZ).markers
 
 
 def main() -> int:
@@ -126,7 +142,8 @@ def main() -> int:
         ref_native = reference(labels)
         ref = to_model(ref_native, phones)
         t0 = time.perf_counter()
-        loop = loop_segments(model, y, sr)
+        ac = features(y, sr)
+        loop = loop_segments(model, ac)
         t1 = time.perf_counter()
         sphinx_native = recognize_english(y, sr)
         t2 = time.perf_counter()
@@ -141,6 +158,11 @@ def main() -> int:
             if name not in degraded_names:  # the totals are over the recordings as they are
                 totals[key][0] += e
                 totals[key][1] += n
+        # what each phone source costs the face: RMS distance (mm) of its markers from the
+        # markers synthesised from the hand labels (the same audio, model and path)
+        truth = face(model, ac, ref)
+        for key, hyp in (("loop", loop), ("pocketsphinx", sphinx), ("aligned", aligned)):
+            row["face_" + key] = float(np.sqrt(np.mean((face(model, ac, hyp) - truth) ** 2)))
         if alphabet == "ARPAbet":
             e, n = phone_error_rate(arpabet39(ref_native), arpabet39(sphinx_native))
             row["arpabet"] = e / n
@@ -164,7 +186,7 @@ def main() -> int:
     for utt in held:
         y, sr = load_audio(utt.audio)
         ref = to_model(read_labels(utt.labels), phones)
-        for key, hyp in (("loop", loop_segments(model, y, sr)),
+        for key, hyp in (("loop", loop_segments(model, features(y, sr))),
                          ("pocketsphinx", to_model(recognize_english(y, sr), phones))):
             e, n = phone_error_rate(ref, hyp)
             builtin[key][0] += e
@@ -179,6 +201,12 @@ def main() -> int:
               f"{r['aligned']:>9.2f}{arp:>17}{r['bound_ms']:>16.1f} ms{r['within20']:>9.0%}")
     if missing:
         print(f"(absent, not measured: {', '.join(missing)})")
+    print("face from these phones: RMS distance (mm) from the face synthesised from the hand "
+          "labels")
+    print(f"{'recording':<22}{'loop':>8}{'pocketsphinx':>14}{'aligned':>9}")
+    for r in rows:
+        print(f"{r['name']:<22}{r['face_loop']:>8.2f}{r['face_pocketsphinx']:>14.2f}"
+              f"{r['face_aligned']:>9.2f}")
     if held:
         print(f"{'built-in, held out':<22}{builtin['loop'][1]:>7}"
               f"{builtin['loop'][0] / builtin['loop'][1]:>8.2f}"
@@ -192,9 +220,11 @@ def main() -> int:
           f"time = {timing['pocketsphinx'] / timing['loop']:.2f}")
     print(f"aligned phone starts within 20 ms of the hand labels: {np.mean(allb <= 0.02):.0%} "
           f"of {len(allb)}")
+    plain = [r for r in rows if r["name"] not in degraded_names]
     for key in ("loop", "pocketsphinx", "aligned"):
         print(f"PER real speech, {key}: {totals[key][0] / totals[key][1]:.3f} "
-              f"({totals[key][0]} / {totals[key][1]})")
+              f"({totals[key][0]} / {totals[key][1]}); face RMS from the hand-label face "
+              f"{np.mean([r['face_' + key] for r in plain]):.2f} mm")
     return 0
 
 
