@@ -200,3 +200,39 @@ def restricted_kron(topo, chain_a, chain_v):
         out[k, K] = row[Na * (Nv + 1) + Nv]  # both chains past their last state: the exit
     out *= topo.allowed_transitions
     return out / out.sum(axis=1, keepdims=True)
+
+
+def scipy_row_optimum(codes, counts, floor=0.0):
+    """Independent ML of one factored (C-HMM) transition row over ``(p_a, p_v)``.
+
+    BFGS on their logits (SLSQP with ``a_k >= floor`` as constraints), best of three starts.
+    ``codes`` are the arcs' step codes ``2 d_a + d_v``.  Returns ``(nll, arcs)``.
+    """
+    from scipy.optimize import minimize
+    from scipy.special import expit
+
+    da, dv = np.asarray(codes) >> 1, np.asarray(codes) & 1
+
+    def arcs(x):
+        x = np.clip(x, -60.0, 60.0)
+        pa, pv = expit(x[0]), expit(x[1])
+        raw = np.where(da == 1, pa, 1 - pa) * np.where(dv == 1, pv, 1 - pv)
+        return raw / raw.sum()
+
+    def nll(x):
+        used = counts > 0
+        return -float((counts[used] * np.log(np.maximum(arcs(x)[used], 1e-300))).sum())
+
+    best = None
+    for x0 in ([0.0, 0.0], [-2.0, 2.0], [2.0, -2.0]):
+        if floor > 0:
+            cons = [{"type": "ineq", "fun": lambda x: arcs(x) - floor}]
+            res = minimize(nll, x0, method="SLSQP", constraints=cons,
+                           options={"ftol": 1e-15, "maxiter": 1000})
+            if arcs(res.x).min() < floor - 1e-9:
+                continue
+        else:
+            res = minimize(nll, x0, method="BFGS", options={"gtol": 1e-10, "maxiter": 2000})
+        if best is None or res.fun < best.fun:
+            best = res
+    return best.fun, arcs(best.x)

@@ -1,4 +1,4 @@
-"""Long utterances and extreme log-likelihoods: finite, normalised, equal to the log domain."""
+"""Long utterances, extreme log-likelihoods and outliers: the answer equals the log domain's."""
 
 from __future__ import annotations
 
@@ -45,10 +45,10 @@ def test_long_utterance_with_extreme_log_likelihoods(kind):
     np.testing.assert_allclose(lpc, slow.log_prob, rtol=1e-13)
 
 
-def test_beyond_the_scaled_dynamic_range_results_stay_finite_and_normalised():
+def test_beyond_the_scaled_dynamic_range_the_answer_is_the_log_domain_one():
     """Spreads of thousands of nats per frame: competing paths more than ~e^667 apart at a
-    frame are dropped by the scaled recursion (documented); the result must still be finite,
-    normalised and a lower bound of the exact (log-domain) likelihood."""
+    frame are beyond the scaled recursion; its checks send the item to the log domain, and
+    the answer equals the log domain's."""
     rng = np.random.default_rng(3)
     model = random_model("chmm", ("a", "b"), (3, 3), 2, rng=rng)
     phones = list(rng.choice(model.phones, size=60))
@@ -57,13 +57,62 @@ def test_beyond_the_scaled_dynamic_range_results_stay_finite_and_normalised():
     T = 2000
     la = -1e6 + rng.uniform(-3000.0, 0.0, size=(T, sen.audio_states.size))
     lv = rng.uniform(-2000.0, 0.0, size=(T, sen.visual_states.size))
-    fast = decoding.forward_backward(sa, la, lv)
-    exact = decoding.forward_backward(sa, la, lv, force_log=True)
-    assert np.isfinite(fast.log_prob) and np.all(np.isfinite(fast.gamma))
+    n_flat = model.arc_p.size
+    fast = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True)
+    exact = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True,
+                                      force_log=True)
+    unchecked = decoding.forward_backward(sa, la, lv, check=False)
+    assert unchecked.log_prob < exact.log_prob - 1.0  # the scaled pass alone is wrong here
+    assert fast.log_domain
+    np.testing.assert_allclose(fast.log_prob, exact.log_prob, rtol=1e-12)
     np.testing.assert_allclose(fast.gamma.sum(axis=1), 1.0, atol=1e-9)
-    assert fast.log_prob <= exact.log_prob + 1e-9 * abs(exact.log_prob)
+    np.testing.assert_allclose(fast.gamma, exact.gamma, atol=1e-9)
+    np.testing.assert_allclose(fast.arc_counts, exact.arc_counts, atol=1e-9)
     _, lp_vit = decoding.viterbi_path(sa, la, lv)
     assert lp_vit <= exact.log_prob
+
+
+def _outlier_case():
+    """A sharp model (15 + 20 dims, variances 0.01-0.02) and one of its utterances with one
+    frame replaced by the means of the next joint state on the true path."""
+    rng = np.random.default_rng(8)
+    model = random_model("chmm", ("a", "b", "c", "d"), (3, 3), 1, dims=(15, 20), rng=rng,
+                         spread=1.0, var_range=(0.01, 0.02))
+    phones = list(rng.choice(model.phones, size=12))
+    audio, visual, path, _ = sample_utterance(model, phones, rng)
+    sen = model.sentence(phones)
+    st = sen.local_states()
+    pid = sen.phone_ids[sen.position]
+    t = path.size // 2
+    nxt = path[np.flatnonzero(path > path[t])[0]]
+    audio[t] = model.means_a[pid[nxt], st[nxt, 0]]
+    visual[t] = model.means_v[pid[nxt], st[nxt, 1]]
+    return model, phones, audio, visual
+
+
+def test_one_outlier_frame_gives_the_log_domain_answer():
+    model, phones, audio, visual = _outlier_case()
+    sen = model.sentence(phones)
+    sa = model.sentence_arrays(phones)
+    la, lv = model.emission_tables(sen, audio, visual)
+    n_flat = model.arc_p.size
+    unchecked = decoding.forward_backward(sa, la, lv, check=False)
+    safe = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True)
+    exact = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True,
+                                      force_log=True)
+    assert unchecked.log_prob < exact.log_prob - 100.0  # the true path was flushed
+    np.testing.assert_allclose(safe.log_prob, exact.log_prob, rtol=1e-9)
+    np.testing.assert_allclose(safe.gamma, exact.gamma, atol=1e-9)
+    np.testing.assert_allclose(safe.arc_counts, exact.arc_counts, atol=1e-8)
+    # Every public entry point that runs a forward pass gives the exact answer too.
+    assert model.log_likelihood(audio, phones, visual) == pytest.approx(exact.log_prob,
+                                                                        rel=1e-9)
+    post = model.posteriors(audio, phones, visual)
+    np.testing.assert_allclose(post.gamma, exact.gamma, atol=1e-9)
+    causal = model.decode_causal(audio, phones)
+    la0, lv0 = model.emission_tables(sen, audio, None)
+    exact_a = decoding.forward_backward(sa, la0, lv0, force_log=True)
+    assert causal.log_prob == pytest.approx(exact_a.log_prob, rel=1e-9)
 
 
 def test_impossible_utterance_is_reported_not_nan(rng):

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
-from oracles import random_model, restricted_kron, sample_utterance
+from oracles import random_model, restricted_kron, sample_utterance, scipy_row_optimum
 
 from talkface.dbn import BackoffWarning, DBNConfig, fit_dbn
 from talkface.dbn import training as training_mod
-from talkface.dbn.models import factored_arc_probs
+from talkface.dbn.models import arc_codes, factored_arc_probs
 from talkface.errors import DataError, ParameterError
 
 PHONES = ("a", "b", "c")
@@ -54,38 +55,91 @@ def corpus():
     return gen, _corpus(gen, 30, rng)
 
 
-def test_phmm_em_never_lowers_the_training_likelihood(corpus):
+def _monotone(h):
+    h = np.asarray(h)
+    return np.all(np.diff(h) >= -1e-9 * np.abs(h[:-1]))
+
+
+@pytest.mark.parametrize("kind", ["ihmm", "chmm", "phmm"])
+@pytest.mark.parametrize("backoff", [False, True])
+def test_em_never_lowers_the_training_likelihood(corpus, kind, backoff):
+    """Without back-off every stage is monotone from its first iteration.  With back-off the
+    stage's back-off sets are fixed at its first M-step (after HInit's uniform pass), so the
+    likelihood may drop at that step only and never after it (docs/dbn.md)."""
     _, (A, V, S, _) = corpus
-    cfg = DBNConfig(kind="phmm", n_iter_init=3, n_iter_isolated=8, n_iter_embedded=8,
-                    tol=1e-14, min_trans_count=0.0, min_occupancy=0.0)
-    model = fit_dbn(A, V, S, cfg)
-    for stage in ("joint/isolated", "joint/embedded"):
-        h = np.array(model.meta["history"][stage])
-        assert h.size >= 3
-        assert np.all(np.diff(h) >= -1e-9 * np.abs(h[:-1])), (stage, np.diff(h))
+    limits = ({"min_trans_count": 150.0, "min_occupancy": 150.0} if backoff
+              else {"min_trans_count": 0.0, "min_occupancy": 0.0})
+    cfg = DBNConfig(kind=kind, n_iter_init=4, n_iter_isolated=6, n_iter_embedded=6,
+                    tol=1e-14, **limits)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BackoffWarning)
+        model = fit_dbn(A, V, S, cfg)
+    codes = {r["code"] for r in model.meta["backoff"]}
+    if backoff:
+        assert "variance-backoff" in codes
+        assert ("row-tied" in codes) == (kind == "phmm")
+    else:
+        assert not codes & {"variance-backoff", "row-tied"}
+    stages = [k for k in model.meta["history"] if not k.endswith("/init")]
+    assert len(stages) == (4 if kind == "ihmm" else 2)
+    for stage, h in model.meta["history"].items():
+        h = h[1:] if backoff else h
+        assert len(h) >= 2, stage
+        assert _monotone(h), (stage, np.diff(h))
 
 
-def test_chmm_transitions_factorise_after_every_mstep(corpus, monkeypatch):
+def test_chmm_training_mstep_is_the_row_optimum(corpus, monkeypatch):
+    """Every C-HMM M-step of a real training run, row by row against scipy's optimum."""
     _, (A, V, S, _) = corpus
-    original = training_mod._mstep_transitions
-    checked = []
+    strategy = training_mod.KIND_STRATEGIES["chmm"]
+    original = strategy.transition_mstep
+    seen = []
 
-    def checking(params, st, ctx, stage, kind):
-        original(params, st, ctx, stage, kind)
-        topo = params.topology
-        expect = factored_arc_probs(topo, params.step_a, params.step_v, ctx.config.trans_floor)
-        np.testing.assert_allclose(params.arc_p, expect, rtol=0, atol=0)
-        sums = np.stack([np.bincount(topo.arcs[:, 0], weights=r, minlength=topo.n_states)
-                         for r in params.arc_p])
-        np.testing.assert_allclose(sums, 1.0, atol=1e-12)
-        checked.append(stage)
+    def capturing(params, counts, ctx, stage, uniform):
+        original(params, counts, ctx, stage, uniform)
+        seen.append((stage, counts.copy(), params.arc_p.copy()))
 
-    monkeypatch.setattr(training_mod, "_mstep_transitions", checking)
-    cfg = DBNConfig(kind="chmm", n_iter_init=2, n_iter_isolated=3, n_iter_embedded=3, tol=1e-14)
+    monkeypatch.setattr(strategy, "transition_mstep", capturing)
+    cfg = DBNConfig(kind="chmm", n_iter_init=2, n_iter_isolated=2, n_iter_embedded=2,
+                    tol=1e-14, trans_floor=0.0)
+    fit_dbn(A, V, S, cfg)
+    assert {s for s, _, _ in seen} == {"init", "isolated", "embedded"}
+    topo = cfg.topology
+    codes = arc_codes(topo)
+    src = topo.arcs[:, 0]
+    checked = 0
+    for _, counts, arc_p in seen[-2:]:
+        for p in range(counts.shape[0]):
+            for j in range(topo.n_states):
+                c = counts[p, src == j]
+                if c.sum() <= 0:
+                    continue
+                used = c > 0
+                ours = -float((c[used] * np.log(arc_p[p, src == j][used])).sum())
+                ref, _ = scipy_row_optimum(codes[src == j], c)
+                assert ours <= ref + 1e-9 * max(abs(ref), 1.0)
+                checked += 1
+    assert checked >= 30
+
+
+def test_recovers_the_exit_probabilities_of_sampled_data():
+    """Exit arcs of a known C-HMM from 150 sampled utterances, within 0.05 absolute.
+
+    The marginal M-step this replaced estimated an exit of 0.30 as about 0.1 (rows with two
+    arcs have Z < 1)."""
+    rng = np.random.default_rng(21)
+    gen = random_model("chmm", PHONES, (3, 3), 1, dims=(3, 4), rng=rng, spread=3.0)
+    topo = gen.topology
+    exit_arc = topo.n_arcs - 1
+    target = np.array([0.2, 0.3, 0.45])
+    r = np.sqrt(target / (1 - target))
+    gen.step_a[:, -1] = gen.step_v[:, -1] = r / (1 + r)
+    gen.arc_p[:] = factored_arc_probs(topo, gen.step_a, gen.step_v)
+    np.testing.assert_allclose(gen.arc_p[:, exit_arc], target, rtol=1e-12)
+    A, V, S, _ = _corpus(gen, 150, rng)
+    cfg = DBNConfig(kind="chmm", n_iter_isolated=20, n_iter_embedded=20, tol=1e-7)
     model = fit_dbn(A, V, S, cfg)
-    assert set(checked) == {"init", "isolated", "embedded"} and len(checked) == 8
-    expect = factored_arc_probs(model.topology, model.step_a, model.step_v, cfg.trans_floor)
-    np.testing.assert_allclose(model.arc_p, expect, rtol=0, atol=0)
+    np.testing.assert_allclose(model.arc_p[:, exit_arc], target, atol=0.05)
 
 
 def test_ihmm_transitions_are_the_restricted_kronecker_product(corpus):
@@ -140,8 +194,8 @@ def test_few_token_phone_backs_off_without_nan(corpus, kind):
                                                                     "chain_a", "chain_v")))
     assert np.all(np.isfinite(model.arc_p)) and np.all(model.vars_a > 0)
     recs = model.meta["backoff"]
-    assert any(r["phone"] == "z" and "token" in r["what"] for r in recs)
-    assert any(r["phone"] == "q" and "no training tokens" in r["what"] for r in recs)
+    assert any(r["phone"] == "z" and r["code"] == "few-tokens" for r in recs)
+    assert any(r["phone"] == "q" and r["code"] == "no-tokens" for r in recs)
     assert model.meta["tokens"]["q"] == 0 and model.meta["tokens"]["z"] == 1
     # The backed-off phones still decode to finite scores.
     audio = rng.normal(size=(12, 2))

@@ -11,7 +11,8 @@ Public API
 SentenceArrays       numeric sentence model (predecessor table, start and final weights)
 sentence_arrays      SentenceModel + (P, n_arcs) arc probabilities -> SentenceArrays
 Workspace            reusable scratch buffers for loops over utterances
-forward_backward     log p(O), posteriors and E-step statistics (scaled kernel, log fallback)
+forward_backward     log p(O), posteriors and E-step statistics (scaled kernel, checked; log
+                     domain where the check fails)
 viterbi_path         best joint-state path
 causal_path          per-frame argmax of the partial forward probability (Eq. 12)
 FBResult             the output of forward_backward
@@ -162,6 +163,9 @@ class FBResult:
         Chain-state posteriors (the marginals of ``gamma``), if accumulated.
     arc_counts : ndarray of shape (P * n_arcs,) or None
         Expected number of uses of every (phone, arc), if accumulated.
+    log_domain : bool
+        The answer came from the log-domain kernel (the scaled pass underflowed or failed one
+        of its checks).
     """
 
     log_prob: float
@@ -169,6 +173,46 @@ class FBResult:
     occ_a: np.ndarray | None
     occ_v: np.ndarray | None
     arc_counts: np.ndarray | None
+    log_domain: bool = False
+
+
+def _scaled_answer_holds(
+    sa: SentenceArrays, la: np.ndarray, lv: np.ndarray, log_prob: float, alpha: np.ndarray,
+    lo: np.ndarray, hi: np.ndarray, post: tuple[np.ndarray, ...],
+) -> bool:
+    """Checks a scaled forward(-backward) answer must pass, else the log domain recomputes it.
+
+    The scaled recursion flushes joint states whose share of the forward mass is below
+    1e-290 (and cannot represent shares below ~e^-745 at all): after an outlier frame the
+    true path can be among them, and the scaled ``log p(O)`` is then thousands of nats short.
+    Exact bounds catch that: ``log p(O) >= max_q log p(O, q)`` (the log-domain Viterbi score,
+    which prunes nothing), and the Viterbi path must keep non-zero forward mass (and posterior,
+    when computed) at every frame; the posteriors of each frame must sum to one.
+
+    ``post`` holds whatever posteriors were computed: ``(gamma,)``, ``(occ_a, occ_v)`` or
+    nothing.
+    """
+    sen = sa.sentence
+    path = np.empty(la.shape[0], dtype=np.int64)
+    lp_vit = kernels.viterbi(la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_lp,
+                             sa.start_lp, sa.final_lp, path)
+    if not np.isfinite(lp_vit):
+        return False
+    if log_prob < lp_vit - (1e-12 * abs(lp_vit) + 1e-9):
+        return False
+    t = np.arange(path.size)
+    if not (np.all(lo <= path) and np.all(path <= hi) and np.all(alpha[t, path] > 0.0)):
+        return False
+    for arr, col in zip(post, _post_columns(sen, len(post)), strict=True):
+        if not np.all(arr[t, path if col is None else col[path]] > 0.0):
+            return False
+        if np.abs(arr.sum(axis=1) - 1.0).max() > 1e-6:
+            return False
+    return True
+
+
+def _post_columns(sen: SentenceModel, n: int) -> tuple[np.ndarray | None, ...]:
+    return {0: (), 1: (None,), 2: (sen.audio_col, sen.visual_col)}[n]
 
 
 def forward_backward(
@@ -180,6 +224,7 @@ def forward_backward(
     store_gamma: bool = True,
     accumulate: bool = False,
     force_log: bool = False,
+    check: bool = True,
     workspace: Workspace | None = None,
 ) -> FBResult:
     """Forward-backward over a sentence model.  ``(T, Sa), (T, Sv) -> (T, S)``.
@@ -195,6 +240,10 @@ def forward_backward(
         Return the joint posteriors / the E-step statistics.
     force_log : bool
         Use the log-domain kernel (tests).
+    check : bool
+        Check the scaled answer against exact bounds (:func:`_scaled_answer_holds`) and
+        recompute it in the log domain where it fails them.  Off only to time the unchecked
+        kernel.
     workspace : Workspace, optional
         Scratch buffers to reuse; the returned ``occ_a``, ``occ_v`` then are views into it,
         valid until the next call with the same workspace.
@@ -240,24 +289,45 @@ def forward_backward(
                 np.isfinite(a).all() for a in (gamma, occ_a, occ_v, counts) if a.size)
             if ok:
                 log_prob = float(np.log(c).sum() + shift.sum() + log_cf)
+            if ok and check:
+                post = (gamma,) if store_gamma else (occ_a, occ_v) if accumulate else ()
+                ok = _scaled_answer_holds(sa, la, lv, log_prob, alpha, lo, hi, post)
     if not ok:
         # Underflow in the scaled domain, or truly impossible: the log kernel decides.
         for arr in (gamma, occ_a, occ_v, counts):
             if arr.size:
                 arr.fill(0.0)
+        la_s, lv_s, base = _frame_shifted(la, lv)
         log_prob = float(kernels.fb_log(
-            la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_lp, sen.arc, sa.start_lp,
-            sa.final_lp, sa.final_arc, gamma, occ_a, occ_v, counts, store_gamma, accumulate,
-        ))
+            la_s, lv_s, sen.audio_col, sen.visual_col, sen.pred, sa.pred_lp, sen.arc,
+            sa.start_lp, sa.final_lp, sa.final_arc, gamma, occ_a, occ_v, counts, store_gamma,
+            accumulate,
+        )) + base
         if not np.isfinite(log_prob):
-            return FBResult(-np.inf, None, None, None, None)
+            return FBResult(-np.inf, None, None, None, None, True)
     return FBResult(
         log_prob,
         gamma if store_gamma else None,
         occ_a if accumulate else None,
         occ_v if accumulate else None,
         counts if accumulate else None,
+        not ok,
     )
+
+
+def _frame_shifted(la: np.ndarray, lv: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """``la - max la[t]``, ``lv - max lv[t]`` per frame, and the sum of the shifts.
+
+    A per-frame constant changes ``log p(O)`` by that constant and no posterior, so the log
+    domain works on values of the size of the spreads between states instead of their
+    magnitudes (-1e6 nats per frame would leave the posteriors good to only ~1e-5).
+    """
+    ma = la.max(axis=1, keepdims=True)
+    mv = lv.max(axis=1, keepdims=True)
+    ma = np.where(np.isfinite(ma), ma, 0.0)
+    mv = np.where(np.isfinite(mv), mv, 0.0)
+    return (np.ascontiguousarray(la - ma), np.ascontiguousarray(lv - mv),
+            float(ma.sum() + mv.sum()))
 
 
 def log_likelihood(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> float:
@@ -310,16 +380,19 @@ def causal_path(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> tuple[np.
         la, lv, ea, ev, base, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.start_p,
         alpha, B, c, shift, lo, hi,
     )
+    if ok:
+        fin = float((alpha[-1] * sa.final_p).sum())
+        lp = float(np.log(c).sum() + shift.sum() + (np.log(fin) if fin > 0 else -np.inf))
+        ok = np.isfinite(lp) and _scaled_answer_holds(sa, la, lv, lp, alpha, lo, hi, ())
     if not ok:
-        # Underflow or impossible: the log-domain forward gives the same argmax exactly.
+        # Underflow, a failed check or impossible: the log-domain forward decides.
         lalpha = np.empty((T, S))
+        la_s, lv_s, base = _frame_shifted(la, lv)
         kernels.forward_log(
-            la, lv, sen.audio_col, sen.visual_col, sen.pred, sa.pred_lp, sa.start_lp, lalpha
+            la_s, lv_s, sen.audio_col, sen.visual_col, sen.pred, sa.pred_lp, sa.start_lp, lalpha
         )
         fin_l = lalpha[-1] + sa.final_lp
         m = fin_l.max()
-        lp = float(m + np.log(np.exp(fin_l - m).sum())) if np.isfinite(m) else -np.inf
+        lp = float(m + np.log(np.exp(fin_l - m).sum())) + base if np.isfinite(m) else -np.inf
         return lalpha.argmax(axis=1).astype(np.int64), lp
-    fin = float((alpha[-1] * sa.final_p).sum())
-    lp = float(np.log(c).sum() + shift.sum() + (np.log(fin) if fin > 0 else -np.inf))
     return alpha.argmax(axis=1).astype(np.int64), lp

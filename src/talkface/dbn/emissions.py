@@ -58,6 +58,7 @@ def gaussian_mstep(
     prev_means: np.ndarray,
     prev_vars: np.ndarray,
     min_occupancy: float,
+    backoff: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Re-estimate means and variances of chain states from their moments.
 
@@ -73,6 +74,9 @@ def gaussian_mstep(
         Kept for states with zero occupancy.
     min_occupancy : float
         Occupancy (frames) below which the variance is backed off to ``fallback_var``.
+    backoff : ndarray of bool, shape (S,), optional
+        The states to back off, given instead of ``min_occupancy`` (training fixes the set at
+        the first M-step of a stage so that the stage stays a generalised EM; docs/dbn.md).
 
     Returns
     -------
@@ -83,7 +87,7 @@ def gaussian_mstep(
         States whose variance was backed off.
     """
     unvisited = ~(occ > 0.0)
-    low = (~unvisited) & (occ < min_occupancy)
+    low = (~unvisited) & ((occ < min_occupancy) if backoff is None else backoff)
     safe = np.where(unvisited, 1.0, occ)[:, None]
     means = np.where(unvisited[:, None], prev_means, sum_x / safe)
     var = sum_xx / safe - means**2

@@ -22,12 +22,14 @@ DBNConfig          the hyperparameters (frozen; saved in the model file)
 PhoneDBNSet        trained phone models: scoring, decoding, posteriors, save
 load_model         read a PhoneDBNSet written by PhoneDBNSet.save
 DecodeResult, PosteriorResult
-factored_arc_probs, chain_step_probs, free_arc_probs   transition parameterisations (M-step)
+factored_arc_probs, chain_step_probs, free_arc_probs, floor_rows   transition parameterisations
+chmm_transition_mstep, chmm_row_mstep   the exact C-HMM transition M-step (docs/dbn.md)
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -196,8 +198,10 @@ def chain_step_probs(
 
     ``(P, n_arcs)`` expected joint counts -> ``pa, pv, total`` of shape (P, K): the probability
     that the audio (visual) chain advances out of joint state ``j``, from the marginals of the
-    joint counts (the C-HMM M-step, Eq. 11), and the expected visits of ``j``.  Rows with zero
-    total are returned as NaN (the caller keeps its previous values).
+    joint counts, and the expected visits of ``j``.  The marginals are the C-HMM's ML estimate
+    (Eq. 11) only on rows where all four step combinations are allowed (``Z_j = 1``); the exact
+    M-step of every row is :func:`chmm_transition_mstep`.  Rows with zero total are returned
+    as NaN.
     """
     counts = np.atleast_2d(counts)
     P = counts.shape[0]
@@ -223,22 +227,36 @@ def factored_arc_probs(
     """Joint arc probabilities of a factored kind (C-HMM Eq. 7, I-HMM Eq. 6/10).
 
     ``a(i | j) = f_a(d_a) f_v(d_v) / Z_j`` with ``f_s(1) = p_s[j]``, ``f_s(0) = 1 - p_s[j]`` and
-    ``Z_j`` the sum over the allowed arcs of ``j``.  ``pa``, ``pv`` of shape (P, K) are clipped
-    to ``[floor, 1 - floor]`` first so that no allowed arc gets probability zero.
+    ``Z_j`` the sum over the allowed arcs of ``j``.  With ``floor > 0`` every row is then
+    lifted to the floored distribution nearest to it, ``max(floor, a / mu)`` renormalised
+    (:func:`floored_normalise` with the row as its counts), so that every allowed arc is
+    ``>= floor`` itself (clipping ``p_a``, ``p_v`` would only bound arcs by ``floor^2``).
 
     Returns
     -------
     ndarray of shape (P, n_arcs)
     """
-    pa = np.clip(np.atleast_2d(pa), floor, 1.0 - floor)
-    pv = np.clip(np.atleast_2d(pv), floor, 1.0 - floor)
+    pa = np.atleast_2d(pa)
+    pv = np.atleast_2d(pv)
     src = topology.arcs[:, 0]
     da, dv = topology.arc_steps[:, 0], topology.arc_steps[:, 1]
     raw = np.where(da == 1, pa[:, src], 1.0 - pa[:, src]) * np.where(dv == 1, pv[:, src],
                                                                      1.0 - pv[:, src])
     K = topology.n_states
     Z = np.stack([np.bincount(src, weights=r, minlength=K) for r in raw])
-    return raw / Z[:, src]
+    out = raw / Z[:, src]
+    if floor > 0:
+        out = floor_rows(topology, out, floor)
+    return out
+
+
+def floor_rows(topology: Topology, arc_p: np.ndarray, floor: float) -> np.ndarray:
+    """Every row of ``arc_p`` (P, n_arcs) lifted to ``>= floor``: ``max(floor, a / mu)``."""
+    arc_p = np.atleast_2d(arc_p)
+    P, n = arc_p.shape
+    K = topology.n_states
+    groups = (np.arange(P)[:, None] * K + topology.arcs[:, 0][None, :]).reshape(-1)
+    return floored_normalise(arc_p.reshape(-1), groups, P * K, floor).reshape(P, n)
 
 
 def kron_step_probs(
@@ -252,6 +270,207 @@ def kron_step_probs(
     """
     st = topology.states
     return np.atleast_2d(chain_a)[:, st[:, 0]], np.atleast_2d(chain_v)[:, st[:, 1]]
+
+
+# ---------------------------------------------------------------------------------------------
+# The exact C-HMM transition M-step (docs/dbn.md, "The C-HMM transition M-step")
+# ---------------------------------------------------------------------------------------------
+
+# Step codes of an arc: 2 d_a + d_v, so 0 = both stay, 1 = visual steps, 2 = audio steps,
+# 3 = both step (the exit counts as 3).
+_STAY, _V, _A, _BOTH = 0, 1, 2, 3
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+def loglinear_row_probs(codes: np.ndarray, pa: float, pv: float) -> np.ndarray:
+    """``a(d | j) = f_a(d_a) f_v(d_v) / Z_j`` on one row's arcs (step codes ``codes``)."""
+    da, dv = codes >> 1, codes & 1
+    raw = np.where(da == 1, pa, 1.0 - pa) * np.where(dv == 1, pv, 1.0 - pv)
+    return raw / raw.sum()
+
+
+def _row_loglik(counts: np.ndarray, q: np.ndarray) -> float:
+    used = counts > 0
+    return float((counts[used] * np.log(q[used])).sum())
+
+
+def _newton_row(codes: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
+    """ML chain-step probabilities of one row by damped Newton on its natural parameters.
+
+    The row is the log-linear model ``a_k(theta) = exp(d_k . theta) / sum_l exp(d_l . theta)``
+    with features ``d_k = (d_a, d_v)`` of its arcs; ``L(theta) = sum_k c_k log a_k`` is concave
+    (gradient ``c_d - n E[d]``, Hessian ``-n Cov(d)``).  The pseudo-inverse handles the
+    directions the arc set does not identify; a backtracking line search keeps every step an
+    ascent step, so the M-step can only raise ``L`` (generalised EM).
+    """
+    D = np.stack([codes >> 1, codes & 1], axis=1).astype(np.float64)
+    n = counts.sum()
+    obs = counts @ D
+    theta = np.zeros(2)
+
+    def value(th: np.ndarray) -> tuple[float, np.ndarray]:
+        z = D @ th
+        q = np.exp(z - z.max())
+        q /= q.sum()
+        return _row_loglik(counts, q), q
+
+    cur, q = value(theta)
+    for _ in range(100):
+        mean = q @ D
+        grad = obs - n * mean
+        cov = (D - mean).T @ ((D - mean) * q[:, None])
+        step = np.linalg.pinv(n * cov, rcond=1e-12) @ grad
+        if not np.all(np.isfinite(step)) or np.abs(grad).max() <= 1e-12 * max(n, 1.0):
+            break
+        t = 1.0
+        while t > 1e-10:
+            new, q_new = value(theta + t * step)
+            if new >= cur - 1e-15 * abs(cur):
+                break
+            t *= 0.5
+        else:
+            break
+        theta, cur, q = theta + t * step, new, q_new
+        if np.abs(t * step).max() < 1e-13:
+            break
+    theta = np.clip(theta, -700.0, 700.0)
+    return float(_sigmoid(theta[0])), float(_sigmoid(theta[1]))
+
+
+def _floored_factored_row(
+    codes: np.ndarray, counts: np.ndarray, floor: float, start: tuple[float, float]
+) -> tuple[float, float]:
+    """ML ``(p_a, p_v)`` of a factored row subject to every arc probability ``>= floor``.
+
+    ``L(p_a, p_v)`` is concave in the natural parameters and each constraint
+    ``log a_k >= log floor`` (linear minus the convex ``log Z``) is convex there, so the
+    problem is convex: SLSQP from a feasible point finds its optimum.
+    """
+    from scipy.optimize import minimize
+
+    lf = np.log(floor)
+
+    def arcs(th: np.ndarray) -> np.ndarray:
+        return loglinear_row_probs(codes, float(_sigmoid(th[0])), float(_sigmoid(th[1])))
+
+    def neg(th: np.ndarray) -> float:
+        return -_row_loglik(counts, arcs(th))
+
+    cons = [{"type": "ineq", "fun": lambda th: np.log(arcs(th)) - lf}]
+    x0 = np.log(np.clip(start, 1e-3, 1 - 1e-3)) - np.log1p(-np.clip(start, 1e-3, 1 - 1e-3))
+    if np.any(np.log(arcs(x0)) < lf):
+        x0 = np.zeros(2)  # p_a = p_v = 1/2: every arc >= 1/4 > floor
+    res = minimize(neg, x0, method="SLSQP", constraints=cons,
+                   options={"ftol": 1e-15, "maxiter": 500})
+    th = res.x if np.all(np.log(arcs(res.x)) >= lf - 1e-9) else x0
+    return float(_sigmoid(th[0])), float(_sigmoid(th[1]))
+
+
+def chmm_row_mstep(
+    codes: np.ndarray, counts: np.ndarray, floor: float = 0.0
+) -> tuple[np.ndarray, float, float]:
+    """Exact M-step of one C-HMM transition row (Eq. 7): arc probabilities and ``p_a, p_v``.
+
+    Maximises ``sum_k c_k log a(d_k | j)`` over ``a = f_a f_v / Z_j`` with every arc
+    ``>= floor``.  ``codes`` are the arcs' step codes ``2 d_a + d_v`` (distinct), ``counts``
+    their expected counts (total > 0).  Closed forms per arc set (derivation in docs/dbn.md):
+
+    * ``{00, 01, 10, 11}``: ``Z = 1``; the marginals ``p_a = (c10 + c11) / n`` and
+      ``p_v = (c01 + c11) / n``.
+    * ``{00, 01, 11}`` (and the mirror ``{00, 10, 11}``): two free ratios
+      ``a01 / a00 = p_v / (1 - p_v)`` and ``a11 / a01 = p_a / (1 - p_a)``, so any distribution
+      over the three arcs is a C-HMM row: the (floored) normalised counts ``q``, and
+      ``p_v = q01 / (q00 + q01)``, ``p_a = q11 / (q01 + q11)``.
+    * ``{00, 01}`` (``{00, 10}``): one free ratio: ``q`` again; ``p_v = q01``, and ``p_a = 0``
+      (the audio chain cannot advance; ``p_a`` cancels in ``Z``).
+    * ``{00, 11}`` (the exit row; every row at asynchrony 0): only
+      ``a11 / a00 = p_a p_v / ((1 - p_a)(1 - p_v))`` is identified: ``q`` again, and the
+      symmetric solution ``p_a = p_v = r / (1 + r)``, ``r = sqrt(q11 / q00)``.
+    * any other arc set: damped Newton to the optimum (:func:`_newton_row`).
+
+    Where the floor binds on a product row, the convex constrained problem is solved
+    numerically (:func:`_floored_factored_row`).
+    """
+    codes = np.asarray(codes, dtype=np.int64)
+    counts = np.maximum(np.asarray(counts, dtype=np.float64), 0.0)
+    kinds = frozenset(int(c) for c in codes)
+    n = counts.sum()
+    ix = {int(c): i for i, c in enumerate(codes)}
+
+    def free_row() -> np.ndarray:
+        return floored_normalise(counts, np.zeros(codes.size, dtype=np.int64), 1, floor)
+
+    def ratio(num: float, den: float) -> float:
+        return num / (num + den) if num + den > 0 else 0.5
+
+    if kinds == {_STAY, _V, _A, _BOTH}:
+        pa = (counts[ix[_A]] + counts[ix[_BOTH]]) / n
+        pv = (counts[ix[_V]] + counts[ix[_BOTH]]) / n
+        q = loglinear_row_probs(codes, pa, pv)
+        if floor > 0 and q.min() < floor:
+            pa, pv = _floored_factored_row(codes, counts, floor, (pa, pv))
+            q = loglinear_row_probs(codes, pa, pv)
+        return q, float(pa), float(pv)
+    if kinds in ({_STAY, _V, _BOTH}, {_STAY, _A, _BOTH}, {_STAY, _V}, {_STAY, _A},
+                 {_STAY, _BOTH}):
+        q = free_row()
+        g = {c: q[i] for c, i in ix.items()}
+        if kinds == {_STAY, _V, _BOTH}:
+            return q, ratio(g[_BOTH], g[_V]), ratio(g[_V], g[_STAY])
+        if kinds == {_STAY, _A, _BOTH}:
+            return q, ratio(g[_A], g[_STAY]), ratio(g[_BOTH], g[_A])
+        if kinds == {_STAY, _V}:
+            return q, 0.0, ratio(g[_V], g[_STAY])
+        if kinds == {_STAY, _A}:
+            return q, ratio(g[_A], g[_STAY]), 0.0
+        r = np.sqrt(g[_BOTH] / g[_STAY]) if g[_STAY] > 0 else np.inf
+        p = 1.0 if not np.isfinite(r) else r / (1.0 + r)
+        return q, float(p), float(p)
+    pa, pv = _newton_row(codes, counts)
+    q = loglinear_row_probs(codes, pa, pv)
+    if floor > 0 and q.min() < floor:
+        pa, pv = _floored_factored_row(codes, counts, floor, (pa, pv))
+        q = loglinear_row_probs(codes, pa, pv)
+    return q, pa, pv
+
+
+def arc_codes(topology: Topology) -> np.ndarray:
+    """Step code ``2 d_a + d_v`` of every arc, shape (n_arcs,)."""
+    return topology.arc_steps[:, 0] * 2 + topology.arc_steps[:, 1]
+
+
+def chmm_transition_mstep(
+    topology: Topology, counts: np.ndarray, floor: float, prev_arc_p: np.ndarray,
+    prev_pa: np.ndarray, prev_pv: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Exact C-HMM M-step of every row: ``(P, n_arcs)`` counts -> ``arc_p, pa, pv, total``.
+
+    Rows with no expected visit keep their previous arcs and step probabilities (they do not
+    enter the likelihood).  ``pa``, ``pv`` (P, K) are the chain-step probabilities that
+    reproduce ``arc_p`` through :func:`factored_arc_probs` (``floor = 0``); ``total`` (P, K)
+    the expected visits of each source state.
+    """
+    counts = np.atleast_2d(np.asarray(counts, dtype=np.float64))
+    P = counts.shape[0]
+    K = topology.n_states
+    src = topology.arcs[:, 0]
+    codes = arc_codes(topology)
+    arc_p = np.array(prev_arc_p, dtype=np.float64, copy=True).reshape(P, -1)
+    pa = np.array(np.broadcast_to(prev_pa, (P, K)), dtype=np.float64)
+    pv = np.array(np.broadcast_to(prev_pv, (P, K)), dtype=np.float64)
+    total = np.zeros((P, K))
+    rows = [np.flatnonzero(src == j) for j in range(K)]
+    for p in range(P):
+        for j, sel in enumerate(rows):
+            c = np.maximum(counts[p, sel], 0.0)
+            total[p, j] = c.sum()
+            if total[p, j] <= 0:
+                continue
+            arc_p[p, sel], pa[p, j], pv[p, j] = chmm_row_mstep(codes[sel], c, floor)
+    return arc_p, pa, pv, total
 
 
 # ---------------------------------------------------------------------------------------------
@@ -381,6 +600,7 @@ class PhoneDBNSet:
         self._index = {p: i for i, p in enumerate(self.phones)}
         self._cache: dict[tuple[int, ...], SentenceModel] = {}
         self._arcs_cache: dict[tuple[tuple[int, ...], bool], decoding.SentenceArrays] = {}
+        self._arcs_stamp: tuple | None = None
 
     # -- structure ---------------------------------------------------------------------------
     @property
@@ -427,8 +647,17 @@ class PhoneDBNSet:
     def sentence_arrays(
         self, phones: Sequence[str], *, free_end: bool = False
     ) -> decoding.SentenceArrays:
-        """Numeric sentence model of a phone sequence (cached)."""
+        """Numeric sentence model of a phone sequence.
+
+        Cached, keyed by the phone sequence; the cache is dropped whenever :attr:`arc_p`
+        changed since it was filled (the array is mutable, and rebinding it is allowed too).
+        """
         sen = self.sentence(phones)
+        stamp = (id(self.arc_p), self.arc_p.shape, hashlib.blake2b(
+            np.ascontiguousarray(self.arc_p).tobytes(), digest_size=16).digest())
+        if stamp != self._arcs_stamp:
+            self._arcs_cache.clear()
+            self._arcs_stamp = stamp
         key = (tuple(int(i) for i in sen.phone_ids), free_end)
         if key not in self._arcs_cache:
             if len(self._arcs_cache) > 256:
@@ -522,6 +751,8 @@ class PhoneDBNSet:
         la, lv = self.emission_tables(sen, audio, None)
         self._check_feasible(sen, la.shape[0])
         path, lp = decoding.causal_path(sa, la, lv)
+        if not np.isfinite(lp):
+            raise DataError(None, "the utterance has probability zero under its sentence model")
         return self._result(sen, path, lp, phones)
 
     def posteriors(

@@ -58,8 +58,9 @@ from talkface.dbn.emissions import augment, gaussian_mstep, gaussian_table, tabl
 from talkface.dbn.models import (
     DBNConfig,
     PhoneDBNSet,
-    chain_step_probs,
+    chmm_transition_mstep,
     factored_arc_probs,
+    floor_rows,
     free_arc_probs,
     kron_step_probs,
 )
@@ -342,9 +343,27 @@ class _Runner:
 # ---------------------------------------------------------------------------------------------
 
 
+# Back-off codes (``meta["backoff"][i]["code"]``) and how the summary warning names them.
+BACKOFF_CODES = {
+    "no-tokens": "phones without tokens",
+    "few-tokens": "phones with few tokens",
+    "unvisited-state": "unvisited chain states",
+    "variance-backoff": "variance back-offs",
+    "row-tied": "P-HMM rows tied",
+    "left-out": "left-out segment/utterance groups",
+    "impossible": "impossible-item groups",
+}
+
+
 @dataclass
 class _Context:
-    """What the M-step needs besides statistics: floors, phone names, the back-off log."""
+    """What the M-step needs besides statistics: floors, phone names, the back-off log.
+
+    ``fixed`` holds the back-off decisions of the running stage (which chain states back off
+    their variance, which P-HMM rows are tied): made at the stage's first M-step and kept for
+    the rest of it, so that every later M-step maximises over the same parameter set and the
+    stage is a generalised EM (docs/dbn.md, "Monotonicity").
+    """
 
     config: DBNConfig
     phones: tuple[str, ...]
@@ -355,18 +374,27 @@ class _Context:
     records: list[dict[str, Any]]
     seen: set[tuple] = field(default_factory=set)
     chain: str = "joint"
+    fixed: dict[str, np.ndarray] = field(default_factory=dict)
 
-    def record(self, stage: str, phone: int | None, what: str, detail: Any = None) -> None:
+    def record(
+        self, stage: str, phone: int | None, code: str, what: str, detail: Any = None
+    ) -> None:
         """Log one back-off action once per (chain, stage, phone, action)."""
+        if code not in BACKOFF_CODES:  # pragma: no cover - programming error
+            raise ValueError(f"unknown back-off code {code!r}")
         key = (self.chain, stage, phone, what)
         if key in self.seen:
             return
         self.seen.add(key)
         name = "*" if phone is None else self.phones[phone]
-        rec = {"chain": self.chain, "stage": stage, "phone": name, "what": what}
+        rec = {"chain": self.chain, "stage": stage, "phone": name, "code": code, "what": what}
         if detail is not None:
             rec["detail"] = detail
         self.records.append(rec)
+
+    def decide(self, name: str, mask: np.ndarray) -> np.ndarray:
+        """The stage's fixed back-off set ``name``: ``mask`` at its first M-step, then kept."""
+        return self.fixed.setdefault(name, mask)
 
 
 def _mstep_emissions(params: _Params, st: _Stats, ctx: _Context, stage: str) -> None:
@@ -377,50 +405,154 @@ def _mstep_emissions(params: _Params, st: _Stats, ctx: _Context, stage: str) -> 
         sfx = "a" if stream == "audio" else "v"
         means, vars_ = getattr(params, f"means_{sfx}"), getattr(params, f"vars_{sfx}")
         P, N, D = means.shape
+        occ = getattr(st, f"occ_{sfx}")
+        backoff = ctx.decide(f"variance_{sfx}", (occ > 0) & (occ < cfg.min_occupancy))
         m, v, unvisited, low = gaussian_mstep(
-            getattr(st, f"occ_{sfx}"), getattr(st, f"sx_{sfx}"), getattr(st, f"sxx_{sfx}"),
+            occ, getattr(st, f"sx_{sfx}"), getattr(st, f"sxx_{sfx}"),
             floor=getattr(ctx, f"floor_{sfx}"), fallback_var=getattr(ctx, f"gvar_{sfx}"),
             prev_means=means.reshape(P * N, D), prev_vars=vars_.reshape(P * N, D),
-            min_occupancy=cfg.min_occupancy,
+            min_occupancy=cfg.min_occupancy, backoff=backoff,
         )
         setattr(params, f"means_{sfx}", m.reshape(P, N, D))
         setattr(params, f"vars_{sfx}", v.reshape(P, N, D))
         for flat in np.flatnonzero(unvisited):
-            ctx.record(stage, int(flat // N), f"{stream} state {int(flat % N)} unvisited: "
-                       "previous parameters kept")
+            ctx.record(stage, int(flat // N), "unvisited-state", f"{stream} state "
+                       f"{int(flat % N)} unvisited: previous parameters kept")
         for flat in np.flatnonzero(low):
-            ctx.record(stage, int(flat // N), f"{stream} state {int(flat % N)} occupancy below "
-                       f"{cfg.min_occupancy:g}: variance backed off to the global variance")
+            ctx.record(stage, int(flat // N), "variance-backoff", f"{stream} state "
+                       f"{int(flat % N)} occupancy below {cfg.min_occupancy:g}: variance backed "
+                       "off to the global variance")
 
 
-def _mstep_transitions(params: _Params, st: _Stats, ctx: _Context, stage: str, kind: str) -> None:
-    cfg = ctx.config
-    topo = params.topology
-    P = params.arc_p.shape[0]
-    counts = st.arcs.reshape(P, topo.n_arcs)
-    pa, pv, total = chain_step_probs(topo, counts)
-    visited = total > 0
-    # Chain step probabilities: keep the previous ones for unvisited source states.
-    params.step_a = np.where(visited, pa, params.step_a)
-    params.step_v = np.where(visited, pv, params.step_v)
-    factored = factored_arc_probs(topo, params.step_a, params.step_v, cfg.trans_floor)
-    if kind == "chmm":
-        params.arc_p = factored
-        return
-    free = free_arc_probs(topo, counts, cfg.trans_floor)
-    src = topo.arcs[:, 0]
-    row_total = total[:, src]
-    # One-chain models (the I-HMM's chain HMMs) have one free parameter per row already:
-    # nothing to tie.
-    two_chains = topo.n_audio > 1 and topo.n_visual > 1
-    sparse = (row_total < cfg.min_trans_count) & (row_total > 0) & two_chains
-    new = np.where(row_total > 0, free, params.arc_p)
-    new = np.where(sparse, factored, new)
-    params.arc_p = new
-    for p, k in zip(*np.nonzero((total < cfg.min_trans_count) & visited & two_chains),
-                    strict=True):
-        ctx.record(stage, int(p), f"joint state {int(k)} visited {total[p, k]:.3g} times: "
-                   "transition row tied to the factored (C-HMM) estimate")
+# ---------------------------------------------------------------------------------------------
+# The DBN kinds: initial transitions, transition M-step, assembly of the model set
+# ---------------------------------------------------------------------------------------------
+
+
+class _Kind:
+    """One DBN kind behind the shared EM loop (:func:`_run_stage`).
+
+    ``initial_transitions`` gives the arcs training starts from, ``transition_mstep``
+    re-estimates them from expected (or hard) arc counts, ``fit`` runs the stages and
+    assembles the :class:`PhoneDBNSet`.
+    """
+
+    name = ""
+
+    def initial_transitions(self, topo: Topology, P: int) -> tuple[np.ndarray, ...]:
+        """``arc_p, step_a, step_v``: even step probabilities, every arc of a row alike."""
+        even = np.full((P, topo.n_states), 0.5)
+        return factored_arc_probs(topo, even, even), even.copy(), even.copy()
+
+    def transition_mstep(
+        self, params: _Params, counts: np.ndarray, ctx: _Context, stage: str, uniform: bool
+    ) -> None:
+        raise NotImplementedError
+
+    def fit(self, run: Any, ctx: _Context, P: int) -> PhoneDBNSet:
+        """Train (``run(topology, weights, kind, ctx) -> _Params``) and assemble the set."""
+        cfg = ctx.config
+        params = run(cfg.topology, cfg.stream_weights, self, ctx)
+        Na, Nv = cfg.n_states
+        return PhoneDBNSet(
+            cfg, ctx.phones, params.means_a, params.vars_a, params.means_v, params.vars_v,
+            params.arc_p, *self.step_probs(params), np.full((P, Na), np.nan),
+            np.full((P, Nv), np.nan))
+
+    def step_probs(self, params: _Params) -> tuple[np.ndarray, np.ndarray]:
+        return params.step_a, params.step_v
+
+
+class _Coupled(_Kind):
+    """C-HMM (Eq. 7, 11): the exact log-linear M-step of every row (docs/dbn.md)."""
+
+    name = "chmm"
+
+    def transition_mstep(self, params, counts, ctx, stage, uniform) -> None:
+        params.arc_p, params.step_a, params.step_v, _ = chmm_transition_mstep(
+            params.topology, counts, ctx.config.trans_floor, params.arc_p, params.step_a,
+            params.step_v)
+
+
+class _Product(_Kind):
+    """P-HMM (Eq. 8): free rows; rarely visited rows tied to the exact C-HMM estimate.
+
+    HInit's uniform first pass moves both chains together, so it counts diagonal arcs only:
+    free rows would start every asynchronous arc at the floor, where Viterbi training never
+    leaves it.  That pass therefore gives every row the C-HMM estimate (asynchronous arcs
+    start near ``p (1 - p)``, as the C-HMM's do).
+    """
+
+    name = "phmm"
+
+    def transition_mstep(self, params, counts, ctx, stage, uniform) -> None:
+        cfg = ctx.config
+        topo = params.topology
+        coupled, pa, pv, total = chmm_transition_mstep(
+            topo, counts, cfg.trans_floor, params.arc_p, params.step_a, params.step_v)
+        params.step_a, params.step_v = pa, pv
+        if uniform:
+            params.arc_p = coupled
+            return
+        free = free_arc_probs(topo, counts, cfg.trans_floor)
+        src = topo.arcs[:, 0]
+        visited = total > 0
+        # One-chain topologies have two-arc rows, where the free estimate is the C-HMM's.
+        two_chains = topo.n_audio > 1 and topo.n_visual > 1
+        tied = ctx.decide("tied_rows", visited & (total < cfg.min_trans_count) & two_chains)
+        new = np.where(visited[:, src], free, params.arc_p)
+        params.arc_p = np.where((tied & visited)[:, src], coupled, new)
+        for p, k in zip(*np.nonzero(tied & visited), strict=True):
+            ctx.record(stage, int(p), "row-tied", f"joint state {int(k)} visited "
+                       f"{total[p, k]:.3g} times: transition row tied to the factored (C-HMM) "
+                       "estimate")
+
+    def step_probs(self, params):
+        nan = np.full(params.step_a.shape, np.nan)
+        return nan, nan.copy()
+
+
+class _Chain(_Kind):
+    """One chain HMM of an I-HMM: two-arc rows, whose normalised counts are exact."""
+
+    name = "chain"
+
+    def transition_mstep(self, params, counts, ctx, stage, uniform) -> None:
+        topo = params.topology
+        src = topo.arcs[:, 0]
+        visited = np.stack([np.bincount(src, weights=c, minlength=topo.n_states)
+                            for c in np.atleast_2d(counts)]) > 0
+        free = free_arc_probs(topo, counts, ctx.config.trans_floor)
+        params.arc_p = np.where(visited[:, src], free, params.arc_p)
+
+
+class _Independent(_Kind):
+    """I-HMM (Eq. 6, 10): an audio and a visual chain HMM, trained apart; their restricted,
+    renormalised Kronecker product, every arc floored at ``trans_floor``."""
+
+    name = "ihmm"
+
+    def fit(self, run, ctx, P) -> PhoneDBNSet:
+        cfg = ctx.config
+        Na, Nv = cfg.n_states
+        wa, wv = cfg.stream_weights
+        chains = []
+        for chain, t, w in (("audio", Topology(Na, 1, Na), (wa, 0.0)),
+                            ("visual", Topology(1, Nv, Nv), (0.0, wv))):
+            cctx = replace(ctx, chain=chain, fixed={})
+            cctx.seen = ctx.seen
+            chains.append(run(t, w, _Chain(), cctx))
+        pa_chain = _chain_advance(chains[0].arc_p, chains[0].topology, axis=0)
+        pv_chain = _chain_advance(chains[1].arc_p, chains[1].topology, axis=1)
+        topo = cfg.topology
+        step_a, step_v = kron_step_probs(topo, pa_chain, pv_chain)
+        arc_p = floor_rows(topo, factored_arc_probs(topo, step_a, step_v), cfg.trans_floor)
+        return PhoneDBNSet(
+            cfg, ctx.phones, chains[0].means_a, chains[0].vars_a, chains[1].means_v,
+            chains[1].vars_v, arc_p, step_a, step_v, pa_chain, pv_chain)
+
+
+KIND_STRATEGIES: dict[str, _Kind] = {k.name: k for k in (_Coupled(), _Product(), _Independent())}
 
 
 def _converged(history: list[float], tol: float) -> bool:
@@ -432,9 +564,16 @@ def _converged(history: list[float], tol: float) -> bool:
 
 def _run_stage(
     params: _Params, items: list[tuple], ctx: _Context, runner: _Runner, *, stage: str,
-    mode: str, n_iter: int, kind: str,
+    mode: str, n_iter: int, kind: _Kind,
 ) -> list[float]:
+    """One training stage: E-step, M-step, until converged or ``n_iter`` iterations.
+
+    The back-off decisions are fixed at the stage's first M-step after HInit's uniform pass
+    (``ctx.fixed``); from then on every M-step is exact over the same parameter set, so the
+    likelihood (Viterbi score in HInit) never decreases within the stage.
+    """
     history: list[float] = []
+    ctx.fixed.clear()
     for it in range(n_iter):
         this_mode = "uniform" if (mode == "viterbi" and it == 0) else mode
         st = runner(params, items, this_mode, f"{ctx.chain} {stage} {it + 1}")
@@ -446,9 +585,16 @@ def _run_stage(
             log.info("%s %s iteration %d: log-likelihood per frame %.6f (%d items, %d failed)",
                      ctx.chain, stage, it + 1, ll, st.n_items, len(st.failed))
         if st.failed:
-            ctx.record(stage, None, f"{len(st.failed)} items impossible under the model: skipped")
+            ctx.record(stage, None, "impossible",
+                       f"{len(st.failed)} items impossible under the model: skipped")
+        if this_mode == "uniform":
+            ctx.fixed.clear()
         _mstep_emissions(params, st, ctx, stage)
-        _mstep_transitions(params, st, ctx, stage, kind)
+        P = params.arc_p.shape[0]
+        kind.transition_mstep(params, st.arcs.reshape(P, params.topology.n_arcs), ctx, stage,
+                              this_mode == "uniform")
+        if this_mode == "uniform":
+            ctx.fixed.clear()
         if _converged(history, ctx.config.tol):
             break
     return history
@@ -504,7 +650,7 @@ def _validate(audio_list, visual_list, segments_list) -> tuple[list, list, list]
 
 def _chain_run(
     A: list, V: list, S: list, index: dict[str, int], topo: Topology, weights: tuple[float, float],
-    init: tuple[np.ndarray, ...], kind: str, ctx: _Context, runner: _Runner,
+    init: tuple[np.ndarray, ...], kind: _Kind, ctx: _Context, runner: _Runner,
     history: dict[str, list[float]],
 ) -> _Params:
     """HInit -> HRest -> HERest for one topology (the joint one, or one chain for I-HMMs)."""
@@ -512,14 +658,14 @@ def _chain_run(
     P = len(index)
     gmean_a, gvar_a, gmean_v, gvar_v = init
     Na, Nv = topo.n_audio, topo.n_visual
-    even = np.full((P, topo.n_states), 0.5)
+    arc_p, step_a, step_v = kind.initial_transitions(topo, P)
     params = _Params(
         topo.n_audio, topo.n_visual, topo.max_async, weights,
         means_a=np.broadcast_to(gmean_a, (P, Na, gmean_a.size)).copy(),
         vars_a=np.broadcast_to(np.maximum(gvar_a, ctx.floor_a), (P, Na, gvar_a.size)).copy(),
         means_v=np.broadcast_to(gmean_v, (P, Nv, gmean_v.size)).copy(),
         vars_v=np.broadcast_to(np.maximum(gvar_v, ctx.floor_v), (P, Nv, gvar_v.size)).copy(),
-        arc_p=factored_arc_probs(topo, even, even), step_a=even.copy(), step_v=even.copy(),
+        arc_p=arc_p, step_a=step_a, step_v=step_v,
     )
     min_dur = topo.min_duration
     seg_items, short = [], 0
@@ -530,8 +676,8 @@ def _chain_run(
                 continue
             seg_items.append(((u, j), a[s:e], v[s:e], (index[p],), (u, s, e)))
     if short:
-        ctx.record("init", None, f"{short} segments shorter than {min_dur} frames left out of "
-                   "isolated training")
+        ctx.record("init", None, "left-out", f"{short} segments shorter than {min_dur} frames"
+                   " left out of isolated training")
     if seg_items:
         history[f"{ctx.chain}/init"] = _run_stage(
             params, seg_items, ctx, runner, stage="init", mode="viterbi",
@@ -547,8 +693,8 @@ def _chain_run(
             continue
         utt_items.append((u, a, v, ids, (u, 0, a.shape[0])))
     if skipped:
-        ctx.record("embedded", None, f"{skipped} utterances shorter than their sentence model's "
-                   "minimum duration left out")
+        ctx.record("embedded", None, "left-out", f"{skipped} utterances shorter than their "
+                   "sentence model's minimum duration left out")
     if utt_items and cfg.n_iter_embedded > 0:
         history[f"{ctx.chain}/embedded"] = _run_stage(
             params, utt_items, ctx, runner, stage="embedded", mode="bw",
@@ -640,10 +786,11 @@ def fit_dbn(
                    gvar_a, gvar_v, records)
     for p, n in tokens.items():
         if n == 0:
-            ctx.record("setup", index[p], "no training tokens: global mean and variance, even "
-                       "step probabilities")
+            ctx.record("setup", index[p], "no-tokens", "no training tokens: global mean and "
+                       "variance, even step probabilities")
         elif n < config.min_tokens:
-            ctx.record("setup", index[p], f"only {n} training token(s) (< {config.min_tokens})")
+            ctx.record("setup", index[p], "few-tokens",
+                       f"only {n} training token(s) (< {config.min_tokens})")
 
     global _FORK_CORPUS
     own_executor = None
@@ -663,36 +810,12 @@ def fit_dbn(
                      shared=shared)
     history: dict[str, list[float]] = {}
     init = (gmean_a, gvar_a, gmean_v, gvar_v)
-    topo = config.topology
-    Na, Nv = config.n_states
-    wa, wv = config.stream_weights
-    P = len(phones)
-    nan_chain = (np.full((P, Na), np.nan), np.full((P, Nv), np.nan))
+
+    def run(topo: Topology, weights: tuple[float, float], kind: _Kind, cctx: _Context):
+        return _chain_run(A, V, S, index, topo, weights, init, kind, cctx, runner, history)
+
     try:
-        if config.kind == "ihmm":
-            chains = []
-            for chain, t, w in (("audio", Topology(Na, 1, Na), (wa, 0.0)),
-                                ("visual", Topology(1, Nv, Nv), (0.0, wv))):
-                cctx = replace(ctx, chain=chain)
-                cctx.seen = ctx.seen
-                chains.append(_chain_run(A, V, S, index, t, w, init, "phmm", cctx, runner,
-                                         history))
-            pa_chain = _chain_advance(chains[0].arc_p, chains[0].topology, axis=0)
-            pv_chain = _chain_advance(chains[1].arc_p, chains[1].topology, axis=1)
-            step_a, step_v = kron_step_probs(topo, pa_chain, pv_chain)
-            arc_p = factored_arc_probs(topo, step_a, step_v, config.trans_floor)
-            model = PhoneDBNSet(
-                config, phones, chains[0].means_a, chains[0].vars_a, chains[1].means_v,
-                chains[1].vars_v, arc_p, step_a, step_v, pa_chain, pv_chain)
-        else:
-            params = _chain_run(A, V, S, index, topo, (wa, wv), init, config.kind, ctx, runner,
-                                history)
-            nan_k = np.full((P, topo.n_states), np.nan)
-            step_a = params.step_a if config.kind == "chmm" else nan_k
-            step_v = params.step_v if config.kind == "chmm" else nan_k
-            model = PhoneDBNSet(
-                config, phones, params.means_a, params.vars_a, params.means_v, params.vars_v,
-                params.arc_p, step_a, step_v, *nan_chain)
+        model = KIND_STRATEGIES[config.kind].fit(run, ctx, len(phones))
     finally:
         if own_executor is not None:
             own_executor.shutdown()
@@ -711,23 +834,13 @@ def _chain_advance(arc_p: np.ndarray, topo: Topology, axis: int) -> np.ndarray:
 
 
 def _warn_backoff(records: list[dict[str, Any]]) -> None:
-    """One warning summarising the back-off report by kind of action."""
+    """One warning summarising the back-off report by code."""
     if not records:
         return
-    kinds = {
-        "no training tokens": "phones without tokens",
-        "training token": "phones with few tokens",
-        "unvisited": "unvisited chain states",
-        "variance backed off": "variance back-offs",
-        "tied to the factored": "P-HMM rows tied",
-        "left out": "left-out segment/utterance groups",
-        "impossible": "impossible-item groups",
-    }
     counts: dict[str, int] = {}
     for r in records:
-        for key, label in kinds.items():
-            if key in r["what"]:
-                counts[label] = counts.get(label, 0) + 1
+        label = BACKOFF_CODES[r["code"]]
+        counts[label] = counts.get(label, 0) + 1
     phones = sorted({r["phone"] for r in records if r["phone"] != "*"})
     summary = ", ".join(f"{n} {label}" for label, n in counts.items())
     msg = (f"{len(records)} back-off action(s) ({summary}) for {len(phones)} phone(s) "
