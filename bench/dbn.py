@@ -12,7 +12,9 @@ this process, ``time.process_time``, so that other jobs on a shared machine do n
 of 3 runs for talkface, of 2 for hmmlearn):
 
 * **E-step**: talkface's training E-step (``talkface.dbn.training.estep_chunk``: emission
-  tables, scaled banded forward-backward, occupancies, expected arc counts, Gaussian moments)
+  tables, the *safe* scaled banded forward-backward, i.e. checked against the log-domain
+  Viterbi bound and recomputed in the log domain where a check fails (docs/dbn.md),
+  occupancies, expected arc counts, Gaussian moments)
   over every utterance of the job, against hmmlearn's ``GaussianHMM._do_estep`` with
   ``implementation="log"`` on the same sentence models written as dense 270 x 270 joint HMMs
   (Gaussian on the concatenated features; diagonal covariances are the product of Eq. 9).
@@ -150,6 +152,30 @@ def talkface_viterbi(model: PhoneDBNSet, utts) -> float:
     return best
 
 
+def check_cost(model: PhoneDBNSet, utts) -> tuple[float, float, int]:
+    """CPU time of the forward-backward alone, checked and unchecked, and the number of
+    utterances the checks sent to the log domain."""
+    prepared = []
+    for a, v, ph, _ in utts:
+        sa = model.sentence_arrays(ph)
+        prepared.append((sa, *model.emission_tables(sa.sentence, a, v)))
+    n_flat = model.arc_p.size
+    ws = decoding.Workspace()
+    times = {}
+    fell_back = 0
+    for check in (True, False):
+        best = np.inf
+        for _ in range(REPEATS):
+            t0 = time.process_time()
+            for sa, la, lv in prepared:
+                r = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, store_gamma=False,
+                                              accumulate=True, check=check, workspace=ws)
+                fell_back += check and r.log_domain
+            best = min(best, time.process_time() - t0)
+        times[check] = best
+    return times[True], times[False], fell_back // REPEATS
+
+
 def dense_hmm(model: PhoneDBNSet, phones):
     """The sentence model as an hmmlearn GaussianHMM (free end, like talkface's free_end)."""
     from hmmlearn.hmm import GaussianHMM
@@ -271,6 +297,11 @@ def main(argv: list[str] | None = None) -> int:
     t_vit_full = talkface_viterbi(model, utts) * scale_full
     print(f"talkface E-step: {t_estep:.3f} s for {frames} frames -> {t_estep_full:.3f} s full job")
     print(f"talkface Viterbi: {t_vit_full:.3f} s full job")
+    t_safe, t_unchecked, fell_back = check_cost(model, utts)
+    extra = 100 * (t_safe / t_unchecked - 1)
+    print(f"forward-backward alone: safe {t_safe * scale_full:.3f} s, unchecked scaled "
+          f"{t_unchecked * scale_full:.3f} s full job (checks +{extra:.0f}%); {fell_back} of "
+          f"{n_utt} utterances recomputed in the log domain")
 
     n_h = args.hmmlearn_utterances or (2 if args.quick else 6)
     subset = utts[:n_h]

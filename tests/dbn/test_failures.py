@@ -7,7 +7,7 @@ import pytest
 from oracles import random_model
 
 from talkface.dbn import DBNConfig
-from talkface.errors import ParameterError
+from talkface.errors import DataError, ParameterError
 
 
 @pytest.fixture
@@ -78,3 +78,10 @@ def test_visual_mean_path_follows_the_decoded_states(model, rng):
     for t in (0, audio.shape[0] // 2, audio.shape[0] - 1):
         expect = model.visual_means(phones[dec.phone_index[t]])[dec.visual_state[t]]
         np.testing.assert_array_equal(path[t], expect)
+
+
+def test_causal_decoding_of_an_impossible_utterance_raises_not_minus_inf(model, rng):
+    """With a zero exit probability no path ends: the causal decoder says so."""
+    model.arc_p[:, -1] = 0.0
+    with pytest.raises(DataError, match="probability zero"):
+        model.decode_causal(rng.normal(size=(20, 2)), ["sil", "a"])

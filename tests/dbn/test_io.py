@@ -69,3 +69,17 @@ def test_other_version_or_kind_is_refused(tmp_path, rng):
     save_artifact(tmp_path / "c.npz", kind="dbn-model", version=1, arrays=arrays, meta=meta_bad)
     with pytest.raises(ModelFormatError, match="metadata"):
         load_model(tmp_path / "c.npz")
+
+
+def test_sentence_arrays_follow_changes_of_the_transitions(rng):
+    model = random_model("chmm", ("a", "b"), (3, 3), 1, rng=rng)
+    phones = ["a", "b", "a"]
+    before = model.sentence_arrays(phones)
+    np.testing.assert_array_equal(before.flat, model.arc_p.reshape(-1))
+    model.arc_p[0, 0] *= 0.5  # edited in place
+    model.arc_p[0, 1] += model.arc_p[0, 0]
+    after = model.sentence_arrays(phones)
+    np.testing.assert_array_equal(after.flat, model.arc_p.reshape(-1))
+    model.arc_p = model.arc_p.copy() * 1.0  # rebound (same values): still consistent
+    model.arc_p[1, 0] = 0.25
+    np.testing.assert_array_equal(model.sentence_arrays(phones).flat, model.arc_p.reshape(-1))

@@ -142,6 +142,31 @@ def test_recovers_the_exit_probabilities_of_sampled_data():
     np.testing.assert_allclose(model.arc_p[:, exit_arc], target, atol=0.05)
 
 
+def test_phmm_asynchronous_arcs_start_like_the_chmm_ones(corpus, monkeypatch):
+    """HInit's uniform split counts diagonal arcs only; the P-HMM's rows after that pass are
+    the C-HMM estimate of the same counts, so no asynchronous arc starts at the floor."""
+    _, (A, V, S, _) = corpus
+    after_uniform = {}
+    for kind in ("phmm", "chmm"):
+        strategy = training_mod.KIND_STRATEGIES[kind]
+        original = strategy.transition_mstep
+
+        def capturing(params, counts, ctx, stage, uniform, kind=kind, original=original):
+            original(params, counts, ctx, stage, uniform)
+            if uniform:
+                after_uniform[kind] = params.arc_p.copy()
+
+        monkeypatch.setattr(strategy, "transition_mstep", capturing)
+        fit_dbn(A, V, S, DBNConfig(kind=kind, n_iter_init=1, n_iter_isolated=0,
+                                   n_iter_embedded=0))
+    topo = DBNConfig().topology
+    steps = topo.arc_steps
+    asynchronous = steps[:, 0] != steps[:, 1]
+    assert asynchronous.any()
+    assert after_uniform["phmm"][:, asynchronous].min() > 0.05
+    np.testing.assert_allclose(after_uniform["phmm"], after_uniform["chmm"], rtol=1e-12)
+
+
 def test_ihmm_transitions_are_the_restricted_kronecker_product(corpus):
     _, (A, V, S, _) = corpus
     cfg = DBNConfig(kind="ihmm", n_iter_init=2, n_iter_isolated=3, n_iter_embedded=2)

@@ -96,3 +96,25 @@ def test_free_arc_probs_rows_sum_to_one(rng):
     topo = Topology(4, 4, 2)
     arc = free_arc_probs(topo, rng.uniform(0, 3, size=(3, topo.n_arcs)), 1e-5)
     np.testing.assert_allclose(_row_sums(topo, arc), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize(("n", "k"), [((3, 3), 1), ((4, 4), 2)])
+def test_factored_rows_hold_every_arc_at_the_floor(rng, n, k):
+    """Tiny chain factors would put a product arc at ~1e-8; the floor holds per arc."""
+    topo = Topology(*n, k)
+    floor = 1e-5
+    pa = rng.choice([1e-4, 0.5, 1 - 1e-4], size=(3, topo.n_states))
+    pv = rng.choice([1e-4, 0.5, 1 - 1e-4], size=(3, topo.n_states))
+    raw = factored_arc_probs(topo, pa, pv)
+    arc = factored_arc_probs(topo, pa, pv, floor)
+    assert raw.min() < 0.1 * floor
+    assert arc.min() >= floor * (1 - 1e-12)
+    np.testing.assert_allclose(_row_sums(topo, arc), 1.0, atol=1e-12)
+    # Arcs above the floor keep their proportions (the KKT form max(floor, a / mu)).
+    src = topo.arcs[:, 0]
+    for p in range(3):
+        for j in range(topo.n_states):
+            sel = (src == j) & (arc[p] > floor * (1 + 1e-9))
+            if sel.sum() >= 2:
+                r = arc[p, sel] / raw[p, sel]
+                np.testing.assert_allclose(r, r[0], rtol=1e-9)
