@@ -264,3 +264,31 @@ def test_markers_the_face_rig_does_not_know(tmp_path, model_dir, held_out):
         assert r.returncode == 1 and why in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1 and name in r.stderr
         assert not (tmp_path / f"{name}.mp4").exists()
+
+
+def test_phone_source_order_and_other_phone_sets(tmp_path, monkeypatch):
+    """Where animate's phones come from, with a model whose phone set is not the maps'."""
+    from types import SimpleNamespace
+
+    import talkface.app.animate as animate
+    from talkface.errors import ParameterError
+
+    y, sr = np.zeros(16000), 16000
+    lpcc = np.zeros((120, 15))
+    loop = [("aa", 0, 120)]
+    monkeypatch.setattr(animate, "recognise", lambda model, lpcc: loop)
+    other = SimpleNamespace(phones=["aa", "b", "sil"])  # not German SAMPA: no shipped map fits
+    kw = dict(audio_path=tmp_path / "x.wav")
+    # auto: English speech, but pocketsphinx's phones cannot be put onto this set -> the loop
+    assert animate.phone_source(other, y, sr, lpcc, **kw) == (loop, "recognised", "")
+    with pytest.raises(ParameterError, match="--phones loop"):
+        animate.phone_source(other, y, sr, lpcc, phones="pocketsphinx", **kw)
+    with pytest.raises(ParameterError, match="not both"):
+        animate.phone_source(other, y, sr, lpcc, labels_path=tmp_path / "l.lab", text="a", **kw)
+    with pytest.raises(ParameterError, match="expected one of"):
+        animate.phone_source(other, y, sr, lpcc, phones="htk", **kw)
+    # a label file beside the audio wins over recognition, and --recognize skips it
+    (tmp_path / "x.lab").write_text("0 5000000 b\n5000000 10000000 aa\n")
+    segs, source, used = animate.phone_source(other, y, sr, lpcc, **kw)
+    assert source == str(tmp_path / "x.lab") and [p for p, _, _ in segs] == ["b", "aa"]
+    assert animate.phone_source(other, y, sr, lpcc, recognize=True, **kw)[1] == "recognised"
