@@ -188,8 +188,8 @@ def fill_gaps(
     if T < config.min_frames:
         raise DataError(source, f"only {T} marker frames (need at least {config.min_frames})")
     miss = _missing(x)
-    for m in np.flatnonzero(miss.all(axis=0)):
-        raise DataError(source, f"marker {labels[m]!r} is missing in every frame")
+    for never in np.flatnonzero(miss.all(axis=0)):
+        raise DataError(source, f"marker {labels[never]!r} is missing in every frame")
     out = np.where(miss[:, :, None], np.nan, x)
     t = np.arange(T, dtype=np.float64)
     gaps: dict[int, list[tuple[int, int, str]]] = {m: [] for m in range(M)}
@@ -205,7 +205,7 @@ def fill_gaps(
                 gaps[m].append((s, n, "pca"))
     # long and edge gaps, after the splines so that spline-filled frames can serve as
     # predictors; a gap that no other marker saw throughout falls back to the track itself
-    avail = np.isfinite(out).all(axis=2)
+    avail = np.asarray(np.isfinite(out).all(axis=2))
     for m in range(M):
         for i, (s0, n, method) in enumerate(gaps[m]):
             if method != "pca":
@@ -217,9 +217,9 @@ def fill_gaps(
                 gaps[m][i] = (s0, n, "interp")
             else:
                 out[frames, m] = fill
-    left = ~np.isfinite(out).all(axis=2)
-    for m in np.flatnonzero(left.any(axis=0)):
-        ok = ~left[:, m]
-        out[left[:, m], m] = _spline(t[ok], out[ok, m], t[left[:, m]])
+    left = np.asarray(~np.isfinite(out).all(axis=2))
+    for k in np.flatnonzero(left.any(axis=0)):
+        ok = ~left[:, k]
+        out[left[:, k], k] = _spline(t[ok], out[ok, k], t[left[:, k]])
     report = {labels[m]: MarkerFill(int(miss[:, m].sum()), tuple(gaps[m])) for m in range(M)}
     return out, report

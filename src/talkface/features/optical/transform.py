@@ -170,7 +170,7 @@ class OpticalTransform:
         _require(0 < fraction <= 1, "fraction", "in (0, 1]", fraction)
         ev = self.explained_variance_
         cum = np.cumsum(ev) / ev.sum() if ev.sum() > 0 else np.ones_like(ev)
-        return int(min(np.searchsorted(cum, fraction - 1e-12) + 1, len(ev)))
+        return min(int(np.searchsorted(cum, fraction - 1e-12)) + 1, len(ev))
 
     # -- applying ------------------------------------------------------------------------------
 

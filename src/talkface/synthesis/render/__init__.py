@@ -50,12 +50,12 @@ from talkface.synthesis.render.colours import (
     edge_fade,
     vertex_colours,
 )
-from talkface.synthesis.render.media import probe_media, write_mp4
+from talkface.synthesis.render.media import DEFAULT_FPS, probe_media, write_mp4
 from talkface.synthesis.render.renderer import DEFAULT_SIZE, Renderer, render_png
 from talkface.synthesis.render.video import (
-    DEFAULT_FPS,
     MARKER_RATE,
     NORMALS_BLOCK,
+    FrameSource,
     frame_source,
     render_video,
     video_frame_indices,
@@ -67,6 +67,7 @@ __all__ = [
     "DEFAULT_SIZE",
     "EDGE_FADE_MM",
     "EYE_PART",
+    "FrameSource",
     "FOV_DEG",
     "INSIDE",
     "IRIS",

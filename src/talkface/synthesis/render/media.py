@@ -7,6 +7,7 @@ import subprocess
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import IO, Any, cast
 
 import numpy as np
 
@@ -79,18 +80,19 @@ def _pipe_frames(cmd: list[str], first: np.ndarray, rest: Iterator[np.ndarray],
                  shape: tuple[int, int]) -> None:
     """Run ffmpeg with raw frames on stdin; a failure raises with ffmpeg's own message."""
     with tempfile.TemporaryFile() as err:
-        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=err)
+        proc: subprocess.Popen[bytes] = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=err)
+        stdin = cast(IO[bytes], proc.stdin)  # a pipe: stdin=PIPE
         try:
-            proc.stdin.write(first.tobytes())
+            stdin.write(first.tobytes())
             for frame in rest:
                 frame = np.asarray(frame)
                 if frame.shape[:2] != shape:
                     raise ParameterError(f"frames: all frames must be {shape}, got {frame.shape}")
-                proc.stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).tobytes())
+                stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).tobytes())
         except BrokenPipeError:
             pass  # ffmpeg died; its exit status and message are reported below
         finally:
-            proc.stdin.close()
+            stdin.close()
             code = proc.wait()
         if code != 0:
             err.seek(0)
@@ -98,7 +100,8 @@ def _pipe_frames(cmd: list[str], first: np.ndarray, rest: Iterator[np.ndarray],
             raise TalkfaceError(f"ffmpeg failed ({code}): {msg[-1] if msg else 'no message'}")
 
 
-def _speech_duration(audio, audio_samples, audio_rate) -> float | None:
+def _speech_duration(audio: str | Path | None, audio_samples: np.ndarray | None,
+                     audio_rate: int | None) -> float | None:
     if audio_samples is not None:
         if not audio_rate:
             raise ParameterError("audio_rate: required with audio_samples")
@@ -117,7 +120,7 @@ _STREAM = re.compile(r"Stream #\d+:\d+.*?: (Video|Audio): (\w+)")
 _DURATION = re.compile(r"Duration: (\d+):(\d+):(\d+\.\d+)")
 
 
-def probe_media(path: str | Path) -> dict:
+def probe_media(path: str | Path) -> dict[str, Any]:
     """Streams and durations of a media file, from ``ffmpeg -i`` and a decode pass.
 
     Returns

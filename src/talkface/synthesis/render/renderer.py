@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -80,7 +81,10 @@ class Renderer:
         self.fade = edge_fade(neutral, self.faces, part, edge_fade_mm)
         self._baked = vertex_colours(neutral, part)
         self.view, self.proj = camera_matrices(neutral[part <= 1], width, height)
-        self._ctx = None
+        # moderngl objects: its stubs type uniforms as a union of four kinds, so Any here
+        self._ctx: Any = None
+        self._prog: Any = None
+        self._pvao: Any = None
         self.backend = "matplotlib"
         if backend in ("auto", "egl"):
             try:
@@ -94,7 +98,8 @@ class Renderer:
     def _init_gl(self, samples: int) -> None:
         import moderngl
 
-        ctx = moderngl.create_standalone_context(backend="egl")
+        # the stubs declare **settings as dict values; backend is a str (moderngl docs)
+        ctx: Any = moderngl.create_standalone_context(backend="egl")  # type: ignore[arg-type]
         self._ctx = ctx
         self._prog = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
         self._prog["mvp"].write((self.proj @ self.view).T.astype("f4").tobytes())
@@ -137,7 +142,7 @@ class Renderer:
     def __enter__(self) -> Renderer:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def render(self, vertices: np.ndarray, normals: np.ndarray | None = None,
@@ -199,8 +204,10 @@ class Renderer:
         self._pvao.render(moderngl.POINTS)
 
 
-def _render_matplotlib(vertices, normals, faces, view, proj, width, height, points=None,
-                       colours=None, fade=None):
+def _render_matplotlib(vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray,
+                       view: np.ndarray, proj: np.ndarray, width: int, height: int,
+                       points: np.ndarray | None = None, colours: np.ndarray | None = None,
+                       fade: np.ndarray | None = None) -> np.ndarray:
     """Fallback: project with the same camera and draw Gouraud-shaded triangles, far to near."""
     import matplotlib
 
@@ -246,7 +253,7 @@ def _render_matplotlib(vertices, normals, faces, view, proj, width, height, poin
     return np.asarray(canvas.buffer_rgba())[:, :, :3].copy()
 
 
-def _listed(rgb: np.ndarray):
+def _listed(rgb: np.ndarray) -> Any:
     from matplotlib.colors import ListedColormap
 
     return ListedColormap(rgb)

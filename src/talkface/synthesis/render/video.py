@@ -6,6 +6,7 @@ import logging
 import math
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -19,6 +20,15 @@ log = logging.getLogger(__name__)
 MARKER_RATE = 120.0
 #: video frames whose vertex normals are computed together
 NORMALS_BLOCK = 64
+
+
+class FrameSource(Protocol):
+    """Frames (T, V, 3) fetched by index arrays, computed on demand: ``len(source)`` = T,
+    ``source[index_array]`` -> (n, V, 3)."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: np.ndarray) -> np.ndarray: ...
 
 
 def video_frame_indices(n_samples: int, rate: float = MARKER_RATE,
@@ -40,7 +50,7 @@ def video_frame_indices(n_samples: int, rate: float = MARKER_RATE,
 
 def render_video(
     path: str | Path,
-    vertices: np.ndarray,
+    vertices: np.ndarray | FrameSource,
     faces: np.ndarray,
     *,
     audio: str | Path | None = None,
@@ -50,7 +60,7 @@ def render_video(
     fps: float = DEFAULT_FPS,
     size: int = DEFAULT_SIZE,
     neutral: np.ndarray | None = None,
-    compare: np.ndarray | None = None,
+    compare: np.ndarray | FrameSource | None = None,
     points: np.ndarray | None = None,
     compare_points: np.ndarray | None = None,
     duration: float | None = None,
@@ -121,7 +131,8 @@ def render_video(
     return Path(path)
 
 
-def frame_source(frames, name: str = "vertices"):
+def frame_source(frames: np.ndarray | FrameSource,
+                 name: str = "vertices") -> np.ndarray | FrameSource:
     """An array (T, V, 3), or a lazy source of frames: anything with ``len()`` whose
     ``source[index_array]`` returns those frames as (n, V, 3) (e.g. a deformation computed on
     demand, so that long speech never holds every frame in memory)."""
