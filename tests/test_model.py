@@ -62,9 +62,13 @@ def test_smoothing_is_a_post_filter_of_the_displacements(trained):
     from talkface.signal import lowpass
 
     model, test = trained
-    raw = synthesize(model, test.lpcc, test.lsp, test.phones)
-    smooth = synthesize(model, test.lpcc, test.lsp, test.phones, smooth_hz=12.0)
+    raw = synthesize(model, test.lpcc, test.lsp, test.phones, bound=False)
+    smooth = synthesize(model, test.lpcc, test.lsp, test.phones, smooth_hz=12.0, bound=False)
     np.testing.assert_allclose(smooth.vdisp, lowpass(raw.vdisp, 12.0))
+    # the bound acts after the smoothing, on what the user gets
+    np.testing.assert_array_equal(model.plausibility.bound_vrpc(raw.vrpc), raw.vrpc)
+    bounded = synthesize(model, test.lpcc, test.lsp, test.phones, smooth_hz=12.0)
+    np.testing.assert_array_equal(bounded.vdisp, model.plausibility.enforce(smooth.vdisp)[0])
     np.testing.assert_allclose(smooth.markers, model.neutral[None] + smooth.vdisp.reshape(
         raw.markers.shape))
     np.testing.assert_array_equal(smooth.vrpc, raw.vrpc)
@@ -76,7 +80,8 @@ def test_smoothing_is_a_post_filter_of_the_displacements(trained):
 def test_mlpg_needs_delta_model(trained):
     model, test = trained
     plain = TalkingFaceModel(model.dbn, model.transform, model.baseline, model.labels,
-                             model.neutral, visual_deltas=False)
+                             model.neutral, visual_deltas=False,
+                             plausibility=model.plausibility)
     with pytest.raises(ParameterError, match="visual deltas"):
         synthesize(plain, test.lpcc, test.lsp, test.phones, trajectory="mlpg")
 

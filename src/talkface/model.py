@@ -4,11 +4,14 @@
 and neutral face, what was trained on, the SHA-256 of each component) and the components as
 talkface artefacts (npz + versioned JSON header, no pickle): ``dbn.npz`` (the phone DBN set),
 ``optical.npz`` (W_lms and the PCA of its residual) and ``baseline.npz`` (the per-phone
-regression). ``model.json`` also carries the phone bigram counts of the training labels
+regression) and ``plausibility.npz`` (the bound on synthesised faces fitted on the training
+frames, :mod:`talkface.synthesis.plausibility`). ``model.json`` also carries the phone bigram counts of the training labels
 (``phone_bigram``), which the phone recogniser uses when speech comes without labels (models
 written before it was added load without one and recognise with a uniform phone loop).
 Loading checks every version and checksum: a changed byte in any file, or a component
-swapped in from another model, is a :class:`ModelFormatError`.
+swapped in from another model, is a :class:`ModelFormatError`. Format version 2 added the
+plausibility bound; a version-1 model is refused with a message to retrain it (the bound is
+fitted on the training frames, which a model file does not hold).
 
 Public API
 ----------
@@ -39,11 +42,12 @@ from talkface.features.optical import OpticalTransform
 from talkface.signal import lowpass
 from talkface.synthesis import inversion
 from talkface.synthesis.baseline import PhoneRegression
+from talkface.synthesis.plausibility import BoundReport, PlausibilityBound
 
 log = logging.getLogger(__name__)
 
 MODEL_FORMAT = "talkface-model"
-MODEL_VERSION = 1
+MODEL_VERSION = 2
 METHODS = ("ihmm", "chmm", "phmm", "baseline", "baseline-aligned", "lsp-map")
 TRAJECTORIES = ("spline", "posterior", "mlpg")
 
@@ -60,6 +64,7 @@ class TalkingFaceModel:
     visual_deltas: bool = False
     meta: dict[str, Any] = field(default_factory=dict)
     bigram: PhoneBigram | None = None
+    plausibility: PlausibilityBound | None = None
 
     @property
     def phones(self) -> tuple[str, ...]:
@@ -75,13 +80,16 @@ class TalkingFaceModel:
             self.dbn.save(tmp / "dbn.npz")
             self.transform.save(tmp / "optical.npz")
             self.baseline.save(tmp / "baseline.npz")
+            components = ["dbn.npz", "optical.npz", "baseline.npz"]
+            if self.plausibility is not None:
+                self.plausibility.save(tmp / "plausibility.npz")
+                components.append("plausibility.npz")
             doc = {
                 "format": MODEL_FORMAT, "version": MODEL_VERSION, "talkface_version": __version__,
                 "labels": list(self.labels), "neutral_mm": np.asarray(self.neutral).tolist(),
                 "visual_deltas": bool(self.visual_deltas), "meta": self.meta,
                 "phone_bigram": None if self.bigram is None else self.bigram.to_dict(),
-                "sha256": {n: _sha256(tmp / n) for n in ("dbn.npz", "optical.npz",
-                                                        "baseline.npz")},
+                "sha256": {n: _sha256(tmp / n) for n in components},
             }
             (tmp / "model.json").write_text(json.dumps(doc, indent=1), encoding="utf-8")
             if path.exists():
@@ -110,6 +118,10 @@ class TalkingFaceModel:
             raise ModelFormatError(doc_path, f"unreadable ({exc})") from None
         if doc.get("format") != MODEL_FORMAT:
             raise ModelFormatError(doc_path, "not a talkface model")
+        if doc.get("version") == 1:
+            raise ModelFormatError(doc_path, "model format version 1 has no plausibility bound "
+                                             "on the synthesised face (added in version 2); "
+                                             "retrain the model with this talkface")
         if doc.get("version") != MODEL_VERSION:
             raise ModelFormatError(doc_path, f"model format version {doc.get('version')} is not "
                                              f"supported (this talkface reads {MODEL_VERSION}); "
@@ -123,9 +135,13 @@ class TalkingFaceModel:
         dbn = load_model(path / "dbn.npz")
         transform = OpticalTransform.load(path / "optical.npz")
         baseline = PhoneRegression.load(path / "baseline.npz")
+        if "plausibility.npz" not in doc.get("sha256", {}):
+            raise ModelFormatError(path / "plausibility.npz", "component missing")
+        bound = PlausibilityBound.load(path / "plausibility.npz")
         neutral = np.asarray(doc["neutral_mm"], dtype=np.float64)
         labels = list(doc["labels"])
-        if neutral.shape != (len(labels), 3) or transform.components_.shape[1] != 3 * len(labels):
+        if (neutral.shape != (len(labels), 3) or transform.components_.shape[1] != 3 * len(labels)
+                or bound.dim != 3 * len(labels)):
             raise ModelFormatError(path, "marker labels, neutral face and transform disagree")
         bigram = None
         if doc.get("phone_bigram") is not None:
@@ -136,7 +152,7 @@ class TalkingFaceModel:
             if set(bigram.phones) != set(dbn.phones):
                 raise ModelFormatError(doc_path, "phone_bigram: not the DBN set's phones")
         return cls(dbn, transform, baseline, labels, neutral, bool(doc["visual_deltas"]),
-                   dict(doc.get("meta", {})), bigram)
+                   dict(doc.get("meta", {})), bigram, bound)
 
 
 def _sha256(p: Path) -> str:
@@ -199,13 +215,15 @@ def train_model(
         dbn = fit_dbn([f.lpcc for f in features], visual, segs, config, phone_set=phone_set,
                       n_jobs=n_jobs, executor=executor, progress=progress)
     baseline = PhoneRegression(ridge=ridge).fit(lsp, vdisp, segs)
+    bound = PlausibilityBound().fit(vdisp, [transform.transform(a, v)
+                                            for a, v in zip(lsp, vdisp, strict=True)])
     meta = {"training_utterances": [f.id for f in features],
             "n_frames": int(sum(f.n_frames for f in features)),
             "lms_seconds": lms_seconds, "n_components": transform.n_components,
             "explained_variance_lms": transform.explained_variance_lms}
     bigram = PhoneBigram.from_sequences(dbn.phones, [[p for p, _, _ in s] for s in segs])
     return TalkingFaceModel(dbn, transform, baseline, labels, np.asarray(neutral), visual_deltas,
-                            meta, bigram)
+                            meta, bigram, bound)
 
 
 @dataclass
@@ -218,12 +236,15 @@ class SynthesisResult:
     markers : ndarray of shape (T, M, 3) (mm, the model's neutral head frame)
     vrpc : ndarray of shape (T, K) or None (baselines)
     decode : DecodeResult or None
+    bound : BoundReport or None
+        What the plausibility bound did (None when it was not applied).
     """
 
     vdisp: np.ndarray
     markers: np.ndarray
     vrpc: np.ndarray | None
     decode: Any = None
+    bound: BoundReport | None = None
 
 
 def synthesize(
@@ -238,6 +259,7 @@ def synthesize(
     decoder: str = "viterbi",
     spline: str = "natural",
     smooth_hz: float | None = None,
+    bound: bool = True,
 ) -> SynthesisResult:
     """Speech features to marker trajectories.
 
@@ -258,25 +280,41 @@ def synthesize(
     smooth_hz : float, optional
         Low-pass the displacements at this cut-off (zero phase; beyond the paper, see
         :func:`talkface.signal.lowpass`). None (default) is the paper's output.
+    bound : bool
+        Apply the model's plausibility bound (default; :mod:`talkface.synthesis.plausibility`):
+        the DBN's V_rpc trajectory is held inside the training radius before Eq. 2, and the
+        final displacements (after smoothing) inside the space of training faces, whatever
+        the audio. False gives the unbounded output (for studying the bound itself).
     """
+    plaus = model.plausibility if bound else None
+    if bound and plaus is None:
+        raise ParameterError("this model has no plausibility bound; train it with train_model "
+                             "or pass bound=False")
     res = _synthesize(model, lpcc, lsp, phones, method=method, trajectory=trajectory,
-                      segments=segments, decoder=decoder, spline=spline)
-    if smooth_hz is None:
+                      segments=segments, decoder=decoder, spline=spline, plaus=plaus)
+    if smooth_hz is None and plaus is None:
         return res
-    vdisp = lowpass(res.vdisp, smooth_hz)
+    vdisp = res.vdisp if smooth_hz is None else lowpass(res.vdisp, smooth_hz)
+    report = None
+    if plaus is not None:
+        vdisp, report = plaus.enforce(vdisp)
+        if report.touched:
+            log.info("plausibility bound: %d of %d frames pulled towards the training faces, "
+                     "%d slowed (largest distance %.2f radii)", report.pulled, report.n_frames,
+                     report.rate_limited, report.max_distance)
     M = len(model.labels)
     return SynthesisResult(vdisp, model.neutral[None] + vdisp.reshape(len(vdisp), M, 3),
-                           res.vrpc, res.decode)
+                           res.vrpc, res.decode, report)
 
 
 def _synthesize(model, lpcc, lsp, phones, *, method, trajectory, segments, decoder,
-                spline) -> SynthesisResult:
+                spline, plaus=None) -> SynthesisResult:
     T = len(lpcc)
     if len(lsp) != T:
         raise ParameterError(f"lpcc has {T} frames, lsp {len(lsp)}")
     if method == "lsp-map":
         vrpc = np.zeros((T, model.transform.n_components))
-        return _result(model, lsp, vrpc, None)
+        return _result(model, lsp, vrpc, None, plaus)
     if method in ("baseline", "baseline-aligned"):
         if method == "baseline-aligned" or segments is None:
             if phones is None:
@@ -298,10 +336,10 @@ def _synthesize(model, lpcc, lsp, phones, *, method, trajectory, segments, decod
         pid = dbn.phone_ids(phones)[dec.phone_index]
         state_means = dbn.means_v[pid, dec.visual_state][:, :K]
         vrpc = inversion.midpoint_spline(dec, state_means, kind=spline)
-        return _result(model, lsp, vrpc, dec)
+        return _result(model, lsp, vrpc, dec, plaus)
     post = dbn.posteriors(lpcc, phones)
     if trajectory == "posterior":
-        return _result(model, lsp, post.visual_mean_trajectory()[:, :K], None)
+        return _result(model, lsp, post.visual_mean_trajectory()[:, :K], None, plaus)
     if trajectory == "mlpg":
         if not model.visual_deltas:
             raise ParameterError("MLPG needs a model trained with visual deltas "
@@ -309,11 +347,14 @@ def _synthesize(model, lpcc, lsp, phones, *, method, trajectory, segments, decod
         pid = dbn.phone_ids(phones)[post.phone_index]
         state_vars = dbn.vars_v[pid, post.visual_state]
         mean, prec = inversion.posterior_stats(post.gamma, post.visual_means, state_vars)
-        return _result(model, lsp, inversion.mlpg(mean, prec), None)
+        return _result(model, lsp, inversion.mlpg(mean, prec), None, plaus)
     raise ParameterError(f"trajectory must be one of {', '.join(TRAJECTORIES)}; "
                          f"got {trajectory!r}")
 
 
-def _result(model: TalkingFaceModel, lsp: np.ndarray, vrpc: np.ndarray, dec) -> SynthesisResult:
+def _result(model: TalkingFaceModel, lsp: np.ndarray, vrpc: np.ndarray, dec,
+            plaus: PlausibilityBound | None = None) -> SynthesisResult:
+    if plaus is not None:
+        vrpc = plaus.bound_vrpc(vrpc)
     vdisp, markers = inversion.markers_from_vrpc(model.transform, lsp, vrpc, model.neutral)
     return SynthesisResult(vdisp, markers, vrpc, dec)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 
@@ -251,7 +253,7 @@ def pleated_cone(k=5, h=1.0, nr=15, nt=120, radius=1.5):
     return v, np.array(f), keys
 
 
-def test_an_ill_conditioned_geodesic_system_raises_instead_of_blowing_up():
+def test_an_ill_conditioned_geodesic_system_is_damped_or_refused_never_blown_up(caplog):
     from scipy.optimize import brentq
 
     v, f, keys = pleated_cone()
@@ -270,7 +272,16 @@ def test_an_ill_conditioned_geodesic_system_raises_instead_of_blowing_up():
     tau_bad = brentq(det, taus[cross[0]], taus[cross[0] + 1])
     moved = (v0 + [0.2, 0.1, 0.0])[None]
     with pytest.raises(ParameterError, match="ill-conditioned in frame 0.*not positive"):
-        deform(v, v0, moved, tau=tau_bad, kernel="geodesic", distances=dist)
+        deform(v, v0, moved, tau=tau_bad, kernel="geodesic", distances=dist, regularization=0.0)
+    # the default regularisation never refuses: the bad frame is solved damped, with a notice,
+    # and the surface moves no further than the damped solve allows (not 512 mm)
+    with caplog.at_level(logging.WARNING, logger="talkface.synthesis.deform"):
+        auto = deform(v, v0, moved, tau=tau_bad, kernel="geodesic", distances=dist)[0]
+    assert "ill-conditioned in 1 of 1 frames" in caplog.text
+    damped = deform(v, v0, moved, tau=tau_bad, kernel="geodesic", distances=dist,
+                    regularization=1e-2)[0]
+    np.testing.assert_array_equal(auto, damped)
+    assert np.abs(auto - v).max() < 1.0
     # with narrow kernels the same keys deform the surface sensibly
     out = deform(v, v0, moved, tau=0.05, kernel="geodesic", distances=dist)[0]
     assert np.abs(out - v).max() <= 0.2237 + 1e-9

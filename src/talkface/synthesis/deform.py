@@ -55,6 +55,10 @@ DEFAULT_TAU = 0.5
 #: opposite sign blow vertices 150 mm out, 1e-2 keeps every vertex within the key points' own
 #: range of motion. The Euclidean system is well conditioned for distinct key points.
 DEFAULT_REGULARIZATION = {"paper": 1e-2, "euclidean": 0.0, "geodesic": 0.0}
+#: With the default regularisation, frames whose exact system is ill-conditioned are solved
+#: damped with this lambda instead (a notice is logged): a user cannot act on the condition
+#: number of Eq. 4, so the face is never refused for it.
+AUTO_REGULARIZATION = 1e-2
 #: A solved system whose relative residual exceeds this is reported as ill-conditioned.
 RESIDUAL_TOLERANCE = 1e-8
 #: The radial kernels' (Euclidean, geodesic) exact systems must be better conditioned than
@@ -143,9 +147,50 @@ def rbf_sigma_squared(keys: np.ndarray, tau: float = DEFAULT_TAU, *,
     return nearest / (-2.0 * np.log(tau))
 
 
+def _solve_damped(phi: np.ndarray, rhs: np.ndarray, regularization: float) -> np.ndarray:
+    pt = np.swapaxes(phi, -1, -2)
+    a = pt @ phi
+    a += regularization * np.eye(phi.shape[-1])
+    return np.linalg.solve(a, pt @ rhs)
+
+
+def _solve_auto(phi: np.ndarray, rhs: np.ndarray, kernel: str) -> np.ndarray:
+    """The exact solve where it is well conditioned, damped where not (with a notice)."""
+    lead = phi.shape[:-2]
+    flat_phi = phi.reshape(-1, *phi.shape[-2:])
+    flat_rhs = rhs.reshape(-1, *rhs.shape[-2:])
+    cond = np.linalg.cond(flat_phi) if kernel != "paper" else np.zeros(len(flat_phi))
+    bad = ~(cond <= CONDITION_LIMIT)
+    w = np.empty(flat_rhs.shape[:-2] + (flat_phi.shape[-1], flat_rhs.shape[-1]))
+    good = np.flatnonzero(~bad)
+    if good.size:
+        with np.errstate(all="ignore"):
+            try:
+                w[good] = np.linalg.solve(flat_phi[good], flat_rhs[good])
+            except np.linalg.LinAlgError:
+                bad[:] = True
+        if not bad.all():
+            resid = np.abs(flat_phi[good] @ w[good] - flat_rhs[good]).max(axis=(-2, -1))
+            scale = np.abs(flat_rhs[good]).max(axis=(-2, -1)) + 1e-12
+            bad[good[~(resid <= RESIDUAL_TOLERANCE * scale + 1e-12)]] = True
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        w[idx] = _solve_damped(flat_phi[idx], flat_rhs[idx], AUTO_REGULARIZATION)
+        log.warning("the face deformation (Eq. 4) was ill-conditioned in %d of %d frames; "
+                    "solved them regularised (lambda = %g)", idx.size, len(bad),
+                    AUTO_REGULARIZATION)
+    return w.reshape(*lead, *w.shape[-2:])
+
+
 def _solve(phi: np.ndarray, rhs: np.ndarray, regularization: float,
-           kernel: str = "paper") -> np.ndarray:
-    """Batched solve of phi @ w = rhs, (..., M, M) and (..., M, R) -> (..., M, R)."""
+           kernel: str = "paper", auto: bool = False) -> np.ndarray:
+    """Batched solve of phi @ w = rhs, (..., M, M) and (..., M, R) -> (..., M, R).
+
+    ``auto``: an exact solve (regularization 0) that falls back to ``AUTO_REGULARIZATION``
+    in the frames where it is ill-conditioned instead of raising.
+    """
+    if regularization == 0 and auto:
+        return _solve_auto(phi, rhs, kernel)
     if regularization > 0:
         # damped least squares: min ||phi w - rhs||^2 + lambda ||w||^2
         pt = np.swapaxes(phi, -1, -2)
@@ -201,8 +246,9 @@ def rbf_weights(
         Per-dimension Gaussians (Eq. 3 as printed), Gaussians of the 3-D distance, or of the
         distance along the mesh's surface.
     regularization : float >= 0, optional
-        Defaults to ``DEFAULT_REGULARIZATION[kernel]``. 0 solves Eq. 4 exactly and raises
-        on a singular system; lambda > 0 solves
+        Defaults to ``DEFAULT_REGULARIZATION[kernel]``; with the default, frames whose exact
+        system is ill-conditioned are solved with ``AUTO_REGULARIZATION`` (logged). An
+        explicit 0 solves Eq. 4 exactly and raises on a singular system; lambda > 0 solves
         ``(Phi^T Phi + lambda I) w = Phi^T d`` (Phi has a unit diagonal, so lambda is relative):
         a key point's displacement is then matched to within about lambda times the weights,
         and key points whose rows coincide share the mean of their displacements.
@@ -222,6 +268,7 @@ def rbf_weights(
         raise ParameterError(f"kernel: expected 'paper', 'euclidean' or 'geodesic', got "
                              f"{kernel!r}")
     surface = _surface(kernel, distances, len(keys_neutral))
+    auto = regularization is None
     if regularization is None:
         regularization = DEFAULT_REGULARIZATION[kernel]
     if regularization < 0:
@@ -233,11 +280,12 @@ def rbf_weights(
         d2 = np.moveaxis(diff**2, -1, 0)  # (3, M, M)
         # column m of Phi^k carries sigma_m(t)
         phi = np.exp(-d2[None] * s[:, None, None, :])  # (T, 3, M, M)
-        w = _solve(phi, np.swapaxes(rhs, 1, 2)[..., None], regularization, kernel)[..., 0]
+        w = _solve(phi, np.swapaxes(rhs, 1, 2)[..., None], regularization, kernel,
+                   auto)[..., 0]
     else:
         d2 = (diff**2).sum(-1) if surface is None else surface**2  # (M, M)
         phi = np.exp(-d2[None] * s[:, None, :])  # (T, M, M)
-        w = np.swapaxes(_solve(phi, rhs, regularization, kernel), 1, 2)
+        w = np.swapaxes(_solve(phi, rhs, regularization, kernel, auto), 1, 2)
     return w, s
 
 
