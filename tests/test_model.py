@@ -77,6 +77,26 @@ def test_smoothing_is_a_post_filter_of_the_displacements(trained):
         np.diff(raw.vdisp, 2, axis=0)).mean()
 
 
+def test_every_method_stays_inside_the_plausibility_bound(trained):
+    """Audio unlike the training speech: wild LPCC and LSP, for every method and trajectory."""
+    model, test = trained
+    rng = np.random.default_rng(11)
+    lpcc = rng.normal(size=test.lpcc.shape) * 20
+    lsp = np.sort(rng.uniform(0, 3.1, size=test.lsp.shape), axis=1) * 4
+    broke = 0
+    for kw in ({"trajectory": "spline"}, {"trajectory": "posterior"}, {"trajectory": "mlpg"},
+               {"trajectory": "spline", "decoder": "causal"}, {"method": "lsp-map"},
+               {"method": "baseline", "segments": test.segments},
+               {"method": "baseline-aligned"}, {"trajectory": "mlpg", "smooth_hz": 12.0}):
+        r = synthesize(model, lpcc, lsp, test.phones, **kw)
+        assert not model.plausibility.violations(r.vdisp).any(), kw
+        np.testing.assert_allclose(r.markers, model.neutral[None] + r.vdisp.reshape(
+            r.markers.shape))
+        broke += model.plausibility.violations(synthesize(
+            model, lpcc, lsp, test.phones, bound=False, **kw).vdisp).sum()
+    assert broke > 0  # unbounded, these inputs do leave the training faces
+
+
 def test_mlpg_needs_delta_model(trained):
     model, test = trained
     plain = TalkingFaceModel(model.dbn, model.transform, model.baseline, model.labels,
@@ -110,6 +130,10 @@ def test_save_load_roundtrip_and_tamper(trained, tmp_path):
     doc["version"] = 99
     (tmp_path / "v" / "model.json").write_text(json.dumps(doc))
     with pytest.raises(ModelFormatError, match="version 99 is not supported"):
+        TalkingFaceModel.load(tmp_path / "v")
+    doc["version"] = 1  # before the plausibility bound: refused with what to do
+    (tmp_path / "v" / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelFormatError, match="version 1 has no plausibility bound.*retrain"):
         TalkingFaceModel.load(tmp_path / "v")
     with pytest.raises(ModelFormatError, match="no model.json"):
         TalkingFaceModel.load(tmp_path)

@@ -3,11 +3,11 @@
 ``MODEL/`` holds ``model.json`` (format version, the feature configuration, the marker labels
 and neutral face, what was trained on, the SHA-256 of each component) and the components as
 talkface artefacts (npz + versioned JSON header, no pickle): ``dbn.npz`` (the phone DBN set),
-``optical.npz`` (W_lms and the PCA of its residual) and ``baseline.npz`` (the per-phone
+``optical.npz`` (W_lms and the PCA of its residual), ``baseline.npz`` (the per-phone
 regression) and ``plausibility.npz`` (the bound on synthesised faces fitted on the training
-frames, :mod:`talkface.synthesis.plausibility`). ``model.json`` also carries the phone bigram counts of the training labels
-(``phone_bigram``), which the phone recogniser uses when speech comes without labels (models
-written before it was added load without one and recognise with a uniform phone loop).
+frames, :mod:`talkface.synthesis.plausibility`). ``model.json`` also carries the phone bigram
+counts of the training labels (``phone_bigram``), which the phone recogniser uses when speech
+comes without labels.
 Loading checks every version and checksum: a changed byte in any file, or a component
 swapped in from another model, is a :class:`ModelFormatError`. Format version 2 added the
 plausibility bound; a version-1 model is refused with a message to retrain it (the bound is

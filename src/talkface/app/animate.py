@@ -219,6 +219,11 @@ def animate_file(
     elif method == "baseline":
         kw["segments"] = segments
     res = synthesize(model, ac["lpcc"], ac["lsp"], phone_seq, smooth_hz=smooth_hz, **kw)
+    if res.bound is not None and res.bound.touched:
+        warnings.append(f"{audio_path}: the face left the range of the training faces in "
+                        f"{res.bound.touched} of {res.bound.n_frames} frames and was held "
+                        "inside it (speech unlike the model's training voice, or not speech; "
+                        "docs/voices.md)")
     out = AnimateResult(res.markers, list(model.labels), segments, warnings,
                         labels_from=labels_from, phone_map_used=map_used)
     if markers_c3d is not None:
