@@ -18,6 +18,7 @@ import numpy as np
 import scipy.signal
 
 from talkface.errors import ParameterError
+from talkface.validation import is_int, require
 
 __all__ = ["FRAME_RATE", "lowpass"]
 
@@ -56,8 +57,7 @@ def lowpass(
     if not 0 < cutoff_hz < frame_rate / 2:
         raise ParameterError(f"cutoff_hz must be in (0, {frame_rate / 2}) Hz (below the Nyquist "
                              f"rate of {frame_rate:g} frames/s); got {cutoff_hz!r}")
-    if not (isinstance(order, int | np.integer) and order >= 1):
-        raise ParameterError(f"order must be an int >= 1; got {order!r}")
+    require(is_int(order) and order >= 1, "order", "an int >= 1", order)
     x = np.asarray(x, dtype=np.float64)
     if x.shape[0] < 2:
         return x.copy()

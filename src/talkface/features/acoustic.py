@@ -40,6 +40,7 @@ import numpy as np
 import scipy.signal
 
 from talkface.errors import ParameterError
+from talkface.validation import is_int, require
 
 __all__ = [
     "AcousticConfig",
@@ -106,17 +107,17 @@ class AcousticConfig:
     noise_floor: float = 1e-8
 
     def __post_init__(self) -> None:
-        _require(self.frame_rate > 0, "frame_rate", "> 0", self.frame_rate)
-        _require(self.window_s > 0, "window_s", "> 0", self.window_s)
-        _require(0 <= self.preemphasis < 1, "preemphasis", "in [0, 1)", self.preemphasis)
-        _require(_is_int(self.lpc_order) and self.lpc_order >= 1, "lpc_order", "an int >= 1",
+        require(self.frame_rate > 0, "frame_rate", "> 0", self.frame_rate)
+        require(self.window_s > 0, "window_s", "> 0", self.window_s)
+        require(0 <= self.preemphasis < 1, "preemphasis", "in [0, 1)", self.preemphasis)
+        require(is_int(self.lpc_order) and self.lpc_order >= 1, "lpc_order", "an int >= 1",
                  self.lpc_order)
-        _require(_is_int(self.n_lpcc) and self.n_lpcc >= 1, "n_lpcc", "an int >= 1", self.n_lpcc)
-        _require(self.analysis_sr is None or (_is_int(self.analysis_sr) and self.analysis_sr > 0),
+        require(is_int(self.n_lpcc) and self.n_lpcc >= 1, "n_lpcc", "an int >= 1", self.n_lpcc)
+        require(self.analysis_sr is None or (is_int(self.analysis_sr) and self.analysis_sr > 0),
                  "analysis_sr", "None or an int > 0", self.analysis_sr)
-        _require(self.white_noise_correction >= 0, "white_noise_correction", ">= 0",
+        require(self.white_noise_correction >= 0, "white_noise_correction", ">= 0",
                  self.white_noise_correction)
-        _require(self.noise_floor > 0, "noise_floor", "> 0", self.noise_floor)
+        require(self.noise_floor > 0, "noise_floor", "> 0", self.noise_floor)
         try:
             scipy.signal.get_window(self.window, 8, fftbins=False)
         except ValueError as exc:
@@ -125,15 +126,6 @@ class AcousticConfig:
     def to_dict(self) -> dict[str, object]:
         """The settings as a JSON-serialisable dict (for model and cache metadata)."""
         return dataclasses.asdict(self)
-
-
-def _is_int(v: object) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-
-
-def _require(ok: bool, name: str, expected: str, got: object) -> None:
-    if not ok:
-        raise ParameterError(f"{name} must be {expected}; got {got!r}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -588,7 +580,7 @@ def _prepare(
         sr = config.analysis_sr
     if n_frames is None:
         n_frames = default_n_frames(len(y), sr, config.frame_rate)
-    _require(_is_int(n_frames) and n_frames >= 1, "n_frames", "an int >= 1", n_frames)
+    require(is_int(n_frames) and n_frames >= 1, "n_frames", "an int >= 1", n_frames)
     centres = frame_centres(n_frames, sr, config.frame_rate)
     length = window_length(sr, config.window_s)
     window = _analysis_window(config.window, length)

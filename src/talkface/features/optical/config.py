@@ -5,12 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from talkface.errors import ParameterError
-
-
-def _require(ok: bool, name: str, expected: str, got: object) -> None:
-    if not ok:
-        raise ParameterError(f"{name} must be {expected}; got {got!r}")
+from talkface.validation import is_int, require
 
 
 @dataclass(frozen=True)
@@ -72,21 +67,21 @@ class OpticalConfig:
     spatial_denoise: bool = True
 
     def __post_init__(self) -> None:
-        _require(self.frame_rate > 0, "frame_rate", "> 0", self.frame_rate)
-        _require(isinstance(self.max_spline_gap, int) and self.max_spline_gap >= 0,
+        require(self.frame_rate > 0, "frame_rate", "> 0", self.frame_rate)
+        require(is_int(self.max_spline_gap) and self.max_spline_gap >= 0,
                  "max_spline_gap", "an int >= 0", self.max_spline_gap)
-        _require(self.fill_rank is None or (isinstance(self.fill_rank, int)
+        require(self.fill_rank is None or (is_int(self.fill_rank)
                                             and self.fill_rank >= 1),
                  "fill_rank", "None or an int >= 1", self.fill_rank)
-        _require(isinstance(self.fill_max_rank, int) and self.fill_max_rank >= 1,
+        require(is_int(self.fill_max_rank) and self.fill_max_rank >= 1,
                  "fill_max_rank", "an int >= 1", self.fill_max_rank)
-        _require(self.lowpass_hz is None or 0 < self.lowpass_hz < self.frame_rate / 2,
+        require(self.lowpass_hz is None or 0 < self.lowpass_hz < self.frame_rate / 2,
                  "lowpass_hz", f"None or in (0, {self.frame_rate / 2}) Hz", self.lowpass_hz)
-        _require(isinstance(self.lowpass_order, int) and self.lowpass_order >= 1,
+        require(is_int(self.lowpass_order) and self.lowpass_order >= 1,
                  "lowpass_order", "an int >= 1", self.lowpass_order)
-        _require(self.head_size_mm is None or self.head_size_mm > 0, "head_size_mm",
+        require(self.head_size_mm is None or self.head_size_mm > 0, "head_size_mm",
                  "None or > 0", self.head_size_mm)
-        _require(isinstance(self.min_frames, int) and self.min_frames >= 4, "min_frames",
+        require(is_int(self.min_frames) and self.min_frames >= 4, "min_frames",
                  "an int >= 4", self.min_frames)
 
     def to_dict(self) -> dict[str, object]:

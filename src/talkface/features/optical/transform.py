@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from talkface.errors import NotFittedError, ParameterError
-from talkface.features.optical.config import OpticalConfig, _require
+from talkface.features.optical.config import OpticalConfig
 from talkface.io import load_artifact, save_artifact
+from talkface.validation import is_int, require
 
 TRANSFORM_KIND = "optical-transform"
 TRANSFORM_VERSION = 1
@@ -114,7 +115,7 @@ class OpticalTransform:
         v = np.vstack([p[1] for p in pairs])
         n_lms = len(a)
         if lms_seconds is not None:
-            _require(lms_seconds > 0, "lms_seconds", "None or > 0", lms_seconds)
+            require(lms_seconds > 0, "lms_seconds", "None or > 0", lms_seconds)
             n_lms = min(len(a), int(round(lms_seconds * frame_rate)))
         x = _with_intercept(a)
         if n_lms < x.shape[1]:
@@ -131,11 +132,11 @@ class OpticalTransform:
         self.n_lms_frames_ = n_lms
         self.n_frames_ = len(a)
         if variance is not None:
-            _require(0 < variance <= 1, "variance", "in (0, 1]", variance)
+            require(0 < variance <= 1, "variance", "in (0, 1]", variance)
             k = self.n_components_for(variance)
         else:
             k = 20 if n_components is None else n_components
-            _require(isinstance(k, int | np.integer) and 1 <= k <= len(s), "n_components",
+            require(is_int(k) and 1 <= k <= len(s), "n_components",
                      f"an int in [1, {len(s)}]", k)
         self.components_ = vt[: int(k)]
         return self
@@ -167,7 +168,7 @@ class OpticalTransform:
         """Fewest principal components explaining ``fraction`` of the residual variance."""
         if not hasattr(self, "explained_variance_"):
             raise NotFittedError("this OpticalTransform is not fitted; call fit or load first")
-        _require(0 < fraction <= 1, "fraction", "in (0, 1]", fraction)
+        require(0 < fraction <= 1, "fraction", "in (0, 1]", fraction)
         ev = self.explained_variance_
         cum = np.cumsum(ev) / ev.sum() if ev.sum() > 0 else np.ones_like(ev)
         return min(int(np.searchsorted(cum, fraction - 1e-12)) + 1, len(ev))
