@@ -193,6 +193,26 @@ def test_smooth_pose_keeps_a_slow_pose_track(rng):
     assert np.abs(r2 - r).max() < 1e-4 and np.abs(t2 - trans).max() < 1e-2
 
 
+def test_cleaning_does_not_depend_on_the_lab_frame(rng):
+    # the same recording in another lab frame (turned, axes permuted, origin 2 m away) gives
+    # the same cleaned face in that frame: the head pose is smoothed about the head, not about
+    # the lab's origin (about the origin this was 0.01-0.03 mm off, the lever arm times the
+    # correction that projects the smoothed rotations back onto rotations)
+    face, neutral = synthetic_face(rng)
+    r, t = random_motion(rng, len(face))
+    rec = move(r, t, face) + rng.normal(0.0, 0.2, face.shape)
+    take = np.repeat(neutral[None], 20, axis=0) + rng.normal(0.0, 0.2, (20,) + neutral.shape)
+    q = Rotation.from_rotvec([0.3, -1.2, 0.4]).as_matrix() @ np.array(
+        [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], dtype=float)
+    b = np.array([1500.0, -300.0, 1400.0])
+    cfg = OpticalConfig(drop_head_reference=False)
+    a = clean_markers(rec, take, ROLES, cfg)
+    c = clean_markers(rec @ q.T + b, take @ q.T + b, ROLES, cfg)
+    assert np.abs(a.markers @ q.T + b - c.markers).max() < 1e-7
+    assert np.abs(displacements(a.markers, a.neutral).reshape(len(face), -1, 3) @ q.T
+                  - displacements(c.markers, c.neutral).reshape(len(face), -1, 3)).max() < 1e-7
+
+
 def test_head_size_normalisation_makes_a_larger_face_give_the_same_features(rng):
     face, neutral = synthetic_face(rng)
     r, t = random_motion(rng, len(face))

@@ -188,6 +188,8 @@ def animate_file(
     smooth_hz: float | None = None,
     face_mesh: str | Path | None = None,
     face_rig: str | Path | None = None,
+    marker_map: dict[str, str | None] | None = None,
+    marker_map_source: str | Path | None = None,
 ) -> AnimateResult:
     """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
 
@@ -197,7 +199,9 @@ def animate_file(
     low-pass filters the synthesised displacements (see ``talkface.model.synthesize``).
     ``face_mesh`` / ``face_rig`` replace the built-in face (``data/face/face_mesh.npz``) and
     its marker correspondences (``markers.json``); markers the rig does not place are left
-    out of the deformation with a warning (at least three must be placed).
+    out of the deformation with a warning (at least three must be placed). ``marker_map``
+    (marker -> face point, None for "not on the face"; read from ``marker_map_source``)
+    replaces the model's own (corpus.toml ``[markers.face]``); see :func:`drive_face`.
     """
     from talkface.audio import check_audio_quality, load_audio
     from talkface.features.acoustic import acoustic_features, default_n_frames
@@ -236,36 +240,20 @@ def animate_file(
         out.outputs.append(write_markers_csv(markers_csv, res.markers, model.labels))
     if video is None and glb is None:
         return out
-    from talkface.synthesis.mesh import (
-        load_face_mesh,
-        load_face_rig,
-        markers_to_keypoints,
-        skin_distances,
-    )
+    from talkface.synthesis.mesh import load_face_mesh, load_face_rig, skin_distances
 
     mesh = load_face_mesh(face_mesh)
     rig = load_face_rig(face_rig, n_vertices=len(mesh.vertices))
-    placed = [i for i, lab in enumerate(model.labels) if lab in rig.names]
-    if len(placed) < 3:
-        raise DataError(face_rig or "data/face/markers.json",
-                        f"only {len(placed)} of the model's markers ({', '.join(model.labels)})"
-                        " have a place on the face mesh; give --rig FILE with their "
-                        "correspondences (docs/face.md)")
-    if len(placed) < len(model.labels):
-        left_out = [lab for lab in model.labels if lab not in rig.names]
-        out.warnings.append(f"markers without a place on the face mesh do not move it: "
-                            f"{', '.join(left_out)} (give --rig FILE to place them)")
-    labels = [model.labels[i] for i in placed]
-    sub = rig.select(labels)
-    distances = skin_distances(mesh, sub)  # shared by the synthesis and the recording
-    neutral = model.neutral[placed]
-    keys0, keys = markers_to_keypoints(res.markers[:, placed], labels, neutral, rig, mesh)
-    frames = DeformedFace(mesh, sub, keys0, keys, distances)
+    face = drive_face(model, rig, mesh, marker_map=marker_map, map_source=marker_map_source,
+                      rig_source=face_rig)
+    out.warnings.extend(face.warnings)
+    distances = skin_distances(mesh, face.rig)  # shared by the synthesis and the recording
+    keys0, keys = face.keypoints(res.markers)
+    frames = DeformedFace(mesh, face.rig, keys0, keys, distances)
     compare = None
     if compare_c3d is not None:
-        rec = recorded_markers(model, compare_c3d)
-        rec_keys = markers_to_keypoints(rec[:, placed], labels, neutral, rig, mesh)[1]
-        compare = DeformedFace(mesh, sub, keys0, rec_keys, distances)
+        rec_keys = face.keypoints(recorded_markers(model, compare_c3d))[1]
+        compare = DeformedFace(mesh, face.rig, keys0, rec_keys, distances)
     # the outputs fetch only the frames they show (the video's 30 fps, the glb's keys) and in
     # blocks, so long speech never holds every deformed frame in memory
     if glb is not None:
@@ -283,6 +271,102 @@ def animate_file(
                      part=mesh.part)
         out.outputs.append(Path(video))
     return out
+
+
+@dataclass
+class FaceDrive:
+    """How the model's markers drive the face: which markers, which points, the registration.
+
+    ``index`` are the positions of the driving markers among the model's (M,), ``rig`` the
+    face rig restricted to their points in that order, with the registration fitted from the
+    model's neutral face (:func:`talkface.synthesis.registration.register_neutral`).
+    """
+
+    index: list[int]
+    points: list[str]
+    rig: object
+    mesh: object
+    neutral: np.ndarray            # (N, 3) the driving markers' neutral, model frame
+    warnings: list[str] = field(default_factory=list)
+
+    def keypoints(self, markers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Model markers (T, M, 3) -> key points v(0) (N, 3) and v(t) (T, N, 3), mesh mm."""
+        from talkface.synthesis.mesh import markers_to_keypoints
+
+        return markers_to_keypoints(np.asarray(markers)[:, self.index], self.points,
+                                    self.neutral, self.rig, self.mesh)
+
+
+def model_neutral_face(model) -> tuple[list[str], np.ndarray]:
+    """Every marker of the model's corpus on the neutral face, in the model's marker frame.
+
+    The model keeps the cleaned neutral of its speech markers only; the head-reference, nose
+    and eyebrow markers (bony places a registration is best fitted on) are in
+    ``meta["neutral_face_mm"]`` (the same neutral, all markers). A model trained before that
+    has the corpus's recorded neutral (``meta["recorded_neutral_mm"]``, a per-axis median of
+    the take), brought into the model's frame by the similarity that fits its speech markers
+    onto the model's. Returns labels and (N, 3) mm.
+    """
+    from talkface.synthesis.mesh import fit_similarity
+
+    labels, neutral = list(model.labels), np.asarray(model.neutral, dtype=np.float64)
+    roles = model.meta.get("marker_roles") or {}
+    raw_labels = roles.get("labels")
+    face = model.meta.get("neutral_face_mm")  # written by talkface train (newer models)
+    if (face is not None and raw_labels and np.shape(face) == (len(raw_labels), 3)
+            and set(labels) <= set(raw_labels)):
+        return list(raw_labels), np.asarray(face, dtype=np.float64)
+    raw = model.meta.get("recorded_neutral_mm")
+    if raw is None or not raw_labels or np.shape(raw) != (len(raw_labels), 3):
+        return labels, neutral
+    raw = np.asarray(raw, dtype=np.float64)
+    common = [lab for lab in labels if lab in raw_labels]
+    extra = [i for i, lab in enumerate(raw_labels)
+             if lab not in labels and np.isfinite(raw[i]).all()]
+    if len(common) < 3 or not extra:
+        return labels, neutral
+    s, r, t = fit_similarity(raw[[raw_labels.index(lab) for lab in common]],
+                             neutral[[labels.index(lab) for lab in common]])
+    return (labels + [raw_labels[i] for i in extra],
+            np.vstack([neutral, s * raw[extra] @ r.T + t]))
+
+
+def drive_face(model, rig, mesh, *, marker_map: dict[str, str | None] | None = None,
+               map_source: str | Path | None = None,
+               rig_source: str | Path | None = None) -> FaceDrive:
+    """Map the model's markers onto the face rig and register the model's frame to the mesh.
+
+    The marker map is ``marker_map`` (``--marker-map``), else the model's corpus.toml
+    ``[markers.face]``, else each marker drives the point of its own name. The lab axes are
+    the corpus's ``[markers] axes``. The registration is fitted on the model's own neutral
+    face (:func:`model_neutral_face`), so it follows the corpus's lab frame.
+    """
+    from talkface.synthesis.registration import map_markers, register_neutral
+
+    roles = model.meta.get("marker_roles") or {}
+    if marker_map is None and roles.get("face"):
+        marker_map = {str(k): (None if v == "-" else str(v)) for k, v in roles["face"].items()}
+        map_source = map_source or "the model's corpus.toml [markers.face]"
+    all_labels, all_neutral = model_neutral_face(model)
+    index, points, unmapped = map_markers(model.labels, rig.names, marker_map,
+                                          known=all_labels, source=map_source)
+    if len(index) < 3:
+        raise DataError(rig_source or "data/face/markers.json",
+                        f"only {len(index)} of the model's markers ({', '.join(model.labels)})"
+                        " have a place on the face mesh; name the face point of each with "
+                        "--marker-map FILE or corpus.toml [markers.face], or give --rig FILE "
+                        "with their correspondences (docs/face.md)")
+    warnings = []
+    if unmapped:
+        warnings.append(f"markers without a place on the face mesh do not move it: "
+                        f"{', '.join(unmapped)} (name their face points with --marker-map "
+                        "FILE, or give --rig FILE to place them)")
+    reg_index, reg_points, _ = map_markers(all_labels, rig.names, marker_map,
+                                           known=all_labels, source=map_source)
+    registered = register_neutral(all_neutral[reg_index], reg_points, rig, mesh,
+                                  axes=roles.get("axes"), source=map_source)
+    neutral = np.asarray(model.neutral, dtype=np.float64)[index]
+    return FaceDrive(index, points, registered.select(points), mesh, neutral, warnings)
 
 
 def recorded_markers(model, path: str | Path) -> np.ndarray:

@@ -178,10 +178,17 @@ def cmd_train(args: argparse.Namespace) -> int:
                         n_components=None if args.variance else args.components,
                         variance=args.variance, visual_deltas=args.visual_deltas,
                         phone_set=corpus.spec.inventory, n_jobs=args.jobs, progress=progress)
+    from talkface.features.optical import MarkerRoles, neutral_frame
+
     neutral = corpus.neutral()
     roles = dict(corpus.spec.roles, labels=corpus.spec.markers)
+    # every marker's neutral in the frame of the model's (the face registration is fitted on
+    # it; a per-axis median of the take would depend on the lab's axes)
+    neutral_face = neutral_frame(neutral.select(corpus.spec.markers),
+                                 MarkerRoles.from_mapping(roles, source=corpus.spec.root))
     model.meta.update({"corpus": corpus.spec.name, "corpus_root": str(corpus.root),
                        "held_out": held, "marker_roles": roles,
+                       "neutral_face_mm": neutral_face.round(6).tolist(),
                        "recorded_neutral_mm": np.nanmedian(
                            neutral.select(corpus.spec.markers), axis=0).round(4).tolist(),
                        "train_seconds": round(time.perf_counter() - t0, 2),
@@ -208,6 +215,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_animate(args: argparse.Namespace) -> int:
     from talkface.app.animate import animate_file, read_phone_map
     from talkface.model import TalkingFaceModel
+    from talkface.synthesis.registration import read_marker_map
 
     model = TalkingFaceModel.load(args.model)
     method, trajectory = args.method, args.trajectory
@@ -225,7 +233,9 @@ def cmd_animate(args: argparse.Namespace) -> int:
         trajectory=trajectory, size=args.size, recognize=args.recognize,
         smooth_hz=args.smooth if args.smooth > 0 else None, face_mesh=args.mesh,
         face_rig=args.rig, phones=args.phones, language=args.language, **_transcript(args),
-        phone_map=read_phone_map(args.phone_map) if args.phone_map else None)
+        phone_map=read_phone_map(args.phone_map) if args.phone_map else None,
+        marker_map=read_marker_map(args.marker_map) if args.marker_map else None,
+        marker_map_source=args.marker_map)
     for w in res.warnings:
         print(f"talkface: warning: {w}", file=sys.stderr)
     T = len(res.markers)
@@ -251,6 +261,63 @@ def _transcript(args: argparse.Namespace) -> dict:
 
         return {"text": read_transcript(args.transcript), "text_source": args.transcript}
     return {"text": args.text} if args.text is not None else {}
+
+
+# ----------------------------------------------------------------------------------------------
+# face
+
+
+def cmd_face_place(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from talkface.io import atomic_output
+    from talkface.synthesis.mesh import FACE_DIR, load_face_mesh, load_face_rig
+    from talkface.synthesis.registration import place_point, read_marker_map
+
+    rig_path = args.rig or FACE_DIR / "markers.json"
+    if Path(args.output).resolve() == Path(rig_path).resolve():
+        raise UsageError(f"{args.output}: is the input rig; write the new rig to another file")
+    mesh = load_face_mesh(args.mesh)
+    rig = load_face_rig(rig_path, n_vertices=len(mesh.vertices))  # checks the file
+    doc = json.loads(Path(rig_path).read_text())
+    if args.xyz and len(args.xyz) != 3:
+        raise UsageError(f"expected three coordinates X Y Z, got {len(args.xyz)}")
+    if (args.marker is None) == (not args.xyz):
+        raise UsageError("give the point's coordinates X Y Z, or --marker LABEL with --model")
+    where = "mesh"
+    if args.model is not None:
+        from talkface.app.animate import drive_face, model_neutral_face
+        from talkface.model import TalkingFaceModel
+
+        model = TalkingFaceModel.load(args.model)
+        face = drive_face(model, rig, mesh, rig_source=rig_path, map_source=args.marker_map,
+                          marker_map=read_marker_map(args.marker_map) if args.marker_map
+                          else None)
+        if args.marker is not None:
+            labels, neutral = model_neutral_face(model)
+            if args.marker not in labels:
+                raise UsageError(f"--marker: {args.marker!r} is not a marker of {args.model} "
+                                 f"(it has: {' '.join(labels)})")
+            point = neutral[labels.index(args.marker)]
+        else:
+            point = np.asarray(args.xyz, dtype=np.float64)
+        position = face.rig.to_mesh_frame(point)
+        where = f"{args.model}'s marker frame"
+    elif args.marker is not None:
+        raise UsageError("--marker needs --model (the marker's neutral position is the model's)")
+    else:
+        position = np.asarray(args.xyz, dtype=np.float64)
+    new_doc, entry = place_point(doc, mesh, args.name, position)
+    with atomic_output(args.output, suffix=".json") as tmp:
+        Path(tmp).write_text(json.dumps(new_doc, indent=1) + "\n")
+    print(f"{args.output}: {args.name} on triangle {entry['face']} (vertices "
+          f"{' '.join(map(str, entry['triangle']))}, weights "
+          f"{' '.join(f'{w:.4f}' for w in entry['weights'])}) at "
+          f"{' '.join(f'{x:.2f}' for x in entry['position_mm'])} mesh mm, "
+          f"{entry['distance_mm']:.2f} mm from the point given in {where}")
+    return 0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -444,7 +511,27 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--mesh", type=Path, help="a face mesh file (default: the built-in face)")
     an.add_argument("--rig", type=Path, help="marker correspondences on the mesh, a "
                     "markers.json (default: the built-in face's)")
+    an.add_argument("--marker-map", type=Path, help="file of 'marker point' lines: the face "
+                    "point of each marker (default: the model's corpus.toml [markers.face])")
     an.set_defaults(func=cmd_animate)
+
+    face = sub.add_parser("face", help="the face rig: place a new point on the mesh")
+    fsub = face.add_subparsers(dest="face_command", required=True)
+    fp = fsub.add_parser("place", help="add a point to a rig at the surface nearest to a "
+                         "coordinate (writes its triangle and barycentric weights)")
+    fp.add_argument("name", help="the new point's name (e.g. your marker's)")
+    fp.add_argument("xyz", type=float, nargs="*", metavar="X Y Z",
+                    help="the coordinate: mesh mm (X left, Y up, Z anterior), or with --model "
+                    "the model's marker frame")
+    fp.add_argument("--marker", help="with --model: take the coordinate from this marker on "
+                    "the model's neutral face")
+    fp.add_argument("--model", type=Path, help="map the coordinate through this model's "
+                    "registration")
+    fp.add_argument("--marker-map", type=Path, help="the model's marker map (see animate)")
+    fp.add_argument("--rig", type=Path, help="the rig to extend (default: the built-in face's)")
+    fp.add_argument("--mesh", type=Path, help="a face mesh file (default: the built-in face)")
+    fp.add_argument("-o", "--output", type=Path, required=True, help="the new rig file")
+    fp.set_defaults(func=cmd_face_place)
 
     ex = sub.add_parser("experiment", help="the paper's Tables 1-3 and Figure 4 on a corpus")
     ex.add_argument("corpus", type=Path)

@@ -46,7 +46,9 @@ class CorpusSpec:
     roles : dict
         ``head_reference`` (>= 3 rigid markers), ``nose_ridge`` (dropped after head-motion
         compensation), ``head_size_pair`` (2 markers), ``eyebrows`` (excluded from speech
-        features), and optional ``lips``, ``lip_width_pair``, ``lip_height_pair``.
+        features), and optional ``lips``, ``lip_width_pair``, ``lip_height_pair``, ``face``
+        (marker -> built-in face point, ``[markers.face]``) and ``axes`` (the talker
+        directions of the lab's +x, +y, +z; see docs/face.md).
     neutral_file : Path or None
         C3D of the neutral face; or ``neutral_frames`` = (utterance id, first, last) frames.
     silence : list of str
@@ -84,7 +86,8 @@ class CorpusSpec:
         root = path.parent
         m = doc.get("markers", {})
         roles = {k: m[k] for k in ("head_reference", "nose_ridge", "head_size_pair", "eyebrows",
-                                   "lips", "jaw", "cheeks", "lip_width_pair", "lip_height_pair")
+                                   "lips", "jaw", "cheeks", "lip_width_pair", "lip_height_pair",
+                                   "face", "axes")
                  if k in m}
         _check_roles(path, m.get("labels"), roles)
         neutral = doc.get("neutral", {})
@@ -130,6 +133,18 @@ def _check_roles(path: Path, labels, roles: dict) -> None:
     unknown = sorted(named - set(labels))
     if unknown:
         raise DataError(path, f"[markers] roles name markers not in labels: {', '.join(unknown)}")
+    face = roles.get("face", {})
+    if not isinstance(face, dict) or not all(isinstance(v, str) for v in face.values()):
+        raise DataError(path, "[markers.face] must map marker labels to face point names "
+                              "(strings; \"-\" for a marker not on the face)")
+    unknown = sorted(set(face) - set(labels))
+    if unknown:
+        raise DataError(path, f"[markers.face] names markers not in labels: {', '.join(unknown)}")
+    axes = roles.get("axes")
+    if axes is not None and (not isinstance(axes, list) or len(axes) != 3
+                             or not all(isinstance(a, str) for a in axes)):
+        raise DataError(path, "[markers] axes must list the talker directions of +x, +y, +z, "
+                              "e.g. [\"anterior\", \"up\", \"right\"]")
 
 
 @dataclass(frozen=True)

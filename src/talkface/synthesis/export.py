@@ -15,18 +15,42 @@ carries a NORMAL delta (the normals of neutral + target minus the neutral normal
 first-order approximation that keeps the shading moving in three.js and Blender. Target names
 (``pc00``...) are in ``mesh.extras.targetNames``, which Blender's importer uses for shape keys.
 
+Blendshape exports (the 52 ARKit weights of a blendshape face, plain arrays in):
+
+- ``write_arkit_csv``: the Live Link Face CSV layout (Epic's iOS app, read by Unreal's
+  LiveLinkFaceImporter, Blender / Maya / MotionBuilder Live Link Face importers)::
+
+      Timecode,BlendShapeCount,EyeBlinkLeft,...,TongueOut,HeadYaw,HeadPitch,HeadRoll,
+          LeftEyeYaw,LeftEyePitch,LeftEyeRoll,RightEyeYaw,RightEyePitch,RightEyeRoll
+      00:00:00:00.000,61,0.00000000,...
+
+  ``Timecode`` is ``HH:MM:SS:FF.sss`` (FF the frame within the second at the CSV's rate, sss
+  the sub-frame in thousandths: 000, the rows fall on frames), ``BlendShapeCount`` 61 (the 52
+  shapes and the 9 rotations), the weights in [0, 1], the head and eye rotations 0 (the face
+  is in the head frame and the eyes are not synthesised). The rate is 60 fps unless asked;
+  the 120 Hz weights are resampled by a polyphase anti-aliasing filter
+  (:func:`resample_weights`), not picked every other frame.
+- ``write_blendshape_glb``: the base mesh with one morph target per blendshape, named in
+  ``mesh.extras.targetNames`` (three.js ``morphTargetDictionary``, Blender shape keys, VRM /
+  avatar tools retarget by these names), and the weights animated (LINEAR).
+
 Public API
 ----------
 write_markers_c3d    (T, M, 3) mm -> C3D (labelled, 120 Hz by default)
 write_markers_csv    (T, M, 3) mm -> CSV as above
 pca_morph_targets    (T, V, 3) -> targets (K, V, 3), weights (T, K), explained fraction
 write_glb            (T, V, 3) + faces -> .glb with morph targets and a weights animation
+resample_weights     (T, K) at one rate -> (N, K) at another, anti-aliased
+write_arkit_csv      52 names + weights (T, 52) -> Live Link Face CSV
+write_blendshape_glb mesh + deltas (K, V, 3) + weights (T, K) -> .glb with named targets
+LIVE_LINK_FACE_COLUMNS  the CSV's header, in its order
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +68,29 @@ MAX_TARGETS = 32
 #: keyframes decomposed at once by the glb's PCA (more are projected, see ``_key_pca``)
 PCA_MAX_KEYS = 4000
 PCA_BLOCK = 256
+ARKIT_CSV_RATE = 60.0
+
+# The Live Link Face CSV header in the order the app writes it. Source: the header row as
+# reproduced by Live Link Face CSV readers, e.g. the Blender reader built on JimWest's
+# PyLiveLinkFace (``LIVE_LINK_FACE_HEADER``) and a LiveLinkFace-to-MetaHuman exporter's test
+# ("byte-for-byte from a real LiveLinkFace capture's own header row"; that capture spells the
+# second column "BlendshapeCount", the readers "BlendShapeCount", which this file writes).
+# The order is not Apple's ARFaceAnchor.BlendShapeLocation listing: JawRight comes before
+# JawLeft and MouthRight before MouthLeft.
+_LLF_SHAPES = (
+    "EyeBlinkLeft EyeLookDownLeft EyeLookInLeft EyeLookOutLeft EyeLookUpLeft EyeSquintLeft "
+    "EyeWideLeft EyeBlinkRight EyeLookDownRight EyeLookInRight EyeLookOutRight EyeLookUpRight "
+    "EyeSquintRight EyeWideRight JawForward JawRight JawLeft JawOpen MouthClose MouthFunnel "
+    "MouthPucker MouthRight MouthLeft MouthSmileLeft MouthSmileRight MouthFrownLeft "
+    "MouthFrownRight MouthDimpleLeft MouthDimpleRight MouthStretchLeft MouthStretchRight "
+    "MouthRollLower MouthRollUpper MouthShrugLower MouthShrugUpper MouthPressLeft "
+    "MouthPressRight MouthLowerDownLeft MouthLowerDownRight MouthUpperUpLeft MouthUpperUpRight "
+    "BrowDownLeft BrowDownRight BrowInnerUp BrowOuterUpLeft BrowOuterUpRight CheekPuff "
+    "CheekSquintLeft CheekSquintRight NoseSneerLeft NoseSneerRight TongueOut").split()
+_LLF_ROTATIONS = ("HeadYaw HeadPitch HeadRoll LeftEyeYaw LeftEyePitch LeftEyeRoll RightEyeYaw "
+                  "RightEyePitch RightEyeRoll").split()
+#: the CSV's columns: Timecode, BlendShapeCount, the 52 shapes, the 9 rotations
+LIVE_LINK_FACE_COLUMNS = ("Timecode", "BlendShapeCount", *_LLF_SHAPES, *_LLF_ROTATIONS)
 
 
 def _check_markers(points: np.ndarray, labels) -> np.ndarray:
@@ -231,8 +278,6 @@ def write_glb(
         ``{"components": K, "targets": 2K, "explained": fraction, "times": (N,) seconds,
         "weights": (N, 2K)}`` (the stored weights, all in [0, 1]).
     """
-    import pygltflib as g
-
     from talkface.synthesis.render import frame_source
 
     vertices = frame_source(vertices, "vertices")
@@ -271,6 +316,26 @@ def write_glb(
     w_out = np.stack([np.maximum(w_pc, 0.0), np.maximum(-w_pc, 0.0)], axis=2).reshape(
         len(times), 2 * n_pc)
     k = 2 * n_pc
+    names = [f"pc{j // 2:02d}{'+-'[j % 2]}" for j in range(k)]
+    _save_morph_glb(path, neutral, faces, targets, names, times, w_out, colours)
+    log.info("wrote %s: %d morph targets (%d components, %.4f of the motion), %d weight "
+             "samples", path, k, n_pc, explained, len(times))
+    return {"components": n_pc, "targets": k, "explained": explained, "times": times,
+            "weights": w_out}
+
+
+def _save_morph_glb(path: str | Path, neutral: np.ndarray, faces: np.ndarray,
+                    targets: np.ndarray, names: list[str], times: np.ndarray,
+                    weights: np.ndarray, colours: np.ndarray | None) -> None:
+    """One mesh with morph targets and their weights animation as glTF 2.0 binary.
+
+    (V, 3) mm, (F, 3), targets (K, V, 3) mm, K names (``mesh.extras.targetNames``), key times
+    (N,) s, weights (N, K) under a LINEAR sampler, optional colours (V, 3) linear RGB. Written
+    in metres (glTF's unit), atomically; NORMAL deltas as in :func:`write_glb`.
+    """
+    import pygltflib as g
+
+    k = len(targets)
     if colours is not None:
         colours = np.asarray(colours, dtype=np.float64)
         if colours.shape != neutral.shape:
@@ -311,13 +376,12 @@ def write_glb(
         tn = add(target_n[j].astype(f32), g.VEC3, g.FLOAT, g.ARRAY_BUFFER)
         morph.append({"POSITION": tp, "NORMAL": tn})
     t_acc = add(times.astype(f32), g.SCALAR, g.FLOAT, None, minmax=True)
-    w_acc = add(w_out.astype(f32).ravel(), g.SCALAR, g.FLOAT, None)
+    w_acc = add(np.asarray(weights).astype(f32).ravel(), g.SCALAR, g.FLOAT, None)
 
     attrs = g.Attributes(POSITION=pos, NORMAL=nrm)
     if colours is not None:
         attrs.COLOR_0 = add(np.clip(colours, 0, 1).astype(f32), g.VEC3, g.FLOAT, g.ARRAY_BUFFER)
     prim = g.Primitive(attributes=attrs, indices=idx, targets=morph, material=0)
-    names = [f"pc{j // 2:02d}{'+-'[j % 2]}" for j in range(k)]
     base_colour = [1.0, 1.0, 1.0, 1.0] if colours is not None else [0.86, 0.67, 0.56, 1.0]
     doc = g.GLTF2(
         asset=g.Asset(version="2.0", generator="talkface"),
@@ -340,7 +404,163 @@ def write_glb(
     path = Path(path)
     with atomic_output(path, suffix=".glb") as tmp:
         doc.save_binary(str(tmp))
-    log.info("wrote %s: %d morph targets (%d components, %.4f of the motion), %d weight "
-             "samples", path, k, n_pc, explained, len(times))
-    return {"components": n_pc, "targets": k, "explained": explained, "times": times,
-            "weights": w_out}
+
+
+def resample_weights(weights: np.ndarray, rate: float, out_rate: float) -> tuple[np.ndarray,
+                                                                                np.ndarray]:
+    """Blendshape weights at another rate: (T, K) at ``rate`` -> times (N,), (N, K).
+
+    A polyphase FIR resampler (``scipy.signal.resample_poly``, Kaiser-windowed low-pass at the
+    lower of the two Nyquist rates, the ends extended by a fitted line so they do not droop)
+    evaluated at ``n / out_rate`` for every n with ``n / out_rate <= (T - 1) / rate``; the
+    result is clipped to [0, 1] against the filter's small ripple. Picking every other frame
+    would fold motion above the new Nyquist rate back into the speech band. The ratio is
+    ``out_rate / rate`` as a fraction with a denominator of at most 1000.
+    """
+    import scipy.signal
+
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim != 2 or len(w) == 0:
+        raise ParameterError(f"weights: expected shape (T >= 1, K), got {w.shape}")
+    if not (rate > 0 and out_rate > 0):
+        raise ParameterError(f"rate, out_rate: expected > 0, got {rate}, {out_rate}")
+    if not np.isfinite(w).all():
+        raise ParameterError("weights: expected finite values")
+    n_out = math.floor((len(w) - 1) / rate * out_rate + 1e-9) + 1
+    times = np.arange(n_out) / out_rate
+    ratio = Fraction(out_rate / rate).limit_denominator(1000)
+    if ratio == 1:
+        return times, np.clip(w[:n_out], 0.0, 1.0)
+    if len(w) < 2:
+        return times, np.clip(np.repeat(w[:1], n_out, axis=0), 0.0, 1.0)
+    out = scipy.signal.resample_poly(w, ratio.numerator, ratio.denominator, axis=0,
+                                     padtype="line")
+    if len(out) < n_out:  # the last sample by the fraction's rounding: hold the end
+        out = np.vstack([out, np.repeat(out[-1:], n_out - len(out), axis=0)])
+    return times, np.clip(out[:n_out], 0.0, 1.0)
+
+
+def _timecode(seconds: float, fps: float) -> str:
+    """``HH:MM:SS:FF.sss``: FF the frame within the second, sss the sub-frame in thousandths."""
+    sec = math.floor(seconds + 1e-9)
+    frames = max(0.0, (seconds - sec) * fps)
+    ff = math.floor(frames + 1e-6)
+    sub = min(max(frames - ff, 0.0), 0.999)
+    hh, rem = divmod(sec, 3600)
+    mm, ss = divmod(rem, 60)
+    return f"{hh:02d}:{mm:02d}:{ss:02d}:{ff:02d}.{int(sub * 1000):03d}"
+
+
+def _check_blendshapes(names, weights) -> tuple[list[str], np.ndarray]:
+    names = [str(n) for n in names]
+    weights = np.asarray(weights, dtype=np.float64)
+    if weights.ndim != 2 or weights.shape[1] != len(names):
+        raise ParameterError(f"weights: expected shape (T, {len(names)}), got {weights.shape}")
+    if len(set(names)) != len(names):
+        raise ParameterError(f"names: duplicates in {names}")
+    return names, weights
+
+
+def write_arkit_csv(path: str | Path, names, weights: np.ndarray, *, rate: float = MARKER_RATE,
+                    out_rate: float = ARKIT_CSV_RATE) -> Path:
+    """The 52 ARKit weights as a Live Link Face CSV (layout in the module docstring).
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.csv`` (written atomically).
+    names : sequence of 52 str
+        ARKit blendshape names in any order, ``jawOpen`` or ``JawOpen`` (first letter's case
+        is free); the columns follow :data:`LIVE_LINK_FACE_COLUMNS` whatever the order here.
+    weights : ndarray of shape (T, 52)
+        In [0, 1] at ``rate`` Hz.
+    out_rate : float
+        Rows per second (Live Link Face records at 60).
+    """
+    names, weights = _check_blendshapes(names, weights)
+    pascal = [n[:1].upper() + n[1:] for n in names]
+    unknown = sorted(set(pascal) - set(_LLF_SHAPES))
+    missing = [n for n in _LLF_SHAPES if n not in pascal]
+    if unknown or missing:
+        raise ParameterError("names: the 52 ARKit blendshapes are needed"
+                             + (f"; unknown: {', '.join(unknown)}" if unknown else "")
+                             + (f"; missing: {', '.join(missing)}" if missing else ""))
+    times, w = resample_weights(weights, rate, out_rate)
+    w = w[:, [pascal.index(n) for n in _LLF_SHAPES]]
+    rot = ",".join(["0.00000000"] * len(_LLF_ROTATIONS))
+    count = len(_LLF_SHAPES) + len(_LLF_ROTATIONS)
+    path = Path(path)
+    with atomic_output(path, suffix=".csv") as tmp, open(tmp, "w", newline="") as fh:
+        fh.write(",".join(LIVE_LINK_FACE_COLUMNS) + "\n")
+        for t, row in zip(times, w, strict=True):
+            fh.write(f"{_timecode(t, out_rate)},{count},"
+                     + ",".join(f"{v:.8f}" for v in row) + f",{rot}\n")
+    log.info("wrote %s: %d rows at %g fps", path, len(times), out_rate)
+    return path
+
+
+def write_blendshape_glb(
+    path: str | Path,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    deltas: np.ndarray,
+    weights: np.ndarray,
+    names,
+    *,
+    rate: float = MARKER_RATE,
+    sample_rate: float | None = 60.0,
+    colours: np.ndarray | None = None,
+) -> dict:
+    """A blendshape face as glTF 2.0 binary: one named morph target per blendshape.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.glb`` (written atomically).
+    vertices : ndarray of shape (V, 3)
+        The rest mesh, mm.
+    faces : ndarray of shape (F, 3)
+    deltas : ndarray of shape (K, V, 3)
+        Each blendshape's vertex offsets at weight 1, mm.
+    weights : ndarray of shape (T, K)
+        In [0, 1] at ``rate`` Hz.
+    names : sequence of K str
+        The targets' names (``mesh.extras.targetNames``), e.g. the ARKit names.
+    sample_rate : float or None
+        Rate of the weights animation, resampled by :func:`resample_weights`; None keeps the
+        frames as they are.
+    colours : ndarray of shape (V, 3), optional
+        As in :func:`write_glb`.
+
+    Returns
+    -------
+    dict
+        ``{"targets": K, "times": (N,), "weights": (N, K)}`` as stored.
+    """
+    names, weights = _check_blendshapes(names, weights)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    deltas = np.asarray(deltas, dtype=np.float64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ParameterError(f"vertices: expected shape (V, 3), got {vertices.shape}")
+    if deltas.shape != (len(names),) + vertices.shape:
+        raise ParameterError(f"deltas: expected shape ({len(names)}, {len(vertices)}, 3), got "
+                             f"{deltas.shape}")
+    if len(weights) == 0 or not np.isfinite(weights).all():
+        raise ParameterError("weights: expected at least one frame of finite values")
+    if colours is not None and np.shape(colours) != vertices.shape:
+        raise ParameterError(f"colours: expected shape {vertices.shape}, got "
+                             f"{np.shape(colours)}")
+    if sample_rate is None:
+        times, w = np.arange(len(weights)) / rate, weights
+    else:
+        times, w = resample_weights(weights, rate, sample_rate)
+        last = (len(weights) - 1) / rate
+        if last - times[-1] > 1e-9:  # the trajectory ends between two keys: one at its end
+            times, w = np.append(times, last), np.vstack([w, np.clip(weights[-1:], 0, 1)])
+    if len(times) == 1:  # glTF animations need two keys to have a duration
+        times, w = np.array([0.0, 1.0 / (sample_rate or rate)]), np.vstack([w, w])
+    _save_morph_glb(path, vertices, np.asarray(faces), deltas, names, times, w,
+                    None if colours is None else np.asarray(colours, dtype=np.float64))
+    log.info("wrote %s: %d named morph targets, %d weight samples", path, len(names),
+             len(times))
+    return {"targets": len(names), "times": times, "weights": w}

@@ -99,6 +99,12 @@ class FaceRig:
     rotation : ndarray of shape (3, 3)
     translation : ndarray of shape (3,)
         ``x_mesh = scale * rotation @ x_marker + translation``.
+    jaw : tuple of str
+        Points whose motion is the jaw's.
+    fit : tuple of str
+        Points a registration is fitted on when they are mapped (bony or rigid at rest;
+        ``registration.fit_markers`` in markers.json; see
+        :func:`talkface.synthesis.registration.register_neutral`).
     """
 
     names: tuple[str, ...]
@@ -108,6 +114,7 @@ class FaceRig:
     rotation: np.ndarray
     translation: np.ndarray
     jaw: tuple[str, ...] = DEFAULT_JAW_MARKERS
+    fit: tuple[str, ...] = ()
 
     def select(self, labels: list[str] | tuple[str, ...]) -> FaceRig:
         """The rig restricted to ``labels`` in that order (any subset of the names)."""
@@ -118,7 +125,7 @@ class FaceRig:
             )
         idx = [self.names.index(lb) for lb in labels]
         return FaceRig(tuple(labels), self.triangles[idx], self.weights[idx], self.scale,
-                       self.rotation, self.translation, self.jaw)
+                       self.rotation, self.translation, self.jaw, self.fit)
 
     def keypoints(self, vertices: np.ndarray) -> np.ndarray:
         """Key-point positions on a mesh: (..., V, 3) -> (..., M, 3)."""
@@ -206,8 +213,9 @@ def _rig_from_doc(doc: dict) -> FaceRig:
     rotation = np.asarray(reg["rotation"], dtype=np.float64).reshape(3, 3)
     translation = np.asarray(reg["translation"], dtype=np.float64).reshape(3)
     jaw = tuple(str(j) for j in doc.get("jaw", DEFAULT_JAW_MARKERS))
+    fit = tuple(str(j) for j in reg.get("fit_markers", ()))
     return FaceRig(tuple(names), triangles, weights, float(reg["scale"]), rotation,
-                   translation, jaw)
+                   translation, jaw, fit)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -109,7 +109,8 @@ def clean_markers(
     # would tilt it frame by frame and carry the noise, amplified by the lever arm, to the lips
     r, t = kabsch(filled[:, ref], n[ref], w)
     if config.head_pose_hz is not None:
-        r, t = smooth_pose(r, t, config.head_pose_hz, config.frame_rate, config.lowpass_order)
+        r, t = smooth_pose(r, t, config.head_pose_hz, config.frame_rate, config.lowpass_order,
+                           centre=n[ref].mean(axis=0))
     moved = apply_rigid(r, t, filled)
     if config.drop_nose_ridge and roles.nose_ridge is not None:
         keep = [m for m in keep if labels[m] != roles.nose_ridge]

@@ -52,18 +52,25 @@ def compensate_head_motion(
 
 def smooth_pose(
     rotation: np.ndarray, translation: np.ndarray, cutoff_hz: float,
-    frame_rate: float = FRAME_RATE, order: int = 4,
+    frame_rate: float = FRAME_RATE, order: int = 4, centre: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Low-pass a rigid-motion track: ``(T, 3, 3), (T, 3) -> (T, 3, 3), (T, 3)``.
 
-    The 12 entries of (R, t) are filtered by :func:`talkface.signal.lowpass` (a linear
-    operation on the affine map, accurate for the few degrees a head turns) and each R is
-    projected back onto the nearest rotation (SVD, det +1).
+    The pose ``x -> R x + t`` is written as the motion of ``centre`` c (default the origin),
+    ``x -> R (x - c) + m`` with ``m = R c + t``; the 9 entries of R and the 3 of m are filtered
+    by :func:`talkface.signal.lowpass` (a linear operation, accurate for the few degrees a head
+    turns), each R is projected back onto the nearest rotation (SVD, det +1) and
+    ``t = m - R c``. With c the head's centre the result does not depend on where the lab's
+    origin is: smoothing t about a far origin carried the projection's correction of R, times
+    the lever arm, into the markers (0.01-0.03 mm for a head 1.5 m from the origin).
     """
-    r = lowpass(np.asarray(rotation, dtype=np.float64).reshape(-1, 9), cutoff_hz, frame_rate,
-                order).reshape(-1, 3, 3)
-    t = lowpass(np.asarray(translation, dtype=np.float64), cutoff_hz, frame_rate, order)
-    return nearest_rotation(r), t
+    rotation = np.asarray(rotation, dtype=np.float64)
+    c = np.zeros(3) if centre is None else np.asarray(centre, dtype=np.float64)
+    moved = np.asarray(translation, dtype=np.float64) + rotation @ c
+    r = lowpass(rotation.reshape(-1, 9), cutoff_hz, frame_rate, order).reshape(-1, 3, 3)
+    m = lowpass(moved, cutoff_hz, frame_rate, order)
+    r = nearest_rotation(r)
+    return r, m - r @ c
 
 
 def neutral_frame(
