@@ -307,7 +307,7 @@ def model_neutral_face(model) -> tuple[list[str], np.ndarray]:
     the take), brought into the model's frame by the similarity that fits its speech markers
     onto the model's. Returns labels and (N, 3) mm.
     """
-    from talkface.synthesis.mesh import fit_similarity
+    from talkface.geometry import fit_similarity
 
     labels, neutral = list(model.labels), np.asarray(model.neutral, dtype=np.float64)
     roles = model.meta.get("marker_roles") or {}

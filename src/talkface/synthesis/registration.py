@@ -46,7 +46,8 @@ from pathlib import Path
 import numpy as np
 
 from talkface.errors import DataError, ParameterError
-from talkface.synthesis.mesh import FaceMesh, FaceRig, fit_similarity
+from talkface.geometry import fit_similarity
+from talkface.synthesis.mesh import FaceMesh, FaceRig
 
 #: the talker directions a lab axis may point to, in the head frame (X left, Y up, Z anterior)
 DIRECTIONS = {
