@@ -115,15 +115,21 @@ def two_models(tmp_path_factory):
     return tmp, orig, conv
 
 
-def _markers(model, corpus_dir) -> np.ndarray:
-    """The held-out utterance's synthesised markers (T, M, 3), the model's frame."""
+def _markers(model, corpus_dir, bound: bool = False) -> np.ndarray:
+    """The held-out utterance's synthesised markers (T, M, 3), the model's frame.
+
+    The plausibility bound is off by default here: its per-coordinate box and velocity limits
+    are taken along the lab's axes, so they act differently in a turned lab (measured and
+    printed in the test, not asserted: the bound belongs to talkface.synthesis.plausibility).
+    """
     uid = model.meta["held_out"][0]
     y, sr = load_audio(corpus_dir / f"{uid}.flac")
     n = default_n_frames(len(y), sr)
     ac = acoustic_features(y, sr, n_frames=n)
     segs = phones_from_labels(corpus_dir / f"{uid}.TextGrid", model.phones, n_frames=n,
                               duration=len(y) / sr)
-    return synthesize(model, ac["lpcc"], ac["lsp"], [p for p, _, _ in segs]).markers
+    return synthesize(model, ac["lpcc"], ac["lsp"], [p for p, _, _ in segs],
+                      bound=bound).markers
 
 
 def _face(model, markers, rig, mesh) -> np.ndarray:
@@ -156,6 +162,10 @@ def test_other_names_and_lab_frame_move_the_face_the_same_way(two_models):
     wrong = deform_face(mesh, rig.select(pts), k0, k)
     print(f"with the fixed registration: {np.abs(wrong - a).max():.2f} mm")
     assert np.abs(wrong - a).max() > 20 * TOLERANCE_MM
+    with_bound = np.abs(_markers(orig, tmp / "orig", bound=True) @ q.T + b
+                        - _markers(conv, tmp / "conv", bound=True)).max()
+    print(f"with the plausibility bound (axis-aligned box and velocity limits) the markers "
+          f"differ by {with_bound:.2f} mm")
 
 
 def test_marker_map_file_overrides_and_errors(two_models, tmp_path):
