@@ -23,6 +23,7 @@ import numpy as np
 from talkface.corpus.formats import Segment, read_c3d, read_labels
 from talkface.errors import DataError, ParameterError
 from talkface.features.phones import SILENCE_LABELS, map_segments, read_phone_map  # noqa: F401
+from talkface.signal import FRAME_RATE
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +45,7 @@ class AnimateResult:
 
 def phones_from_labels(path: str | Path, model_phones, *, n_frames: int, duration: float,
                        phone_map: dict[str, str] | None = None, tier: str | None = None,
-                       frame_rate: float = 120.0) -> list[tuple[str, int, int]]:
+                       frame_rate: float = FRAME_RATE) -> list[tuple[str, int, int]]:
     """Read a label file and map it onto the model's phone set (frame segments).
 
     Silence labels (empty, sil, sp, pau, ...) become the model's silence phone; other labels go
@@ -65,7 +66,7 @@ def _read_mapped(path, model_phones, duration, phone_map, tier=None):
     return map_segments(segs, model_phones, user_map=phone_map, source=path)
 
 
-def _framed(segs, n_frames: int, frame_rate: float = 120.0) -> list[tuple[str, int, int]]:
+def _framed(segs, n_frames: int, frame_rate: float = FRAME_RATE) -> list[tuple[str, int, int]]:
     from talkface.features.pipeline import frame_segments
 
     return frame_segments(segs, n_frames, frame_rate)

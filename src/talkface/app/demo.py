@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from talkface.errors import DataError
+from talkface.evaluation.lips import lip_curves, plot_lip_curves
+from talkface.signal import FRAME_RATE
 
 log = logging.getLogger(__name__)
 
@@ -52,13 +54,15 @@ def _real_english(model, out: Path, roles: dict, size: int, smooth_hz: float,
     rows = [(name, "C-HMM spline, pocketsphinx phones (the video)", None)]
     notes = []
     labels = real.with_name(f"{real.stem}_phone.lab")
-    w, h = _lip_curves(res.markers, list(model.labels), roles)
-    notes.append(f"{real.stem}: no recorded face; lip opening {h.min():.1f}-{h.max():.1f} mm, "
-                 f"lip width {w.min():.1f}-{w.max():.1f} mm")
+    lips = lip_curves(res.markers, list(model.labels), roles)
+    if lips is not None:
+        w, h = lips
+        notes.append(f"{real.stem}: no recorded face; lip opening {h.min():.1f}-{h.max():.1f} "
+                     f"mm, lip width {w.min():.1f}-{w.max():.1f} mm")
     if labels.is_file():
         ref = animate_file(model, real, labels_path=labels, smooth_hz=smooth_hz)
-        segs = [Segment(p, a / 120.0, b / 120.0) for p, a, b in res.segments]
-        truth = [Segment(p, a / 120.0, b / 120.0) for p, a, b in ref.segments]
+        segs = [Segment(p, a / FRAME_RATE, b / FRAME_RATE) for p, a, b in res.segments]
+        truth = [Segment(p, a / FRAME_RATE, b / FRAME_RATE) for p, a, b in ref.segments]
         errors, n = phone_error_rate(truth, map_segments(segs, model.phones)[0])
         motion = [(m.markers - m.markers.mean(0)).ravel() for m in (res, ref)]
         notes.append(f"{real.stem}: pocketsphinx phone error rate {errors / n:.2f} "
@@ -72,42 +76,16 @@ def _cell(m: dict | None, key: str, fmt: str) -> str:
     return "-" if m is None else format(m[key], fmt)
 
 
-def _lip_curves(markers: np.ndarray, labels: list[str], roles: dict) -> tuple[np.ndarray, ...]:
-    w, h = roles["lip_width_pair"], roles["lip_height_pair"]
-    i = [labels.index(m) for m in (*w, *h)]
-    return (np.linalg.norm(markers[:, i[0]] - markers[:, i[1]], axis=1),
-            np.linalg.norm(markers[:, i[2]] - markers[:, i[3]], axis=1))
-
-
 def figure4(path: Path, title: str, recorded: np.ndarray, curves: dict[str, np.ndarray],
-            labels: list[str], roles: dict) -> Path:
-    """Lip width (top) and opening (bottom) in mm: recorded and each synthesis."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from talkface.io import atomic_output
-
-    t = np.arange(len(recorded)) / 120.0
-    fig, ax = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
-    rw, rh = _lip_curves(recorded, labels, roles)
-    ax[0].plot(t, rw, "k", lw=2, label="recorded")
-    ax[1].plot(t, rh, "k", lw=2, label="recorded")
-    for name, m in curves.items():
-        w, h = _lip_curves(m, labels, roles)
-        ax[0].plot(t, w, lw=1.2, label=name)
-        ax[1].plot(t, h, lw=1.2, label=name)
-    ax[0].set_ylabel("lip width (mm)")
-    ax[1].set_ylabel("lip opening (mm)")
-    ax[1].set_xlabel("time (s)")
-    ax[0].set_title(title)
-    ax[0].legend(fontsize=8, ncol=2)
-    fig.tight_layout()
-    with atomic_output(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+            labels: list[str], roles: dict) -> Path | None:
+    """Lip width (top) and opening (bottom) in mm: recorded and each synthesis (markers
+    (T, M, 3) each); None when the corpus names no lip pairs."""
+    rec = lip_curves(recorded, labels, roles)
+    if rec is None:
+        return None
+    drawn = {name: lip_curves(m, labels, roles) for name, m in curves.items()}
+    return plot_lip_curves(path, rec, {k: v for k, v in drawn.items() if v is not None},
+                           title=title)
 
 
 def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path | None = None,
@@ -161,8 +139,9 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
                 curves[name] = r.markers
         if k == 0:
             drawn = list(curves)
-            written.append(figure4(out / "figure4.png", f"{utt.id}: " + " ".join(f.phones),
-                                   f.markers, curves, model.labels, roles))
+            fig = figure4(out / "figure4.png", f"{utt.id}: " + " ".join(f.phones), f.markers,
+                          curves, model.labels, roles)
+            written += [] if fig is None else [fig]
     notes: list[str] = []
     if real_recording is not None and Path(real_recording).is_file():
         real_rows, real_notes, real_out = _real_english(model, out, roles, size,
@@ -170,11 +149,13 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
         rows += real_rows
         notes += real_notes
         written += real_out
-        lips_mm = [_lip_curves(f.markers, model.labels, roles) for f in feats.values()]
-        w = np.concatenate([c[0] for c in lips_mm])
-        h = np.concatenate([c[1] for c in lips_mm])
-        notes.append(f"built-in sentences (recorded): lip opening {h.min():.1f}-{h.max():.1f} "
-                     f"mm, lip width {w.min():.1f}-{w.max():.1f} mm")
+        lips_mm = [c for f in feats.values()
+                   if (c := lip_curves(f.markers, model.labels, roles)) is not None]
+        if lips_mm:
+            w = np.concatenate([c[0] for c in lips_mm])
+            h = np.concatenate([c[1] for c in lips_mm])
+            notes.append(f"built-in sentences (recorded): lip opening {h.min():.1f}-"
+                         f"{h.max():.1f} mm, lip width {w.min():.1f}-{w.max():.1f} mm")
     # rows: (utterance, method, metrics or None where there is no recorded face)
     table = ["| utterance | method | r | RMSE (mm) | N-M | N-E | K-L |",
              "|---|---|---|---|---|---|---|"]

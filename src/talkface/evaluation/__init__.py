@@ -10,6 +10,7 @@ paired_tests          paired t-tests with Bonferroni correction (``stats``); pai
 collapse_path, enumerate_paths, n_paths, entropy_bound, path_distribution, path_entropy,
 most_frequent_path, classify_path, path_mode, path_label, class_shares, format_path
                       joint-state paths through phone models (``paths``, Table 2)
+lip_curves, plot_lip_curves  lip width and opening, Figure 4 (``lips``)
 """
 
 from talkface.evaluation.metrics import (

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from talkface.errors import ParameterError
+from talkface.evaluation.lips import lip_curves
 from talkface.io import atomic_output
 
 log = logging.getLogger(__name__)
@@ -204,14 +205,9 @@ def run_task(task: Task, features_by_id: dict[str, Any] | None, corpus_root: str
 
 
 def _lip_tracks(markers: np.ndarray, labels: Sequence[str], roles: dict) -> list | None:
-    """Lip spreading width and opening height (mm) per frame, for Figure 4."""
-    w, h = roles.get("lip_width_pair"), roles.get("lip_height_pair")
-    if not w or not h or not all(m in labels for m in (*w, *h)):
-        return None
-    li = [labels.index(m) for m in (*w, *h)]
-    width = np.linalg.norm(markers[:, li[0]] - markers[:, li[1]], axis=1)
-    height = np.linalg.norm(markers[:, li[2]] - markers[:, li[3]], axis=1)
-    return [np.round(width, 3).tolist(), np.round(height, 3).tolist()]
+    """:func:`~talkface.evaluation.lips.lip_curves` as JSON lists (mm, 3 decimals)."""
+    curves = lip_curves(markers, labels, roles)
+    return None if curves is None else [np.round(c, 3).tolist() for c in curves]
 
 
 def _executor(n_jobs: int, scheduler: str | None):

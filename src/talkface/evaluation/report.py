@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from talkface.evaluation.lips import plot_lip_curves
 from talkface.io import atomic_output
 
 PAPER_TABLE1 = {  # Xue et al. 2006, Table 1 ([3,3], MICSA 2, ratio 1.875:1)
@@ -143,30 +144,14 @@ def figure4(results: list[dict], out_dir: Path) -> dict[str, Any] | None:
                 if uid in r.get("recorded_lip_tracks", {})), None)
     if rec is None:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    t = np.arange(len(rec[0])) / 120.0
-    for k in range(2):
-        ax[k].plot(t, rec[k], "k", lw=2.2, label="recorded")
+    curves = {}
     for r in rs:
         for name, tracks in r["lip_tracks"].items():
             if uid in tracks and tracks[uid] is not None and (
                     "spline" in name or r["kind"] == "baselines"):
-                for k in range(2):
-                    ax[k].plot(t, tracks[uid][k], lw=1.0, label=_method_name(r, name))
-    ax[0].set_ylabel("lip spreading width (mm)")
-    ax[1].set_ylabel("lip opening height (mm)")
-    ax[1].set_xlabel("time (s)")
-    ax[0].set_title(f"Figure 4: {uid}")
-    ax[0].legend(fontsize=7, ncol=3)
-    fig.tight_layout()
-    with atomic_output(out_dir / "figure4.png", suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+                curves[_method_name(r, name)] = tracks[uid]
+    plot_lip_curves(out_dir / "figure4.png", rec, curves, title=f"Figure 4: {uid}",
+                    legend_columns=3)
     return {"utterance": uid, "file": "figure4.png"}
 
 

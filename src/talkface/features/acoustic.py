@@ -40,6 +40,7 @@ import numpy as np
 import scipy.signal
 
 from talkface.errors import ParameterError
+from talkface.signal import FRAME_RATE
 from talkface.validation import is_int, require
 
 __all__ = [
@@ -94,7 +95,7 @@ class AcousticConfig:
         K_min = noise_floor * sqrt(sum(window ** 2)).
     """
 
-    frame_rate: float = 120.0
+    frame_rate: float = FRAME_RATE
     window_s: float = 0.025
     preemphasis: float = 0.97
     lpc_order: int = 16
@@ -132,7 +133,7 @@ class AcousticConfig:
 # Framing
 
 
-def frame_centres(n_frames: int, sr: float, frame_rate: float = 120.0) -> np.ndarray:
+def frame_centres(n_frames: int, sr: float, frame_rate: float = FRAME_RATE) -> np.ndarray:
     """Sample index of the centre of every frame.
 
     ``(T,) int64``: c_k = floor(k * sr / frame_rate + 1/2), computed for each k directly (never
@@ -157,7 +158,7 @@ def frame_centres(n_frames: int, sr: float, frame_rate: float = 120.0) -> np.nda
                     dtype=np.int64)
 
 
-def default_n_frames(n_samples: int, sr: float, frame_rate: float = 120.0) -> int:
+def default_n_frames(n_samples: int, sr: float, frame_rate: float = FRAME_RATE) -> int:
     """Frames at t = k / frame_rate for every t within the signal: floor(duration * rate) + 1.
 
     Zero samples give one frame (t = 0), so the result is never 0.

@@ -33,6 +33,7 @@ from talkface.errors import DataError
 from talkface.features.acoustic import AcousticConfig, acoustic_features
 from talkface.features.optical import MarkerRoles, OpticalConfig, clean_markers, displacements
 from talkface.io import load_artifact, save_artifact
+from talkface.signal import FRAME_RATE
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +91,7 @@ class UtteranceFeatures:
 
 
 def frame_segments(segments: Sequence[Segment], n_frames: int,
-                   frame_rate: float = 120.0) -> list[tuple[str, int, int]]:
+                   frame_rate: float = FRAME_RATE) -> list[tuple[str, int, int]]:
     """Segments in seconds -> (phone, start_frame, end_frame) covering 0..n_frames.
 
     Frame k (centred at k / frame_rate) belongs to the segment that contains its centre, so a

@@ -58,11 +58,11 @@ import numpy as np
 from talkface.corpus.formats import write_c3d
 from talkface.errors import ParameterError
 from talkface.io import atomic_output
+from talkface.signal import FRAME_RATE
 from talkface.synthesis.mesh import vertex_normals
 
 log = logging.getLogger(__name__)
 
-MARKER_RATE = 120.0
 DEFAULT_VARIANCE = 0.999
 MAX_TARGETS = 32
 #: keyframes decomposed at once by the glb's PCA (more are projected, see ``_key_pca``)
@@ -103,14 +103,14 @@ def _check_markers(points: np.ndarray, labels) -> np.ndarray:
 
 
 def write_markers_c3d(path: str | Path, points: np.ndarray, labels: list[str], *,
-                      rate: float = MARKER_RATE) -> Path:
+                      rate: float = FRAME_RATE) -> Path:
     """Markers (T, M, 3) in mm to a labelled C3D file (written atomically)."""
     points = _check_markers(points, labels)
     return write_c3d(path, points, list(labels), rate)
 
 
 def write_markers_csv(path: str | Path, points: np.ndarray, labels: list[str], *,
-                      rate: float = MARKER_RATE) -> Path:
+                      rate: float = FRAME_RATE) -> Path:
     """Markers (T, M, 3) in mm to CSV: ``frame,time,<label>_X,<label>_Y,<label>_Z,...``."""
     points = _check_markers(points, labels)
     t, m, _ = points.shape
@@ -207,7 +207,7 @@ def _key_pca(keys_at, n_keys: int, neutral: np.ndarray, variance: float,
     return (basis * peak[:, None]).reshape(targets.shape), weights / peak, explained
 
 
-def glb_key_frames(n_frames: int, rate: float = MARKER_RATE,
+def glb_key_frames(n_frames: int, rate: float = FRAME_RATE,
                    sample_rate: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
     """The frames and times of a glb animation's keys: every 1/sample_rate s, plus the last
     frame when the trajectory ends between two keys. Returns ``(index (N,), times (N,))``;
@@ -228,7 +228,7 @@ def write_glb(
     faces: np.ndarray,
     *,
     neutral: np.ndarray | None = None,
-    rate: float = MARKER_RATE,
+    rate: float = FRAME_RATE,
     sample_rate: float = 30.0,
     variance: float = DEFAULT_VARIANCE,
     max_targets: int = MAX_TARGETS,

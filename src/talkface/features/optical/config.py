@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from talkface.signal import FRAME_RATE
 from talkface.validation import is_int, require
 
 
@@ -52,7 +53,7 @@ class OpticalConfig:
         their Wiener gain (:func:`spatial_denoise`); needs ``lowpass_hz``.
     """
 
-    frame_rate: float = 120.0
+    frame_rate: float = FRAME_RATE
     max_spline_gap: int = 10
     fill_rank: int | None = None
     fill_max_rank: int = 30

@@ -10,6 +10,7 @@ import numpy as np
 from talkface.errors import NotFittedError, ParameterError
 from talkface.features.optical.config import OpticalConfig
 from talkface.io import load_artifact, save_artifact
+from talkface.signal import FRAME_RATE
 from talkface.validation import is_int, require
 
 TRANSFORM_KIND = "optical-transform"
@@ -76,7 +77,7 @@ class OpticalTransform:
         vdisp_list: Sequence[np.ndarray],
         *,
         lms_seconds: float | None = 120.0,
-        frame_rate: float = 120.0,
+        frame_rate: float = FRAME_RATE,
         n_components: int | None = None,
         variance: float | None = None,
     ) -> OpticalTransform:

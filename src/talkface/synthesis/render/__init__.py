@@ -53,7 +53,6 @@ from talkface.synthesis.render.colours import (
 from talkface.synthesis.render.media import DEFAULT_FPS, probe_media, write_mp4
 from talkface.synthesis.render.renderer import DEFAULT_SIZE, Renderer, render_png
 from talkface.synthesis.render.video import (
-    MARKER_RATE,
     NORMALS_BLOCK,
     FrameSource,
     frame_source,
@@ -73,7 +72,6 @@ __all__ = [
     "IRIS",
     "IRIS_ANGLE",
     "MARKER_COLOUR",
-    "MARKER_RATE",
     "NORMALS_BLOCK",
     "PART_COLOURS",
     "PUPIL_ANGLE",

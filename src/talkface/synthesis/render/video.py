@@ -11,13 +11,13 @@ from typing import Protocol
 import numpy as np
 
 from talkface.errors import ParameterError
+from talkface.signal import FRAME_RATE
 from talkface.synthesis.mesh import vertex_normals
 from talkface.synthesis.render.media import DEFAULT_FPS, _speech_duration, write_mp4
 from talkface.synthesis.render.renderer import DEFAULT_SIZE, Renderer
 
 log = logging.getLogger(__name__)
 
-MARKER_RATE = 120.0
 #: video frames whose vertex normals are computed together
 NORMALS_BLOCK = 64
 
@@ -31,7 +31,7 @@ class FrameSource(Protocol):
     def __getitem__(self, index: np.ndarray) -> np.ndarray: ...
 
 
-def video_frame_indices(n_samples: int, rate: float = MARKER_RATE,
+def video_frame_indices(n_samples: int, rate: float = FRAME_RATE,
                         fps: float = DEFAULT_FPS, duration: float | None = None) -> np.ndarray:
     """Trajectory samples shown by each video frame: (N,) int.
 
@@ -56,7 +56,7 @@ def render_video(
     audio: str | Path | None = None,
     audio_samples: np.ndarray | None = None,
     audio_rate: int | None = None,
-    rate: float = MARKER_RATE,
+    rate: float = FRAME_RATE,
     fps: float = DEFAULT_FPS,
     size: int = DEFAULT_SIZE,
     neutral: np.ndarray | None = None,
