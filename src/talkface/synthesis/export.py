@@ -461,7 +461,7 @@ def _check_blendshapes(names, weights) -> tuple[list[str], np.ndarray]:
     return names, weights
 
 
-def write_arkit_csv(path: str | Path, names, weights: np.ndarray, *, rate: float = MARKER_RATE,
+def write_arkit_csv(path: str | Path, names, weights: np.ndarray, *, rate: float = FRAME_RATE,
                     out_rate: float = ARKIT_CSV_RATE) -> Path:
     """The 52 ARKit weights as a Live Link Face CSV (layout in the module docstring).
 
@@ -507,7 +507,7 @@ def write_blendshape_glb(
     weights: np.ndarray,
     names,
     *,
-    rate: float = MARKER_RATE,
+    rate: float = FRAME_RATE,
     sample_rate: float | None = 60.0,
     colours: np.ndarray | None = None,
 ) -> dict:
