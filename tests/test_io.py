@@ -8,7 +8,7 @@ import stat
 import numpy as np
 import pytest
 
-from talkface.errors import ModelFormatError
+from talkface.errors import ModelFormatError, ParameterError
 from talkface.io import atomic_output, load_artifact, save_artifact
 
 
@@ -31,7 +31,7 @@ def test_roundtrip_and_checks(tmp_path, rng):
     (tmp_path / "cut.npz").write_bytes(p.read_bytes()[:100])
     with pytest.raises(ModelFormatError, match="cut.npz"):
         load_artifact(tmp_path / "cut.npz", kind="thing", versions=2)
-    with pytest.raises(TypeError):
+    with pytest.raises(ParameterError, match="dtype object"):
         save_artifact(tmp_path / "o.npz", kind="t", version=1,
                       arrays={"o": np.array([object()], dtype=object)})
 

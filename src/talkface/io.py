@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from talkface import __version__
-from talkface.errors import ModelFormatError
+from talkface.errors import ModelFormatError, ParameterError
 
 HEADER_KEY = "__header__"
 
@@ -106,9 +106,10 @@ def save_artifact(
     for name, a in arrays.items():
         a = np.asarray(a)
         if a.dtype.hasobject:
-            raise TypeError(f"array {name!r} has dtype object; artefacts hold numeric data only")
+            raise ParameterError(f"array {name!r} has dtype object; artefacts hold numeric data "
+                                 "only")
         if name == HEADER_KEY:
-            raise ValueError(f"array name {HEADER_KEY!r} is reserved")
+            raise ParameterError(f"array name {HEADER_KEY!r} is reserved")
         clean[name] = a
     header = {
         "format": "talkface",

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from talkface.errors import DataError
+from talkface.errors import DataError, ParameterError
 from talkface.io import atomic_output
 
 log = logging.getLogger(__name__)
@@ -129,7 +129,7 @@ def write_c3d(path: str | Path, points: np.ndarray, labels: list[str], rate: flo
 
     points = np.asarray(points, dtype=float)
     if points.ndim != 3 or points.shape[2] != 3 or points.shape[1] != len(labels):
-        raise ValueError(f"points must be (T, {len(labels)}, 3); got {points.shape}")
+        raise ParameterError(f"points must be (T, {len(labels)}, 3); got {points.shape}")
     T, M, _ = points.shape
     c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [float(rate)]

@@ -39,7 +39,7 @@ import numba
 import numpy as np
 import scipy.signal
 
-from talkface.errors import ParameterError
+from talkface.errors import ParameterError, TalkfaceError
 from talkface.signal import FRAME_RATE
 from talkface.validation import is_int, require
 
@@ -692,8 +692,15 @@ def acoustic_features_reference(
     cos(w), so its LSFs agree with :func:`acoustic_features` to about 1e-4 rad, and at high
     sampling rates it can miss crowded low-frequency roots (the frame then raises
     RuntimeError).  Signature and output as :func:`acoustic_features`.
+
+    pysptk is not a dependency of the library (only of this check): ``pip install
+    'talkface[bench]'``; without it this raises :class:`~talkface.errors.TalkfaceError`.
     """
-    import pysptk
+    try:
+        import pysptk
+    except ImportError:
+        raise TalkfaceError("acoustic_features_reference needs pysptk: pip install "
+                            "'talkface[bench]'") from None
 
     raw, frames, window, _ = _prepare(y, sr, n_frames, config)
     order = config.lpc_order
