@@ -88,10 +88,10 @@ def features(y, sr):
 
 def loop_segments(model, ac):
     """The phone loop's segments in seconds (frames at 120 Hz, as animate decodes them)."""
-    from talkface.app.animate import recognise
+    from talkface.app.animate import recognize_loop
     from talkface.corpus.formats import Segment
 
-    return [Segment(p, a / 120.0, b / 120.0) for p, a, b in recognise(model, ac["lpcc"])]
+    return [Segment(p, a / 120.0, b / 120.0) for p, a, b in recognize_loop(model, ac["lpcc"])]
 
 
 def face(model, ac, segs):

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from talkface import __version__
-from talkface.dbn import BackoffWarning, DBNConfig, PhoneDBNSet, fit_dbn, load_model
+from talkface.dbn import BackoffWarning, DBNConfig, PhoneDBNSet, fit_dbn
 from talkface.dbn.recognition import PhoneBigram
 from talkface.errors import DataError, ModelFormatError, ParameterError
 from talkface.features.optical import OpticalTransform
@@ -132,7 +132,7 @@ class TalkingFaceModel:
             if _sha256(path / name) != digest:
                 raise ModelFormatError(path / name, "checksum mismatch: the file was modified, "
                                                     "corrupted or comes from another model")
-        dbn = load_model(path / "dbn.npz")
+        dbn = PhoneDBNSet.load(path / "dbn.npz")
         transform = OpticalTransform.load(path / "optical.npz")
         baseline = PhoneRegression.load(path / "baseline.npz")
         if "plausibility.npz" not in doc.get("sha256", {}):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from oracles import random_model
 
-from talkface.dbn import load_model
+from talkface.dbn import PhoneDBNSet
 from talkface.errors import ModelFormatError
 from talkface.io import load_artifact, save_artifact
 
@@ -19,7 +19,7 @@ def test_roundtrip(tmp_path, rng, kind):
     model = random_model(kind, ("sil", "a", "b"), (3, 3), 2, rng=rng)
     model.meta = {"backoff": [{"phone": "a", "what": "x"}], "tokens": {"a": 1}}
     path = model.save(tmp_path / "m.npz")
-    back = load_model(path)
+    back = PhoneDBNSet.load(path)
     assert back.phones == model.phones and back.config == model.config
     assert back.meta == model.meta
     for name in model._ARRAYS:
@@ -41,12 +41,12 @@ def test_changed_byte_is_detected(tmp_path, rng):
     members["means_a"].flat[3] += 1e-9
     np.savez(tmp_path / "bad.npz", **members)
     with pytest.raises(ModelFormatError, match="checksum"):
-        load_model(tmp_path / "bad.npz")
+        PhoneDBNSet.load(tmp_path / "bad.npz")
     raw = bytearray(path.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     (tmp_path / "flip.npz").write_bytes(bytes(raw))
     with pytest.raises(ModelFormatError):
-        load_model(tmp_path / "flip.npz")
+        PhoneDBNSet.load(tmp_path / "flip.npz")
 
 
 def test_other_version_or_kind_is_refused(tmp_path, rng):
@@ -55,20 +55,20 @@ def test_other_version_or_kind_is_refused(tmp_path, rng):
     meta = {"config": model.config.to_dict(), "phones": list(model.phones), "training": {}}
     save_artifact(tmp_path / "v2.npz", kind="dbn-model", version=2, arrays=arrays, meta=meta)
     with pytest.raises(ModelFormatError, match="version 2"):
-        load_model(tmp_path / "v2.npz")
+        PhoneDBNSet.load(tmp_path / "v2.npz")
     save_artifact(tmp_path / "k.npz", kind="optical-transform", version=1, arrays=arrays,
                   meta=meta)
     with pytest.raises(ModelFormatError, match="expected a 'dbn-model'"):
-        load_model(tmp_path / "k.npz")
+        PhoneDBNSet.load(tmp_path / "k.npz")
     bad = dict(arrays, arc_p=arrays["arc_p"][:, :-1])
     save_artifact(tmp_path / "s.npz", kind="dbn-model", version=1, arrays=bad, meta=meta)
     with pytest.raises(ModelFormatError, match="arc_p"):
-        load_model(tmp_path / "s.npz")
+        PhoneDBNSet.load(tmp_path / "s.npz")
     meta_bad = json.loads(json.dumps(meta))
     meta_bad["config"]["kind"] = "hmm"
     save_artifact(tmp_path / "c.npz", kind="dbn-model", version=1, arrays=arrays, meta=meta_bad)
     with pytest.raises(ModelFormatError, match="metadata"):
-        load_model(tmp_path / "c.npz")
+        PhoneDBNSet.load(tmp_path / "c.npz")
 
 
 def test_sentence_arrays_follow_changes_of_the_transitions(rng):

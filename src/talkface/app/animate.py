@@ -95,7 +95,7 @@ class DeformedFace:
                            distances=self.distances)
 
 
-def recognise(model, lpcc: np.ndarray) -> list[tuple[str, int, int]]:
+def recognize_loop(model, lpcc: np.ndarray) -> list[tuple[str, int, int]]:
     """Phone segments of an utterance from its audio alone (the model's phone loop)."""
     from talkface.dbn.recognition import recognize_phones
 
@@ -151,7 +151,7 @@ def phone_source(model, y: np.ndarray, sr: int, lpcc: np.ndarray, *, audio_path:
         segs = recognize_english(y, sr)
         how = "pocketsphinx"
     else:
-        return recognise(model, lpcc), "recognised", ""
+        return recognize_loop(model, lpcc), "recognised", ""
     mapped, used = map_segments(segs, model.phones, user_map=phone_map,
                                 maps=[PhoneMap.arpabet()], source=text_source
                                 if text is not None else audio_path)

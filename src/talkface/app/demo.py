@@ -91,7 +91,7 @@ def figure4(path: Path, title: str, recorded: np.ndarray, curves: dict[str, np.n
 def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path | None = None,
              corpus_dir: str | Path | None = None, size: int = 384,
              real_recording: str | Path | None = REAL_ENGLISH) -> dict:
-    from talkface.app.animate import animate_file, recognise
+    from talkface.app.animate import animate_file, recognize_loop
     from talkface.corpus import builtin_corpus_dir, load_corpus
     from talkface.evaluation.metrics import utterance_metrics
     from talkface.features.pipeline import corpus_features
@@ -121,7 +121,7 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
                            compare_c3d=utt.c3d, size=size, smooth_hz=DEFAULT_SMOOTH_HZ)
         written += res.outputs
         curves = {}
-        recognised = [p for p, _, _ in recognise(model, f.lpcc)]
+        recognised = [p for p, _, _ in recognize_loop(model, f.lpcc)]
         # (name, phones, options, drawn in the figure)
         for name, phones, kw, plot in (
                 ("C-HMM spline (paper)", f.phones, {"trajectory": "spline"}, True),

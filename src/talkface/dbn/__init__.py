@@ -13,7 +13,6 @@ fit_dbn             HInit / HRest / HERest training over a corpus's features -> 
 PhoneDBNSet         decode_audio_only, decode, decode_causal, posteriors, log_likelihood,
                     forced_align, visual_mean_path, visual_means, audio_means,
                     transition_matrix, save
-load_model          read a saved PhoneDBNSet
 DecodeResult, PosteriorResult, BackoffWarning
 """
 
@@ -23,7 +22,6 @@ from talkface.dbn.models import (
     DecodeResult,
     PhoneDBNSet,
     PosteriorResult,
-    load_model,
 )
 from talkface.dbn.topology import SentenceModel, Topology, build_sentence
 from talkface.dbn.training import BackoffWarning, fit_dbn
@@ -39,5 +37,4 @@ __all__ = [
     "Topology",
     "build_sentence",
     "fit_dbn",
-    "load_model",
 ]

@@ -19,8 +19,7 @@ tied per-chain Gaussians of Eq. 9; they differ in how the joint transition proba
 Public API
 ----------
 DBNConfig          the hyperparameters (frozen; saved in the model file)
-PhoneDBNSet        trained phone models: scoring, decoding, posteriors, save
-load_model         read a PhoneDBNSet written by PhoneDBNSet.save
+PhoneDBNSet        trained phone models: scoring, decoding, posteriors, save / load
 DecodeResult, PosteriorResult
 factored_arc_probs, chain_step_probs, free_arc_probs, floor_rows   transition parameterisations
 chmm_transition_mstep, chmm_row_mstep   the exact C-HMM transition M-step (docs/dbn.md)
@@ -822,35 +821,36 @@ class PhoneDBNSet:
         return save_artifact(path, kind=MODEL_KIND, version=FORMAT_VERSION,
                              arrays={n: getattr(self, n) for n in self._ARRAYS}, meta=meta)
 
+    @classmethod
+    def load(cls, path: str | Path) -> PhoneDBNSet:
+        """Read a model set written by :meth:`save`.
 
-def load_model(path: str | Path) -> PhoneDBNSet:
-    """Read a :class:`PhoneDBNSet` written by :meth:`PhoneDBNSet.save`.
-
-    Raises
-    ------
-    ModelFormatError
-        Another format version, a modified or truncated file, or arrays inconsistent with the
-        stored configuration.
-    """
-    arrays, meta = load_artifact(path, kind=MODEL_KIND, versions=FORMAT_VERSION)
-    try:
-        config = DBNConfig.from_dict(meta["config"])
-        phones = tuple(meta["phones"])
-    except (KeyError, TypeError, ParameterError) as exc:
-        raise ModelFormatError(path, f"bad model metadata ({exc})") from None
-    topo = config.topology
-    P = len(phones)
-    missing = set(PhoneDBNSet._ARRAYS) - set(arrays)
-    if missing:
-        raise ModelFormatError(path, f"missing arrays {sorted(missing)}")
-    Na, Nv, K = topo.n_audio, topo.n_visual, topo.n_states
-    Da = arrays["means_a"].shape[-1]
-    Dv = arrays["means_v"].shape[-1]
-    expect = {"means_a": (P, Na, Da), "vars_a": (P, Na, Da), "means_v": (P, Nv, Dv),
-              "vars_v": (P, Nv, Dv), "arc_p": (P, topo.n_arcs), "step_a": (P, K),
-              "step_v": (P, K), "chain_a": (P, Na), "chain_v": (P, Nv)}
-    for n, shp in expect.items():
-        if arrays[n].shape != shp:
-            raise ModelFormatError(path, f"array {n!r} has shape {arrays[n].shape}, expected {shp}")
-    return PhoneDBNSet(config=config, phones=phones, meta=meta.get("training", {}),
-                       **{n: np.asarray(arrays[n], dtype=np.float64) for n in PhoneDBNSet._ARRAYS})
+        Raises
+        ------
+        ModelFormatError
+            Another format version, a modified or truncated file, or arrays inconsistent with the
+            stored configuration.
+        """
+        arrays, meta = load_artifact(path, kind=MODEL_KIND, versions=FORMAT_VERSION)
+        try:
+            config = DBNConfig.from_dict(meta["config"])
+            phones = tuple(meta["phones"])
+        except (KeyError, TypeError, ParameterError) as exc:
+            raise ModelFormatError(path, f"bad model metadata ({exc})") from None
+        topo = config.topology
+        P = len(phones)
+        missing = set(cls._ARRAYS) - set(arrays)
+        if missing:
+            raise ModelFormatError(path, f"missing arrays {sorted(missing)}")
+        Na, Nv, K = topo.n_audio, topo.n_visual, topo.n_states
+        Da = arrays["means_a"].shape[-1]
+        Dv = arrays["means_v"].shape[-1]
+        expect = {"means_a": (P, Na, Da), "vars_a": (P, Na, Da), "means_v": (P, Nv, Dv),
+                  "vars_v": (P, Nv, Dv), "arc_p": (P, topo.n_arcs), "step_a": (P, K),
+                  "step_v": (P, K), "chain_a": (P, Na), "chain_v": (P, Nv)}
+        for n, shp in expect.items():
+            if arrays[n].shape != shp:
+                raise ModelFormatError(path, f"array {n!r} has shape {arrays[n].shape}, "
+                                             f"expected {shp}")
+        return cls(config=config, phones=phones, meta=meta.get("training", {}),
+                   **{n: np.asarray(arrays[n], dtype=np.float64) for n in cls._ARRAYS})

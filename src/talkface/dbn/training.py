@@ -69,7 +69,8 @@ from talkface.errors import DataError, ParameterError
 
 log = logging.getLogger(__name__)
 
-Segment = tuple[str, int, int]
+#: a phone segment in frames: (phone, start, end_exclusive); corpus.Segment is in seconds
+FrameSegment = tuple[str, int, int]
 
 
 class BackoffWarning(UserWarning):
@@ -705,7 +706,7 @@ def _chain_run(
 def fit_dbn(
     audio_list: Sequence[np.ndarray],
     visual_list: Sequence[np.ndarray],
-    segments_list: Sequence[Sequence[Segment]],
+    segments_list: Sequence[Sequence[FrameSegment]],
     config: DBNConfig | None = None,
     *,
     phone_set: Sequence[str] | None = None,
