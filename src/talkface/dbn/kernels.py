@@ -16,8 +16,11 @@ factors per joint state.
 The forward-backward recursion runs in the scaled linear domain (alpha normalised every frame);
 if a frame's normaliser falls below ``_TINY`` (all reachable joint states far below the
 per-frame maxima of the chain tables), that frame is recomputed with the log values and an
-exact shift, so the result stays exact; if no reachable state remains at all the kernel reports
-failure and the caller falls back to :func:`fb_log`, the log-domain implementation.
+exact shift; if no reachable state remains at all the kernel reports failure and the caller
+falls back to :func:`fb_log`, the log-domain implementation.  Mass below ``_FLUSH`` of a frame's
+total is dropped, which loses a path that falls that far behind at one frame and wins later
+(one outlier frame suffices): :func:`talkface.dbn.decoding.forward_backward` checks every
+scaled answer against exact bounds and recomputes it with :func:`fb_log` where they fail.
 
 Public API (all arrays float64 / int64, C-contiguous)
 ----------
@@ -141,8 +144,9 @@ def forward_scaled(
         nlo = S
         nhi = -1
         for s in range(wlo, whi + 1):
-            # Flush mass below _FLUSH to zero: denormal arithmetic is ~100x slower and such
-            # states are decaying out of reach anyway (relative error < 1e-290).
+            # Flush mass below _FLUSH to zero: denormal arithmetic is ~100x slower.  Usually
+            # such states are decaying out of reach; when one was not (it wins later), the
+            # caller's checks catch it and the log domain recomputes the item.
             x = at[s] * inv
             if x > _FLUSH:
                 at[s] = x
