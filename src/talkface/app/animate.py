@@ -191,6 +191,8 @@ def animate_file(
     face_rig: str | Path | None = None,
     marker_map: dict[str, str | None] | None = None,
     marker_map_source: str | Path | None = None,
+    arkit_csv: str | Path | None = None,
+    arkit_rate: float = 60.0,
 ) -> AnimateResult:
     """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
 
@@ -203,6 +205,9 @@ def animate_file(
     out of the deformation with a warning (at least three must be placed). ``marker_map``
     (marker -> face point, None for "not on the face"; read from ``marker_map_source``)
     replaces the model's own (corpus.toml ``[markers.face]``); see :func:`drive_face`.
+    ``arkit_csv`` writes the ARKit-52 weights solved from the markers as a Live Link Face CSV
+    at ``arkit_rate`` fps; with the built-in face the ``glb`` carries the 52 ARKit-named
+    morph targets and their weights (docs/exports.md), with another mesh its PCA targets.
     """
     from talkface.audio import check_audio_quality, load_audio
     from talkface.features.acoustic import acoustic_features, default_n_frames
@@ -239,7 +244,7 @@ def animate_file(
         from talkface.synthesis.export import write_markers_csv
 
         out.outputs.append(write_markers_csv(markers_csv, res.markers, model.labels))
-    if video is None and glb is None:
+    if video is None and glb is None and arkit_csv is None:
         return out
     from talkface.synthesis.mesh import load_face_mesh, load_face_rig, skin_distances
 
@@ -248,8 +253,23 @@ def animate_file(
     face = drive_face(model, rig, mesh, marker_map=marker_map, map_source=marker_map_source,
                       rig_source=face_rig)
     out.warnings.extend(face.warnings)
-    distances = skin_distances(mesh, face.rig)  # shared by the synthesis and the recording
     keys0, keys = face.keypoints(res.markers)
+    arkit = None
+    if arkit_csv is not None or glb is not None:
+        arkit = arkit_weights(face, keys0, keys, builtin=face_mesh is None)
+    if arkit_csv is not None:
+        from talkface.synthesis.export import write_arkit_csv
+
+        if arkit is None:
+            raise DataError(face_mesh, "this face mesh has no ARKit blendshapes; --arkit "
+                                       "needs the built-in face")
+        out.outputs.append(write_arkit_csv(arkit_csv, arkit[0].names, arkit[1],
+                                           out_rate=arkit_rate))
+    if video is None and (glb is None or arkit is not None):
+        if glb is not None:
+            out.outputs.append(_write_arkit_glb(glb, *arkit))
+        return out
+    distances = skin_distances(mesh, face.rig)  # shared by the synthesis and the recording
     frames = DeformedFace(mesh, face.rig, keys0, keys, distances)
     compare = None
     if compare_c3d is not None:
@@ -257,7 +277,9 @@ def animate_file(
         compare = DeformedFace(mesh, face.rig, keys0, rec_keys, distances)
     # the outputs fetch only the frames they show (the video's 30 fps, the glb's keys) and in
     # blocks, so long speech never holds every deformed frame in memory
-    if glb is not None:
+    if glb is not None and arkit is not None:
+        out.outputs.append(_write_arkit_glb(glb, *arkit))
+    elif glb is not None:
         from talkface.synthesis.export import write_glb
         from talkface.synthesis.render import vertex_colours
 
@@ -272,6 +294,31 @@ def animate_file(
                      part=mesh.part)
         out.outputs.append(Path(video))
     return out
+
+
+def arkit_weights(face: FaceDrive, keys0: np.ndarray, keys: np.ndarray, *,
+                  builtin: bool = True):
+    """The ARKit-52 weights (T, 52) that put the blendshape face's marker points on the key
+    points (:func:`talkface.synthesis.blendshapes.solve_weights`), with the face; None when
+    the face mesh is not the built-in one (no blendshapes)."""
+    if not builtin:
+        return None
+    from talkface.synthesis.blendshapes import load_blendshape_face, solve_weights
+
+    bface = load_blendshape_face(mesh=face.mesh)
+    weights = solve_weights(bface.marker_basis(face.rig), keys - keys0[None],
+                            names=bface.names)
+    return bface, weights
+
+
+def _write_arkit_glb(path, bface, weights) -> Path:
+    from talkface.synthesis.export import write_blendshape_glb
+    from talkface.synthesis.render import vertex_colours
+
+    mesh = bface.mesh
+    write_blendshape_glb(path, mesh.vertices, mesh.faces, bface.deltas, weights, bface.names,
+                         colours=vertex_colours(mesh.vertices, mesh.part))
+    return Path(path)
 
 
 @dataclass

@@ -224,9 +224,13 @@ def cmd_animate(args: argparse.Namespace) -> int:
             raise UsageError(f"{args.model} holds a {model.dbn.kind} model; train a {method} "
                              f"with: talkface train CORPUS --model {method} -o MODEL")
         method = "dbn"
-    outputs = [p for p in (args.output, args.markers, args.csv, args.glb) if p is not None]
+    outputs = [p for p in (args.output, args.markers, args.csv, args.glb, args.arkit)
+               if p is not None]
     if not outputs:
-        raise UsageError("nothing to write: give -o OUT.mp4 and/or --markers/--csv/--glb")
+        raise UsageError("nothing to write: give -o OUT.mp4 and/or --markers/--csv/--glb/"
+                         "--arkit")
+    if args.arkit_rate <= 0:
+        raise UsageError(f"--arkit-rate must be > 0, got {args.arkit_rate:g}")
     res = animate_file(
         model, args.speech, labels_path=args.labels, video=args.output, markers_c3d=args.markers,
         markers_csv=args.csv, glb=args.glb, compare_c3d=args.compare, method=method,
@@ -235,7 +239,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
         face_rig=args.rig, phones=args.phones, language=args.language, **_transcript(args),
         phone_map=read_phone_map(args.phone_map) if args.phone_map else None,
         marker_map=read_marker_map(args.marker_map) if args.marker_map else None,
-        marker_map_source=args.marker_map)
+        marker_map_source=args.marker_map, arkit_csv=args.arkit, arkit_rate=args.arkit_rate)
     for w in res.warnings:
         print(f"talkface: warning: {w}", file=sys.stderr)
     T = len(res.markers)
@@ -497,7 +501,12 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("-o", "--output", type=Path, help="the MP4 to write")
     an.add_argument("--markers", type=Path, help="also write the markers as C3D")
     an.add_argument("--csv", type=Path, help="also write the markers as CSV")
-    an.add_argument("--glb", type=Path, help="also write the mesh animation as glTF binary")
+    an.add_argument("--glb", type=Path, help="also write the mesh animation as glTF binary "
+                    "(the built-in face: its 52 ARKit-named morph targets)")
+    an.add_argument("--arkit", type=Path, metavar="OUT.csv", help="also write the ARKit-52 "
+                    "weights as a Live Link Face CSV (docs/exports.md)")
+    an.add_argument("--arkit-rate", type=float, default=60.0, metavar="FPS",
+                    help="rows per second of --arkit (default 60)")
     an.add_argument("--compare", type=Path, help="a recorded C3D shown beside the synthesis")
     an.add_argument("--method", default="dbn",
                     choices=["dbn", "ihmm", "chmm", "phmm", "baseline", "baseline-aligned",
