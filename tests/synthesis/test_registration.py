@@ -176,3 +176,52 @@ file = "neutral.c3d"
         p.write_text(base.format(extra=extra))
         with pytest.raises(DataError, match=why):
             CorpusSpec.from_toml(p)
+
+
+def _cli(*args):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "talkface.cli", *map(str, args)],
+                          capture_output=True, text=True)
+
+
+def test_face_place_command(face, tmp_path):
+    mesh, rig = face
+    out = tmp_path / "rig.json"
+    r = _cli("face", "place", "P1", 40, 650, 120, "-o", out)
+    assert r.returncode == 0, r.stderr
+    back = load_face_rig(out, n_vertices=len(mesh.vertices))
+    assert back.names[:-1] == rig.names and back.names[-1] == "P1"
+    entry = json.loads(out.read_text())["markers"]["P1"]
+    _, bw, pos, dist = closest_surface_point(mesh.vertices, mesh.faces[mesh.skin[mesh.faces]
+                                                                      .all(1)], [40, 650, 120])
+    np.testing.assert_allclose(entry["position_mm"], pos, atol=1e-3)
+    assert entry["distance_mm"] == pytest.approx(dist, abs=1e-3)
+    # errors: one line, non-zero, nothing written
+    for args, code, why in ((("P2", 40, 650, 400), 1, "from the face surface"),
+                            (("UL", 0, 668, 160), 1, "already has a point named 'UL'"),
+                            (("P3", 1, 2), 2, "three coordinates"),
+                            (("P4", "--marker", "CKL"), 2, "--marker needs --model")):
+        bad = tmp_path / f"{args[0]}.json"
+        r = _cli("face", "place", *args, "-o", bad)
+        assert r.returncode == code and why in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and not bad.exists()
+    r = _cli("face", "place", "P5", 40, 650, 120, "--rig", out, "-o", out)
+    assert r.returncode == 2 and "is the input rig" in r.stderr
+
+
+def test_face_place_from_the_shipped_models_neutral(face, tmp_path):
+    # the shipped model's own neutral CKL, placed through its registration, lands where the
+    # built-in rig has CKL (placed by tools/face_mesh/correspond.py another way)
+    mesh, rig = face
+    model = FACE_DIR.parents[0] / "models" / "chmm-3x3-a1"
+    if not (model / "model.json").is_file():
+        pytest.skip("the shipped model is not present")
+    out = tmp_path / "rig.json"
+    r = _cli("face", "place", "CKL_again", "--model", model, "--marker", "CKL", "-o", out)
+    assert r.returncode == 0, r.stderr
+    back = load_face_rig(out, n_vertices=len(mesh.vertices))
+    a, b = back.select(["CKL", "CKL_again"]).keypoints(mesh.vertices)
+    print(f"CKL placed from the model's neutral is {np.linalg.norm(a - b):.2f} mm from the rig's")
+    assert np.linalg.norm(a - b) < 2.0
