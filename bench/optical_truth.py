@@ -29,9 +29,9 @@ import ezc3d
 import numpy as np
 
 from talkface.audio import load_audio
+from talkface.corpus.roles import MarkerRoles
 from talkface.features.acoustic import acoustic_features
 from talkface.features.optical import (
-    MarkerRoles,
     OpticalConfig,
     OpticalTransform,
     clean_markers,

@@ -141,7 +141,8 @@ def test_roles_must_name_known_markers(tmp_path):
     c = mini_corpus(tmp_path / "c", n=1)
     toml = (c / "corpus.toml").read_text().replace('nose_ridge = "NR"', 'nose_ridge = "NOSE"')
     (c / "corpus.toml").write_text(toml)
-    with pytest.raises(DataError, match="roles name markers not in labels: NOSE"):
+    with pytest.raises(DataError, match=r"corpus.toml: marker roles: marker role 'nose_ridge' "
+                                        r"names \['NOSE'\]"):
         load_corpus(c)
 
 
@@ -154,3 +155,18 @@ def test_nan_only_track(tmp_path):
     write_c3d(path, pts, m.labels, m.rate)
     problems = check_corpus(c).problems
     assert any("no valid sample at all for marker(s) FH" in p for p in problems)
+
+
+def test_roles_are_checked_without_labels_in_corpus_toml(tmp_path):
+    """Without [markers] labels (they come from the C3D files) the roles' structure is still
+    checked when the corpus is read: MarkerRoles is the one check."""
+    import re
+
+    c = mini_corpus(tmp_path / "c", n=1)
+    toml = re.sub(r"(?ms)^labels = \[.*?\]\n", "", (c / "corpus.toml").read_text(), count=1)
+    (c / "corpus.toml").write_text(toml)
+    assert load_corpus(c).spec.markers is None  # loads: the roles are consistent
+    bad = re.sub(r'head_reference = \[[^\]]*\]', 'head_reference = ["NR", "FH"]', toml)
+    (c / "corpus.toml").write_text(bad)
+    with pytest.raises(DataError, match="head_reference must name at least 3"):
+        load_corpus(c)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from talkface.corpus.roles import MarkerRoles
 from talkface.errors import DataError, ModelFormatError, NotFittedError, ParameterError
 from talkface.features.optical import (
-    MarkerRoles,
     OpticalConfig,
     OpticalTransform,
     clean_markers,

@@ -419,7 +419,8 @@ def drive_face(model, rig, mesh, *, marker_map: dict[str, str | None] | None = N
 
 def recorded_markers(model, path: str | Path) -> np.ndarray:
     """A recorded C3D cleaned like the training data, in the model's frame: (T, M', 3)."""
-    from talkface.features.optical import MarkerRoles, clean_markers
+    from talkface.corpus.roles import MarkerRoles
+    from talkface.features.optical import clean_markers
 
     roles_doc = model.meta.get("marker_roles")
     raw_neutral = model.meta.get("recorded_neutral_mm")

@@ -178,7 +178,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                         n_components=None if args.variance else args.components,
                         variance=args.variance, visual_deltas=args.visual_deltas,
                         phone_set=corpus.spec.inventory, n_jobs=args.jobs, progress=progress)
-    from talkface.features.optical import MarkerRoles, neutral_frame
+    from talkface.corpus.roles import MarkerRoles
+    from talkface.features.optical import neutral_frame
 
     neutral = corpus.neutral()
     roles = dict(corpus.spec.roles, labels=corpus.spec.markers)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from talkface.corpus.formats import MarkerData, Segment, read_c3d, read_labels
+from talkface.corpus.roles import MarkerRoles
 from talkface.errors import DataError
 
 AUDIO_SUFFIXES = (".wav", ".flac")
@@ -119,32 +120,18 @@ class CorpusSpec:
         return self.silence[0] if p in self.silence or p == "" else p
 
 
-def _check_roles(path: Path, labels, roles: dict) -> None:
-    if "head_reference" not in roles or len(roles["head_reference"]) < 3:
-        raise DataError(path, "[markers] head_reference must name at least 3 rigid markers")
-    if "head_size_pair" in roles and len(roles["head_size_pair"]) != 2:
-        raise DataError(path, "[markers] head_size_pair must name exactly 2 markers")
+def _check_roles(path: Path, labels: list[str] | None, roles: dict[str, Any]) -> None:
+    """The roles' one check (:class:`MarkerRoles`); without ``labels`` in corpus.toml (they
+    come from the C3D files then) only against the labels the roles themselves name."""
     if labels is None:
-        return
-    named = set(roles.get("head_reference", [])) | set(roles.get("eyebrows", []))
-    named |= set(roles.get("head_size_pair", [])) | set(roles.get("lips", []))
-    if roles.get("nose_ridge"):
-        named.add(roles["nose_ridge"])
-    unknown = sorted(named - set(labels))
-    if unknown:
-        raise DataError(path, f"[markers] roles name markers not in labels: {', '.join(unknown)}")
-    face = roles.get("face", {})
-    if not isinstance(face, dict) or not all(isinstance(v, str) for v in face.values()):
-        raise DataError(path, "[markers.face] must map marker labels to face point names "
-                              "(strings; \"-\" for a marker not on the face)")
-    unknown = sorted(set(face) - set(labels))
-    if unknown:
-        raise DataError(path, f"[markers.face] names markers not in labels: {', '.join(unknown)}")
-    axes = roles.get("axes")
-    if axes is not None and (not isinstance(axes, list) or len(axes) != 3
-                             or not all(isinstance(a, str) for a in axes)):
-        raise DataError(path, "[markers] axes must list the talker directions of +x, +y, +z, "
-                              "e.g. [\"anterior\", \"up\", \"right\"]")
+        named: list[str] = []
+        for key in ("head_reference", "head_size_pair", "eyebrows", "lips", "nose_ridge"):
+            value = roles.get(key) or []
+            for name in [value] if isinstance(value, str) else value:
+                if isinstance(name, str) and name not in named:
+                    named.append(name)
+        labels = named
+    MarkerRoles.from_mapping(roles, labels=labels, source=path)
 
 
 @dataclass(frozen=True)

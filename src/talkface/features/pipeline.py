@@ -29,9 +29,10 @@ import numpy as np
 
 from talkface.corpus.formats import MarkerData, Segment
 from talkface.corpus.layout import Corpus, Utterance
+from talkface.corpus.roles import MarkerRoles
 from talkface.errors import DataError
 from talkface.features.acoustic import AcousticConfig, acoustic_features
-from talkface.features.optical import MarkerRoles, OpticalConfig, clean_markers, displacements
+from talkface.features.optical import OpticalConfig, clean_markers, displacements
 from talkface.io import load_artifact, save_artifact
 from talkface.signal import FRAME_RATE
 

@@ -204,18 +204,6 @@ def mlpg_dense(means: np.ndarray, precisions: np.ndarray,
     return out
 
 
-def state_sequence_stats(result, means_v: np.ndarray, vars_v: np.ndarray,
-                         phone_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame visual means and precisions along a decoded path: ``-> (T, Dv), (T, Dv)``.
-
-    ``means_v``/``vars_v`` are the model's (n_phones, N_v, D_v) tables; ``phone_ids[position]``
-    is the model index of each phone of the sentence.
-    """
-    pid = np.asarray(phone_ids)[result.phone_index]
-    mu = means_v[pid, result.visual_state]
-    return mu, 1.0 / vars_v[pid, result.visual_state]
-
-
 def posterior_stats(gamma: np.ndarray, state_means: np.ndarray,
                     state_vars: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Posterior-weighted means and precisions for MLPG: ``(T, S), (S, D), (S, D) -> (T, D)x2``.

@@ -18,14 +18,13 @@ Then ``V_disp`` (T, 3M') = markers - neutral, and :class:`OpticalTransform` hold
 linear map ``W_lms`` from ``[lsp, 1]`` (Eq. 1) and the PCA of the residual (``W_ipca``, Eq. 2).
 See docs/features-optical.md.
 
-Modules: ``roles`` (MarkerRoles), ``config`` (OpticalConfig), ``gaps`` (step 1), ``head``
+Modules: ``config`` (OpticalConfig), ``gaps`` (step 1), ``head``
 (steps 3 and 5), ``noise`` (step 4; the low-pass itself is :func:`talkface.signal.lowpass`),
 ``clean`` (the five steps, V_disp), ``transform`` (W_lms + PCA), ``truth`` (errors against a
 clean truth).
 
 Public API
 ----------
-MarkerRoles          which label plays which role (corpus.toml ``[markers]``)
 OpticalConfig        frozen preprocessing settings
 CleanResult          markers, labels, neutral, fill mask and report of :func:`clean_markers`
 MarkerFill           per-marker fill report entry
@@ -52,14 +51,12 @@ from talkface.features.optical.head import (
     smooth_pose,
 )
 from talkface.features.optical.noise import spatial_denoise
-from talkface.features.optical.roles import MarkerRoles
 from talkface.features.optical.transform import OpticalTransform
 from talkface.features.optical.truth import marker_errors, truth_errors
 
 __all__ = [
     "CleanResult",
     "MarkerFill",
-    "MarkerRoles",
     "OpticalConfig",
     "OpticalTransform",
     "clean_markers",

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
+from talkface.corpus.roles import MarkerRoles
 from talkface.errors import ParameterError
 from talkface.features.optical._checks import _check_labels, _check_markers, _missing
 from talkface.features.optical.config import OpticalConfig
 from talkface.features.optical.gaps import MarkerFill, fill_gaps
 from talkface.features.optical.head import neutral_frame, normalise_head_size, smooth_pose
 from talkface.features.optical.noise import spatial_denoise
-from talkface.features.optical.roles import MarkerRoles
 from talkface.geometry import apply_rigid, kabsch
 from talkface.signal import lowpass
 

@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
+from talkface.corpus.roles import MarkerRoles
 from talkface.errors import DataError, ParameterError
 from talkface.features.optical._checks import _check_labels, _check_markers, _missing
 from talkface.features.optical.config import OpticalConfig
 from talkface.features.optical.gaps import fill_gaps
-from talkface.features.optical.roles import MarkerRoles
 from talkface.geometry import apply_rigid, kabsch, nearest_rotation
 from talkface.signal import FRAME_RATE, lowpass
 

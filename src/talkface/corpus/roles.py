@@ -1,4 +1,8 @@
-"""Which marker label plays which role in preprocessing (corpus.toml ``[markers]``)."""
+"""Which marker label plays which role (corpus.toml ``[markers]``): the one check of the roles.
+
+``load_corpus`` checks a corpus.toml's roles with :meth:`MarkerRoles.from_mapping` when it is
+read, and the marker cleaning (``talkface.features.optical``) takes a :class:`MarkerRoles`.
+"""
 
 from __future__ import annotations
 
