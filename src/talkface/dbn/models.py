@@ -355,8 +355,13 @@ def _floored_factored_row(
     def arcs(th: np.ndarray) -> np.ndarray:
         return loglinear_row_probs(codes, float(_sigmoid(th[0])), float(_sigmoid(th[1])))
 
+    # The objective per unit count: SLSQP's tolerances and line search are absolute, so raw
+    # counts of 1e6 and more (or 1e-12) stopped it at its start, the uniform row, far from the
+    # optimum (tests/dbn/test_mstep_extremes.py).
+    weights = counts / counts.sum()
+
     def neg(th: np.ndarray) -> float:
-        return -_row_loglik(counts, arcs(th))
+        return -_row_loglik(weights, arcs(th))
 
     cons = [{"type": "ineq", "fun": lambda th: np.log(arcs(th)) - lf}]
     x0 = np.log(np.clip(start, 1e-3, 1 - 1e-3)) - np.log1p(-np.clip(start, 1e-3, 1 - 1e-3))
