@@ -149,3 +149,34 @@ def test_unknown_phone_is_a_clear_error(trained):
     model, test = trained
     with pytest.raises(Exception, match="AA1"):
         synthesize(model, test.lpcc, test.lsp, ["sil", "AA1", "sil"])
+
+
+def test_holdout_split():
+    from talkface.model import holdout_split
+
+    ids = ["a", "b", "c", "d", "e"]
+    assert holdout_split(ids) == (ids, [])
+    assert holdout_split(ids, holdout=2) == (["a", "b", "c"], ["d", "e"])
+    assert holdout_split(ids, exclude=["b", "e"], holdout=2) == (["a", "c"], ["b", "e", "d"])
+    with pytest.raises(ParameterError, match="not in the corpus: x"):
+        holdout_split(ids, exclude=["x"])
+    for bad in (5, -1):
+        with pytest.raises(ParameterError, match="holdout must be between 1 and 4"):
+            holdout_split(ids, holdout=bad)
+
+
+def test_train_from_corpus_keeps_the_held_out_out_and_records_provenance(tmp_path):
+    from corpus_helpers import mini_corpus
+
+    from talkface.model import train_from_corpus
+
+    root = mini_corpus(tmp_path / "c", n=3)
+    cfg = DBNConfig(n_iter_init=1, n_iter_isolated=1, n_iter_embedded=1)
+    run = train_from_corpus(root, cfg, holdout=1, n_components=4, command="talkface train x")
+    ids = sorted(p.stem for p in root.glob("utt*.c3d"))
+    assert run.train_ids == ids[:2] and run.held_out == ids[2:] and not run.failures
+    meta = run.model.meta
+    assert meta["training_utterances"] == ids[:2] and run.n_used == 2
+    assert meta["held_out"] == ids[2:] and meta["command"] == "talkface train x"
+    labels = meta["marker_roles"]["labels"]
+    assert np.asarray(meta["neutral_face_mm"]).shape == (len(labels), 3)

@@ -226,6 +226,110 @@ def train_model(
                             meta, bigram, bound)
 
 
+def holdout_split(
+    ids: Sequence[str], exclude: Sequence[str] = (), holdout: int = 0
+) -> tuple[list[str], list[str]]:
+    """Training and held-out utterance ids: the ``exclude`` ones and the last ``holdout``.
+
+    ``ids`` in corpus order -> ``(train_ids, held_out)``, both in that order except that
+    ``held_out`` lists ``exclude`` first.
+
+    Raises
+    ------
+    ParameterError
+        ``exclude`` names an id not in ``ids``, or ``holdout`` is not in [0, len(ids) - 1].
+    """
+    ids = list(ids)
+    held = [i for i in exclude if i]
+    unknown = sorted(set(held) - set(ids))
+    if unknown:
+        raise ParameterError(f"exclude names utterances not in the corpus: {', '.join(unknown)}")
+    if holdout:
+        if not 0 < holdout < len(ids):
+            raise ParameterError(f"holdout must be between 1 and {len(ids) - 1}; got {holdout}")
+        held += [i for i in ids[-holdout:] if i not in held]
+    return [i for i in ids if i not in held], held
+
+
+@dataclass
+class CorpusTraining:
+    """What :func:`train_from_corpus` did: the model, the split and the utterances it lost."""
+
+    model: TalkingFaceModel
+    train_ids: list[str]
+    held_out: list[str]
+    #: utterance id -> one-line reason, for training utterances whose features failed
+    failures: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def n_used(self) -> int:
+        """Training utterances that reached the model."""
+        return len(self.model.meta.get("training_utterances", []))
+
+
+def train_from_corpus(
+    corpus_root: str | Path,
+    config: DBNConfig | None = None,
+    *,
+    exclude: Sequence[str] = (),
+    holdout: int = 0,
+    lms_seconds: float | None = 120.0,
+    n_components: int | None = 20,
+    variance: float | None = None,
+    visual_deltas: bool = False,
+    n_jobs: int = 1,
+    progress: bool = False,
+    command: str | None = None,
+) -> CorpusTraining:
+    """Train a model on a corpus folder (``talkface train``): split, features, training and the
+    model's provenance (corpus, held-out ids, marker roles, the neutral face, timing, command).
+
+    The held-out utterances (:func:`holdout_split`) never reach the features of the training
+    set.  ``model.meta`` gains ``corpus``, ``corpus_root``, ``held_out``, ``marker_roles``,
+    ``neutral_face_mm`` (every marker's neutral in the model's marker frame: the face
+    registration is fitted on it), ``recorded_neutral_mm``, ``train_seconds`` and ``command``.
+
+    Raises
+    ------
+    DataError
+        No training utterance gave features (each failure is in ``failures``).
+    """
+    import time
+
+    from talkface.corpus import load_corpus
+    from talkface.corpus.roles import MarkerRoles
+    from talkface.features.optical import neutral_frame
+    from talkface.features.pipeline import corpus_features
+
+    corpus = load_corpus(corpus_root)
+    train_ids, held = holdout_split([u.id for u in corpus.utterances], exclude, holdout)
+    feats, failures, _ = corpus_features(corpus, ids=train_ids, n_jobs=n_jobs, progress=progress)
+    if not feats:
+        raise DataError(corpus.root, "no usable training utterance")
+    t0 = time.perf_counter()
+    model = train_model(list(feats.values()), config, lms_seconds=lms_seconds,
+                        n_components=None if variance else n_components, variance=variance,
+                        visual_deltas=visual_deltas, phone_set=corpus.spec.inventory,
+                        n_jobs=n_jobs, progress=progress)
+    neutral = corpus.neutral()
+    # corpus.toml may leave the labels to the C3D files
+    markers = corpus.spec.markers if corpus.spec.markers is not None else list(neutral.labels)
+    roles = dict(corpus.spec.roles, labels=markers)
+    # every marker's neutral in the frame of the model's (the face registration is fitted on
+    # it; a per-axis median of the take would depend on the lab's axes)
+    neutral_face = neutral_frame(neutral.select(markers),
+                                 MarkerRoles.from_mapping(roles, source=corpus.spec.root))
+    model.meta.update({"corpus": corpus.spec.name, "corpus_root": str(corpus.root),
+                       "held_out": held, "marker_roles": roles,
+                       "neutral_face_mm": neutral_face.round(6).tolist(),
+                       "recorded_neutral_mm": np.nanmedian(
+                           neutral.select(markers), axis=0).round(4).tolist(),
+                       "train_seconds": round(time.perf_counter() - t0, 2)})
+    if command is not None:
+        model.meta["command"] = command
+    return CorpusTraining(model, train_ids, held, dict(failures))
+
+
 @dataclass
 class SynthesisResult:
     """Synthesised trajectories of one utterance.

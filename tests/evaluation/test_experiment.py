@@ -103,3 +103,20 @@ def test_dask_gives_the_local_numbers_and_resumes(tmp_path):
     assert len(m["Baseline"]["metrics"]["r"]["per_utterance"]) == 4
     assert "Table 1" in (tmp_path / "local" / "report.md").read_text()
     assert doc["figure4"] is None or (tmp_path / "local" / "figure4.png").is_file()
+
+
+def test_finished_tasks_and_the_report_only_run(tmp_path):
+    from talkface.errors import DataError
+
+    corpus = mini_corpus(tmp_path / "c", n=2)
+    out = tmp_path / "out"
+    with pytest.raises(DataError, match="no finished task to report"):
+        ex.experiment_report(corpus, out, ExperimentConfig(), report_only=True)
+    (out / "tasks").mkdir(parents=True)
+    (out / "tasks" / "b.json").write_text(json.dumps({"key": "b"}))
+    (out / "tasks" / "a.json").write_text(json.dumps({"key": "a"}))
+    assert list(ex.finished_tasks(out)) == ["a", "b"]
+    assert ex.finished_tasks(out)["b"] == {"key": "b"}
+    (out / "tasks" / "c.json").write_text("{cut")
+    with pytest.raises(DataError, match="c.json: not a task result"):
+        ex.finished_tasks(out)

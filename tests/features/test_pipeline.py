@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from corpus_helpers import mini_corpus
 
 from talkface.corpus import load_corpus
@@ -63,3 +64,27 @@ def test_bad_utterance_is_reported_not_fatal(tmp_path):
     assert list(failures) == [corpus.utterances[1].id]
     assert failures[corpus.utterances[1].id].startswith(str(bad))
     assert list(feats) == [corpus.utterances[0].id]
+
+
+def test_extract_audio_features_writes_a_versioned_file(tmp_path, fixtures_dir):
+    from talkface.audio import load_audio
+    from talkface.errors import ModelFormatError
+    from talkface.features.acoustic import AcousticConfig, acoustic_features
+    from talkface.features.pipeline import extract_audio_features, load_audio_features
+
+    wav = fixtures_dir / "arctic" / "arctic_a0007.wav"
+    cfg = AcousticConfig(deltas=True)
+    feats, sr = extract_audio_features(wav, tmp_path / "f.npz", cfg)
+    y, sr_direct = load_audio(wav)
+    direct = acoustic_features(y, sr_direct, config=cfg)
+    arrays, meta = load_audio_features(tmp_path / "f.npz")
+    assert sr == sr_direct and int(arrays["sample_rate"]) == sr
+    for k, v in direct.items():
+        np.testing.assert_array_equal(arrays[k], v)
+        np.testing.assert_array_equal(feats[k], v)
+    assert meta["config"]["deltas"] is True and meta["source"] == str(wav)
+    raw = bytearray((tmp_path / "f.npz").read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (tmp_path / "g.npz").write_bytes(bytes(raw))
+    with pytest.raises(ModelFormatError):
+        load_audio_features(tmp_path / "g.npz")

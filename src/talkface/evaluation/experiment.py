@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from talkface.errors import ParameterError
+from talkface.errors import DataError, ParameterError
 from talkface.evaluation.lips import lip_curves
 from talkface.io import atomic_output
 
@@ -218,6 +218,58 @@ def _executor(n_jobs: int, scheduler: str | None):
     return ProcessPoolExecutor(max_workers=n_jobs)
 
 
+def finished_tasks(out_dir: str | Path) -> dict[str, dict[str, Any]]:
+    """The task results a run (also an interrupted one) has written to ``out_dir/tasks``:
+    task key -> result, in key order.
+
+    Raises
+    ------
+    DataError
+        A task file that is not a JSON task result.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for p in sorted((Path(out_dir) / "tasks").glob("*.json")):
+        try:
+            out[p.stem] = json.loads(p.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise DataError(p, f"not a task result ({exc})") from None
+    return out
+
+
+def experiment_report(corpus_root: str | Path, out_dir: str | Path, cfg: ExperimentConfig, *,
+                      report_only: bool = False, n_jobs: int = 1, scheduler: str | None = None,
+                      progress: bool = False, limit: int | None = None) -> dict[str, Any]:
+    """``talkface experiment``: run (or resume) the experiment, or with ``report_only`` take
+    the finished tasks as they are, and write ``results.json`` and ``report.md``.
+
+    Returns the results document (:func:`talkface.evaluation.report.write_results`).
+
+    Raises
+    ------
+    DataError
+        ``report_only`` and no finished task in ``out_dir/tasks``.
+    """
+    from talkface.corpus import load_corpus
+    from talkface.evaluation.report import write_results
+
+    corpus = load_corpus(corpus_root)
+    t0 = time.perf_counter()
+    if report_only:  # whatever tasks have finished, e.g. of an interrupted run
+        results = list(finished_tasks(out_dir).values())
+        if not results:
+            raise DataError(Path(out_dir) / "tasks", "no finished task to report")
+    else:
+        results = run_experiment(corpus.root, out_dir, cfg, n_jobs=n_jobs, scheduler=scheduler,
+                                 progress=progress, limit=limit)
+    n_utt = len(corpus.utterances)
+    return write_results(results, out_dir, config=cfg.to_dict(),
+                         corpus={"name": corpus.spec.name, "root": str(corpus.root),
+                                 "utterances": min(n_utt, limit or n_utt),
+                                 "timing_variation": corpus.spec.provenance.get(
+                                     "timing_variation")},
+                         run_seconds=time.perf_counter() - t0, table2_config=cfg.table2_config)
+
+
 def run_experiment(corpus_root: str | Path, out_dir: str | Path, cfg: ExperimentConfig, *,
                    n_jobs: int = 1, scheduler: str | None = None, cache_dir: str | None = None,
                    progress: bool = False, limit: int | None = None) -> list[dict[str, Any]]:
@@ -237,14 +289,9 @@ def run_experiment(corpus_root: str | Path, out_dir: str | Path, cfg: Experiment
         log.warning("%s", msg)
     ids = [u.id for u in corpus.utterances if u.id in feats]
     tasks = plan_tasks(ids, cfg)
-    done: dict[str, dict] = {}
-    todo = []
-    for t in tasks:
-        p = out / "tasks" / f"{t.key}.json"
-        if p.is_file():
-            done[t.key] = json.loads(p.read_text())
-        else:
-            todo.append(t)
+    finished = finished_tasks(out)
+    done: dict[str, dict] = {t.key: finished[t.key] for t in tasks if t.key in finished}
+    todo = [t for t in tasks if t.key not in done]
     bar = tqdm(total=len(tasks), initial=len(done), desc="experiment", unit="task",
                disable=not progress)
     root = str(corpus.root)

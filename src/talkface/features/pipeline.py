@@ -270,3 +270,42 @@ def _collect(uid, res, out, failures) -> None:
         log.warning("%s", res)
     else:
         out[uid] = res
+
+
+#: the artefact kind of one file's acoustic features (``talkface features extract``)
+AUDIO_FEATURES_KIND = "acoustic-features"
+AUDIO_FEATURES_VERSION = 1
+
+
+def extract_audio_features(
+    audio: str | Path, output: str | Path,
+    config: AcousticConfig = AcousticConfig(),  # noqa: B008 (frozen)
+) -> tuple[dict[str, np.ndarray], int]:
+    """One speech file's acoustic features written to ``output`` (``talkface features
+    extract``): ``-> (features, sample rate)``.
+
+    The file is a versioned artefact (:func:`talkface.io.save_artifact`, kind
+    ``acoustic-features`` v1, read it with :func:`load_audio_features` or any npz reader):
+    the arrays of :func:`~talkface.features.acoustic.acoustic_features` ((T, 15) ``lpcc``,
+    (T, 17) ``lsp``, ...), 0-d ``sample_rate`` and ``frame_rate``, and in the header the
+    configuration and the source file.
+    """
+    from talkface.audio import load_audio
+
+    y, sr = load_audio(audio)
+    feats = acoustic_features(y, sr, config=config)
+    arrays = dict(feats, sample_rate=np.array(sr), frame_rate=np.array(config.frame_rate))
+    save_artifact(output, kind=AUDIO_FEATURES_KIND, version=AUDIO_FEATURES_VERSION,
+                  arrays=arrays, meta={"config": config.to_dict(), "source": str(audio)})
+    return feats, int(sr)
+
+
+def load_audio_features(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    """Read a file of :func:`extract_audio_features`: ``-> (arrays, header meta)``.
+
+    Raises
+    ------
+    ModelFormatError
+        Not such a file, another version, or a modified one.
+    """
+    return load_artifact(path, kind=AUDIO_FEATURES_KIND, versions=AUDIO_FEATURES_VERSION)
