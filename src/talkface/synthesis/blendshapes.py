@@ -34,7 +34,10 @@ small solves; shapes that move no marker (the eyes, ``tongueOut``: ``LIVE_MM``) 
 ``mouthClose <= jawOpen`` is ARKit's convention (mouthClose closes the lips *against* an open
 jaw; alone it drives this rig's lower lip 27 mm up through the upper one); it is a bound after
 the change of variables ``c = mouthClose``, ``e = jawOpen - mouthClose >= 0`` (the column of c
-is mouthClose's plus jawOpen's), with jawOpen = c + e capped at 1 (never reached in speech).
+is mouthClose's plus jawOpen's; the ridge and smoothness terms are rewritten in c, e, so the
+objective above is the one minimised), with jawOpen = c + e capped at 1: the bound c + e <= 1
+is not imposed, so a frame asking for jawOpen = 1 with mouthClose > 0 is not exact (never
+reached in speech: jawOpen at most 0.58 over 2,618 recorded frames).
 
 Why frame by frame with a warm start, not all frames at once: it is exact per frame (checked
 against ``scipy.optimize.lsq_linear``), streams (a live source can be solved as it arrives),
@@ -175,10 +178,10 @@ def load_blendshape_face(path: str | Path | None = None, mesh=None) -> Blendshap
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _box_qp_frames(hess, lin, pull, upper, max_iter):
-    """Frame by frame: w_t = argmin 1/2 w'Hw - (lin_t + pull * w_{t-1})'w, 0 <= w <= upper.
+    """Frame by frame: w_t = argmin 1/2 w'Hw - (lin_t + pull w_{t-1})'w, 0 <= w <= upper.
 
-    ``hess`` (K, K) SPD, ``lin`` (T, K), ``pull`` (K,) the smoothness weights (the diagonal
-    that ``hess`` already contains), ``upper`` (K,). A primal active-set method (Nocedal &
+    ``hess`` (K, K) SPD, ``lin`` (T, K), ``pull`` (K, K) the smoothness term's matrix (which
+    ``hess`` already contains), ``upper`` (K,). A primal active-set method (Nocedal &
     Wright, Algorithm 16.3, with bounds as the constraints), warm started from the previous
     frame's solution and active set. Returns the weights (T, K) and the number of frames that
     hit ``max_iter`` (0 when all are exact).
@@ -191,7 +194,9 @@ def _box_qp_frames(hess, lin, pull, upper, max_iter):
     g = np.empty(k)
     for t in range(n_t):
         for i in range(k):
-            g[i] = lin[t, i] + pull[i] * x[i]
+            g[i] = lin[t, i]
+            for j in range(k):
+                g[i] += pull[i, j] * x[j]
         scale = 1.0
         for i in range(k):
             scale = max(scale, abs(g[i]))
@@ -307,12 +312,17 @@ def solve_weights(
         if c in live and j in live:
             pair = (int(np.flatnonzero(live == c)[0]), int(np.flatnonzero(live == j)[0]))
     x = a[:, live]
-    if pair is not None:  # solve for c = mouthClose and e = jawOpen - mouthClose, both >= 0
-        x[:, pair[0]] += x[:, pair[1]]
     col = (x**2).sum(axis=0)                            # s_k^2, mm^2 per unit weight
-    pull = smoothness * col
-    hess = x.T @ x + ridge * np.eye(len(live)) + np.diag(pull)
-    lin = d.reshape(len(d), 3 * m) @ x
+    # Solved for z, w = to_w z: with the pair, z = (c = mouthClose, e = jawOpen - mouthClose),
+    # both >= 0. The ridge and the smoothness stay on w (the stated objective), so they become
+    # to_w' (.) to_w in z (on z itself they would weigh jawOpen - mouthClose instead of jawOpen).
+    to_w = np.eye(len(live))
+    if pair is not None:
+        to_w[pair[1], pair[0]] = 1.0                    # jawOpen = c + e
+    pull = smoothness * to_w.T @ (col[:, None] * to_w)
+    xz = x @ to_w
+    hess = xz.T @ xz + ridge * to_w.T @ to_w + pull
+    lin = d.reshape(len(d), 3 * m) @ xz
     sol, failed = _box_qp_frames(hess, np.ascontiguousarray(lin), pull,
                                  np.ones(len(live)), max_iterations)
     if failed:
