@@ -90,3 +90,25 @@ def test_arkit_rate_must_be_positive(exported, tmp_path):
             "--arkit-rate", 0)
     assert r.returncode == 2 and "--arkit-rate must be > 0" in r.stderr
     assert not (tmp_path / "b.csv").exists()
+
+
+def test_arkit_with_another_mesh_and_with_the_builtin_one_named(exported, tmp_path):
+    from talkface.io import load_artifact, save_artifact
+    from talkface.synthesis.mesh import FACE_DIR, MESH_KIND
+
+    root = builtin_or_skip()
+    uid = json.loads((MODEL / "model.json").read_text())["meta"]["held_out"][0]
+    # the built-in mesh named explicitly is the built-in face: the CSV is written
+    r = run("animate", root / f"{uid}.flac", "--model", MODEL, "--arkit", tmp_path / "a.csv",
+            "--mesh", FACE_DIR / "face_mesh.npz")
+    assert r.returncode == 0, r.stderr
+    # another mesh (the same one, 10 % larger) has no ARKit blendshapes: one line, no CSV
+    arrays, meta = load_artifact(FACE_DIR / "face_mesh.npz", kind=MESH_KIND,
+                                 versions=(1, 2))
+    arrays = dict(arrays, vertices=arrays["vertices"] * 1.1)
+    other = save_artifact(tmp_path / "big.npz", kind=MESH_KIND, version=2, arrays=arrays,
+                          meta=meta)
+    r = run("animate", root / f"{uid}.flac", "--model", MODEL, "--arkit", tmp_path / "b.csv",
+            "--mesh", other)
+    assert r.returncode == 1 and "no ARKit blendshapes" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "b.csv").exists()

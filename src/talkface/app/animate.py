@@ -256,7 +256,7 @@ def animate_file(
     keys0, keys = face.keypoints(res.markers)
     arkit = None
     if arkit_csv is not None or glb is not None:
-        arkit = arkit_weights(face, keys0, keys, builtin=face_mesh is None)
+        arkit = arkit_weights(face, keys0, keys)
     if arkit_csv is not None:
         from talkface.synthesis.export import write_arkit_csv
 
@@ -296,15 +296,17 @@ def animate_file(
     return out
 
 
-def arkit_weights(face: FaceDrive, keys0: np.ndarray, keys: np.ndarray, *,
-                  builtin: bool = True):
+def arkit_weights(face: FaceDrive, keys0: np.ndarray, keys: np.ndarray):
     """The ARKit-52 weights (T, 52) that put the blendshape face's marker points on the key
     points (:func:`talkface.synthesis.blendshapes.solve_weights`), with the face; None when
-    the face mesh is not the built-in one (no blendshapes)."""
-    if not builtin:
-        return None
+    the face mesh is not the built-in one (the blendshapes are made for that mesh only)."""
     from talkface.synthesis.blendshapes import load_blendshape_face, solve_weights
+    from talkface.synthesis.mesh import load_face_mesh
 
+    builtin = load_face_mesh()
+    if not (np.array_equal(face.mesh.vertices, builtin.vertices)
+            and np.array_equal(face.mesh.faces, builtin.faces)):
+        return None
     bface = load_blendshape_face(mesh=face.mesh)
     weights = solve_weights(bface.marker_basis(face.rig), keys - keys0[None],
                             names=bface.names)
