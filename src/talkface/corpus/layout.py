@@ -123,6 +123,7 @@ class CorpusSpec:
 def _check_roles(path: Path, labels: list[str] | None, roles: dict[str, Any]) -> None:
     """The roles' one check (:class:`MarkerRoles`); without ``labels`` in corpus.toml (they
     come from the C3D files then) only against the labels the roles themselves name."""
+    m_labels = labels
     if labels is None:
         named: list[str] = []
         for key in ("head_reference", "head_size_pair", "eyebrows", "lips", "nose_ridge"):
@@ -132,6 +133,24 @@ def _check_roles(path: Path, labels: list[str] | None, roles: dict[str, Any]) ->
                     named.append(name)
         labels = named
     MarkerRoles.from_mapping(roles, labels=labels, source=path)
+    _check_face_map(path, m_labels, roles)
+
+
+def _check_face_map(path: Path, labels: list[str] | None, roles: dict[str, Any]) -> None:
+    """``[markers.face]`` (marker -> face point) and ``axes``, as far as the corpus can tell:
+    the face points themselves are checked against the face rig when the face is driven."""
+    face = roles.get("face", {})
+    if not isinstance(face, dict) or not all(isinstance(v, str) for v in face.values()):
+        raise DataError(path, "[markers.face] must map marker labels to face point names "
+                              "(strings; \"-\" for a marker not on the face)")
+    unknown = sorted(set(face) - set(labels)) if labels is not None else []
+    if unknown:
+        raise DataError(path, f"[markers.face] names markers not in labels: {', '.join(unknown)}")
+    axes = roles.get("axes")
+    if axes is not None and (not isinstance(axes, list) or len(axes) != 3
+                             or not all(isinstance(a, str) for a in axes)):
+        raise DataError(path, "[markers] axes must list the talker directions of +x, +y, +z, "
+                              "e.g. [\"anterior\", \"up\", \"right\"]")
 
 
 @dataclass(frozen=True)
