@@ -42,9 +42,11 @@ AXES = ["anterior", "up", "right"]
 TURN_DEG = 20.0
 SHIFT_MM = np.array([850.0, -40.0, 1200.0])
 N_UTT = 5
-#: vertices of the two faces agree to this (mm; the C3D files hold float32, 1e-4 mm at 1.5 m);
-#: the face itself moves by tens of mm
-TOLERANCE_MM = 0.005
+#: vertices of the two faces agree to this (mm); the face itself moves by tens of mm. The C3D
+#: files hold float32 (1e-4 mm at 1.5 m), and since the C-HMM's floored transition rows are
+#: solved by SLSQP (to its tolerance) that rounding reaches the trained model: the faces agreed
+#: to 2.5e-4 mm before that M-step, 1.9e-2 mm with it
+TOLERANCE_MM = 0.05
 
 
 def _lab_transform() -> tuple[np.ndarray, np.ndarray]:
