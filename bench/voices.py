@@ -53,12 +53,14 @@ def conditions():
     for f in FORMANTS:
         for p in PITCHES:
             out[f"formants {f:.2f}, F0 {p:.0f} Hz"] = (
-                lambda y, sr, s, f=f, p=p: revoice(y, sr, formant_ratio=f, f0_hz=p))
+                lambda y, sr, s, f=f, p=p: revoice(y, sr, formant_ratio=f, f0_hz=p,
+                                                   random_state=s))
     out["noise 20 dB SNR"] = lambda y, sr, s: add_noise(y, 20.0, s)
     out["noise 10 dB SNR"] = lambda y, sr, s: add_noise(y, 10.0, s)
     out["room RT60 0.5 s"] = lambda y, sr, s: reverberate(y, sr, 0.5, s)
     out["formants 1.20, F0 250 Hz, 20 dB"] = (
-        lambda y, sr, s: add_noise(revoice(y, sr, formant_ratio=1.2, f0_hz=250.0), 20.0, s))
+        lambda y, sr, s: add_noise(revoice(y, sr, formant_ratio=1.2, f0_hz=250.0,
+                                           random_state=s), 20.0, s))
     return out
 
 

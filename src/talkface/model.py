@@ -38,6 +38,7 @@ from talkface import __version__
 from talkface.dbn import BackoffWarning, DBNConfig, PhoneDBNSet, fit_dbn
 from talkface.dbn.recognition import PhoneBigram
 from talkface.errors import DataError, ModelFormatError, ParameterError
+from talkface.features.normalise import FrontEnd
 from talkface.features.optical import OpticalTransform
 from talkface.signal import lowpass
 from talkface.synthesis import inversion
@@ -65,6 +66,7 @@ class TalkingFaceModel:
     meta: dict[str, Any] = field(default_factory=dict)
     bigram: PhoneBigram | None = None
     plausibility: PlausibilityBound | None = None
+    front_end: FrontEnd = field(default_factory=FrontEnd)
 
     @property
     def phones(self) -> tuple[str, ...]:
@@ -89,6 +91,7 @@ class TalkingFaceModel:
                 "labels": list(self.labels), "neutral_mm": np.asarray(self.neutral).tolist(),
                 "visual_deltas": bool(self.visual_deltas), "meta": self.meta,
                 "phone_bigram": None if self.bigram is None else self.bigram.to_dict(),
+                "front_end": self.front_end.to_dict(),
                 "sha256": {n: _sha256(tmp / n) for n in components},
             }
             (tmp / "model.json").write_text(json.dumps(doc, indent=1), encoding="utf-8")
@@ -151,8 +154,9 @@ class TalkingFaceModel:
                 raise ModelFormatError(doc_path, f"phone_bigram: {exc}") from None
             if set(bigram.phones) != set(dbn.phones):
                 raise ModelFormatError(doc_path, "phone_bigram: not the DBN set's phones")
+        front_end = FrontEnd.from_dict(doc.get("front_end"), doc_path)
         return cls(dbn, transform, baseline, labels, neutral, bool(doc["visual_deltas"]),
-                   dict(doc.get("meta", {})), bigram, bound)
+                   dict(doc.get("meta", {})), bigram, bound, front_end)
 
 
 def _sha256(p: Path) -> str:
@@ -173,6 +177,7 @@ def train_model(
     variance: float | None = None,
     visual_deltas: bool = False,
     ridge: float = 1.0,
+    front_end: FrontEnd | None = None,
     phone_set: Sequence[str] | None = None,
     n_jobs: int = 1,
     executor: Any | None = None,
@@ -191,6 +196,9 @@ def train_model(
         PCA size: a fixed number (the paper: 20) or a variance fraction (the paper: 99 %).
     visual_deltas : bool
         Train the visual stream on [V_rpc, delta, delta-delta] (needed by MLPG).
+    front_end : FrontEnd, optional
+        Feature normalisation applied to every training utterance and recorded in the model,
+        so synthesis applies the same one (:mod:`talkface.features.normalise`); default none.
     """
     if not features:
         raise ParameterError("no training utterances")
@@ -200,7 +208,9 @@ def train_model(
     for f in features:
         if list(f.labels) != labels:
             raise DataError(f.audio_path or f.id, "marker labels differ between utterances")
-    lsp = [f.lsp for f in features]
+    front_end = FrontEnd() if front_end is None else front_end
+    front_end.fit([f.lsp for f in features])
+    lsp = [front_end.lsp(f.lsp) for f in features]
     vdisp = [f.vdisp for f in features]
     segs = [f.segments for f in features]
     transform = OpticalTransform(labels=labels).fit(
@@ -212,8 +222,8 @@ def train_model(
     # model.meta["backoff"] is what counts, so the warnings are not raised twice here.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", BackoffWarning)
-        dbn = fit_dbn([f.lpcc for f in features], visual, segs, config, phone_set=phone_set,
-                      n_jobs=n_jobs, executor=executor, progress=progress)
+        dbn = fit_dbn([front_end.lpcc(f.lpcc) for f in features], visual, segs, config,
+                      phone_set=phone_set, n_jobs=n_jobs, executor=executor, progress=progress)
     baseline = PhoneRegression(ridge=ridge).fit(lsp, vdisp, segs)
     bound = PlausibilityBound().fit(vdisp, [transform.transform(a, v)
                                             for a, v in zip(lsp, vdisp, strict=True)])
@@ -223,7 +233,7 @@ def train_model(
             "explained_variance_lms": transform.explained_variance_lms}
     bigram = PhoneBigram.from_sequences(dbn.phones, [[p for p, _, _ in s] for s in segs])
     return TalkingFaceModel(dbn, transform, baseline, labels, np.asarray(neutral), visual_deltas,
-                            meta, bigram, bound)
+                            meta, bigram, bound, front_end)
 
 
 def holdout_split(
@@ -414,6 +424,7 @@ def synthesize(
 def _synthesize(model, lpcc, lsp, phones, *, method, trajectory, segments, decoder,
                 spline, plaus=None) -> SynthesisResult:
     T = len(lpcc)
+    lpcc, lsp = model.front_end.lpcc(lpcc), model.front_end.lsp(lsp)
     if len(lsp) != T:
         raise ParameterError(f"lpcc has {T} frames, lsp {len(lsp)}")
     if method == "lsp-map":

@@ -102,7 +102,7 @@ def recognize_loop(model, lpcc: np.ndarray) -> list[tuple[str, int, int]]:
     if model.bigram is None:
         log.warning("the model has no phone bigram (trained before talkface 0.2?): recognising "
                     "with a uniform phone loop")
-    segments, _ = recognize_phones(model.dbn, lpcc, model.bigram)
+    segments, _ = recognize_phones(model.dbn, model.front_end.lpcc(lpcc), model.bigram)
     return segments
 
 

@@ -158,6 +158,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from talkface.corpus import load_corpus
     from talkface.dbn import DBNConfig
+    from talkface.features.normalise import FrontEnd
+    from talkface.features.perturb import TRAINING_GRID, perturbed_features
     from talkface.features.pipeline import corpus_features
     from talkface.model import train_model
 
@@ -174,7 +176,15 @@ def cmd_train(args: argparse.Namespace) -> int:
                        n_iter_init=args.iter_init, n_iter_isolated=args.iter_isolated,
                        n_iter_embedded=args.iter_embedded)
     t0 = time.perf_counter()
-    model = train_model(list(feats.values()), config, lms_seconds=args.lms_seconds,
+    train = list(feats.values())
+    if args.perturb:  # voice-perturbed copies, interleaved so W_lms's first minutes mix voices
+        extra = perturbed_features(train, args.perturb, args.perturb_seed, n_jobs=args.jobs,
+                                   audio={u.id: u.audio for u in corpus.utterances})
+        train = [g for i, f in enumerate(train)
+                 for g in (f, *extra[i * args.perturb:(i + 1) * args.perturb])]
+    model = train_model(train, config, lms_seconds=args.lms_seconds,
+                        front_end=FrontEnd(cmvn="cmvn" in args.front_end,
+                                           lsp_mean="lsp-mean" in args.front_end),
                         n_components=None if args.variance else args.components,
                         variance=args.variance, visual_deltas=args.visual_deltas,
                         phone_set=corpus.spec.inventory, n_jobs=args.jobs, progress=progress)
@@ -193,6 +203,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                        "recorded_neutral_mm": np.nanmedian(
                            neutral.select(corpus.spec.markers), axis=0).round(4).tolist(),
                        "train_seconds": round(time.perf_counter() - t0, 2),
+                       "voice_perturbation": None if not args.perturb else {
+                           "copies": args.perturb, "seed": args.perturb_seed,
+                           "grid": TRAINING_GRID},
                        "command": " ".join(["talkface", *sys.argv[1:]])})
     model.save(args.output)
     hist = model.dbn.meta.get("history", {})
@@ -470,6 +483,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="choose the PCA size by variance fraction instead (e.g. 0.99)")
     tr.add_argument("--lms-seconds", type=float, default=120.0,
                     help="training speech for W_lms (the paper: 2 minutes)")
+    tr.add_argument("--front-end", choices=("none", "cmvn", "cmvn+lsp-mean"), default="none",
+                    help="per-utterance feature normalisation recorded in the model "
+                         "(docs/voices.md)")
+    tr.add_argument("--perturb", type=int, default=0, metavar="N",
+                    help="add N voice-perturbed copies of each training utterance "
+                         "(re-voiced, noise, rooms; docs/voices.md)")
+    tr.add_argument("--perturb-seed", type=int, default=0)
     tr.add_argument("--visual-deltas", action="store_true",
                     help="train the visual stream with deltas (needed by --trajectory mlpg)")
     tr.add_argument("--iter-init", type=int, default=10)

@@ -12,14 +12,20 @@ the original speech stays the truth.
                 decaying Gaussian noise with the given RT60 (the energy falls 60 dB in RT60
                 seconds) after a unit direct path, level-matched to the input;
 ``probe_signals`` white noise, a tone sweep, silence, a clipped shout and a whisper-like
-                signal: inputs a speech model was never meant for.
+                signal: inputs a speech model was never meant for;
+``perturbed_features`` voice-perturbed copies of training utterances (the built-in corpus
+                re-voiced on :data:`TRAINING_GRID`, noise and rooms), the face truth unchanged.
 
 Public API
 ----------
-revoice, add_noise, reverberate, probe_signals
+revoice, add_noise, reverberate, room_impulse_response, probe_signals, draw_voice,
+apply_voice, perturbed_features, TRAINING_GRID
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -28,7 +34,8 @@ from talkface.errors import ParameterError
 
 
 def revoice(y: np.ndarray, sr: int, *, formant_ratio: float = 1.0, f0_hz: float | None = None,
-            pitch_floor: float = 60.0, pitch_ceiling: float = 400.0) -> np.ndarray:
+            pitch_floor: float = 60.0, pitch_ceiling: float = 400.0,
+            random_state: int = 0) -> np.ndarray:
     """Another voice saying the same thing in the same time: ``(N,) -> (N,)``.
 
     Parameters
@@ -39,6 +46,10 @@ def revoice(y: np.ndarray, sr: int, *, formant_ratio: float = 1.0, f0_hz: float 
         New median pitch in Hz (None keeps the original's).
     pitch_floor, pitch_ceiling : float
         The pitch analysis range of the original (Hz).
+    random_state : int
+        Seeds Praat's random generator (its PSOLA draws the periods of unvoiced stretches at
+        random), so the same call gives the same samples; Praat is re-seeded unpredictably
+        afterwards.
     """
     try:
         import parselmouth
@@ -50,8 +61,13 @@ def revoice(y: np.ndarray, sr: int, *, formant_ratio: float = 1.0, f0_hz: float 
         raise ParameterError(f"formant_ratio: expected in [0.5, 2], got {formant_ratio}")
     y = np.asarray(y, dtype=np.float64)
     snd = parselmouth.Sound(y, sampling_frequency=float(sr))
-    out = call(snd, "Change gender", pitch_floor, pitch_ceiling, float(formant_ratio),
-               0.0 if f0_hz is None else float(f0_hz), 1.0, 1.0)
+    parselmouth.praat.run(
+        f"random_initializeWithSeedUnsafelyButPredictably ({int(random_state) % 2**31})")
+    try:
+        out = call(snd, "Change gender", pitch_floor, pitch_ceiling, float(formant_ratio),
+                   0.0 if f0_hz is None else float(f0_hz), 1.0, 1.0)
+    finally:
+        parselmouth.praat.run("random_initializeSafelyAndUnpredictably ()")
     z = np.asarray(out.values, dtype=np.float64).reshape(-1)
     if len(z) >= len(y):
         z = z[: len(y)]
@@ -130,7 +146,7 @@ def probe_signals(sr: int = 16000, random_state: RandomState = 0) -> dict[str, n
             x = lfilter([1.0 - r], a, x)
         return x
 
-    noise = rng.normal(size=len(t(4))) * 10 ** (-12 / 20)
+    noise = np.clip(rng.normal(size=len(t(4))) * 10 ** (-12 / 20), -1.0, 1.0)
     sweep = 0.5 * chirp(t(4), f0=50.0, t1=4.0, f1=7000.0, method="logarithmic")
     pulses = np.zeros(len(t(3)))
     pulses[:: int(sr / 180)] = 1.0
@@ -141,3 +157,111 @@ def probe_signals(sr: int = 16000, random_state: RandomState = 0) -> dict[str, n
     whisper *= 0.1 / np.abs(whisper).max()
     return {"white-noise": noise, "tone-sweep": sweep, "silence": np.zeros(len(t(10))),
             "clipped-shout": shout, "whisper": whisper}
+
+
+#: The training grid of :func:`perturbed_features` (drawn, not enumerated, so a test grid is
+#: never exactly a training condition): log-uniform formant ratio and median F0, additive
+#: white noise with this probability at a uniform SNR, a room with this probability.
+TRAINING_GRID: dict[str, Any] = {
+    "formant_ratio": (0.8, 1.25), "f0_hz": (75.0, 280.0),
+    "noise_p": 0.5, "snr_db": (5.0, 30.0), "room_p": 0.3, "rt60_s": (0.2, 0.8)}
+
+
+def draw_voice(rng: np.random.Generator) -> dict[str, float]:
+    """One perturbation from :data:`TRAINING_GRID` (keys: formant_ratio, f0_hz, snr_db, rt60)."""
+    g = TRAINING_GRID
+    out = {"formant_ratio": float(np.exp(rng.uniform(*np.log(g["formant_ratio"])))),
+           "f0_hz": float(np.exp(rng.uniform(*np.log(g["f0_hz"])))), "snr_db": 0.0,
+           "rt60": 0.0}
+    if rng.random() < g["noise_p"]:
+        out["snr_db"] = float(rng.uniform(*g["snr_db"]))
+    if rng.random() < g["room_p"]:
+        out["rt60"] = float(rng.uniform(*g["rt60_s"]))
+    return out
+
+
+def apply_voice(y: np.ndarray, sr: int, voice: dict[str, float], seed: int) -> np.ndarray:
+    """Re-voice, then the room, then the noise (:func:`draw_voice`'s dict): ``(N,) -> (N,)``."""
+    z = revoice(y, sr, formant_ratio=voice["formant_ratio"], f0_hz=voice["f0_hz"],
+                random_state=seed)
+    if voice.get("rt60", 0.0) > 0:
+        z = reverberate(z, sr, voice["rt60"], seed)
+    if voice.get("snr_db", 0.0) > 0 and np.any(z):
+        z = add_noise(z, voice["snr_db"], seed + 1)
+    return z
+
+
+PERTURBED_KIND = "perturbed-features"
+
+
+def _perturbed_job(args: tuple[str, str, int, int, dict[str, float], str | None]
+                   ) -> tuple[str, np.ndarray, np.ndarray]:
+    """Features of one perturbed copy, from the cache where it holds them."""
+    from pathlib import Path
+
+    from talkface.audio import load_audio
+    from talkface.errors import ModelFormatError
+    from talkface.features.acoustic import acoustic_features
+    from talkface.features.pipeline import FEATURES_VERSION, _hash_files
+    from talkface.io import load_artifact, save_artifact
+
+    key, audio, n_frames, seed, voice, cache = args
+    path = None
+    if cache is not None:
+        digest = _hash_files([Path(audio)], {"voice": voice, "seed": seed, "n": n_frames,
+                                              "version": FEATURES_VERSION})
+        path = Path(cache) / f"{key}-{digest[:20]}.npz"
+        if path.is_file():
+            try:
+                arrays, meta = load_artifact(path, kind=PERTURBED_KIND, versions=1)
+                if meta.get("digest") == digest:
+                    return key, arrays["lpcc"], arrays["lsp"]
+            except ModelFormatError:
+                pass
+    y, sr = load_audio(audio)
+    ac = acoustic_features(apply_voice(y, sr, voice, seed), sr, n_frames=n_frames)
+    if path is not None:
+        save_artifact(path, kind=PERTURBED_KIND, version=1,
+                      arrays={"lpcc": ac["lpcc"], "lsp": ac["lsp"]},
+                      meta={"digest": digest, "voice": voice})
+    return key, ac["lpcc"], ac["lsp"]
+
+
+def perturbed_features(features: Sequence[Any], copies: int, random_state: int = 0, *,
+                       n_jobs: int = 1, cache_dir: str | None = "default",
+                       audio: dict[str, Any] | None = None) -> list[Any]:
+    """Voice-perturbed copies of training utterances, the face truth unchanged.
+
+    Each of ``copies`` copies of each utterance is its audio (``audio[f.id]``, else
+    ``f.audio_path``) through one
+    :func:`draw_voice` perturbation (seeded by ``random_state``, the utterance's position and
+    the copy), its LPCC/LSP recomputed on the same frames; markers, displacements and phone
+    segments are the original's (the timing is unchanged). Ids are ``<id>~v<k>``. The
+    features are cached (``cache_dir``, by default the feature cache's ``perturbed/``), keyed
+    by the audio file's bytes, the perturbation and its seed.
+    """
+    from talkface.features.pipeline import default_cache_dir
+
+    cache = (str(default_cache_dir() / "perturbed") if cache_dir == "default" else cache_dir)
+    from concurrent.futures import ProcessPoolExecutor
+    from dataclasses import replace
+
+    if copies < 0:
+        raise ParameterError(f"copies: expected >= 0, got {copies}")
+    jobs, by_key = [], {}
+    for i, f in enumerate(features):
+        path = (audio or {}).get(f.id) or f.audio_path
+        if not path:
+            raise ParameterError(f"{f.id}: no audio path to re-voice")
+        for k in range(copies):
+            rng = np.random.default_rng([int(random_state), i, k])
+            key = f"{f.id}~v{k}"
+            seed = int(rng.integers(2**31))
+            jobs.append((key, str(path), f.n_frames, seed, draw_voice(rng), cache))
+            by_key[key] = f
+    if n_jobs > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(min(n_jobs, len(jobs))) as ex:
+            done = list(ex.map(_perturbed_job, jobs, chunksize=4))
+    else:
+        done = [_perturbed_job(j) for j in jobs]
+    return [replace(by_key[key], id=key, lpcc=lpcc, lsp=lsp) for key, lpcc, lsp in done]
