@@ -102,8 +102,9 @@ def main() -> None:
     held = list(model.meta["held_out"])[: args.sentences]
     feats, _, _ = corpus_features(corpus, ids=held)
     utts = {u.id: u for u in corpus.utterances}
-    front = model.meta.get("front_end", {"name": "none"})
-    print(f"model {args.model} (front end: {front.get('name', 'none')}); {len(held)} held-out "
+    perturbed = model.meta.get("voice_perturbation")
+    print(f"model {args.model} (front end: {model.front_end.name}; voice-perturbed copies: "
+          f"{perturbed['copies'] if perturbed else 0}); {len(held)} held-out "
           f"sentences; animate's path with the true labels, post-filter {DEFAULT_SMOOTH_HZ} Hz")
 
     n_bad, n_all = 0, 0
