@@ -35,7 +35,7 @@ def test_arcs_are_left_to_right_single_steps_with_one_exit(n, k):
     assert np.all(allowed.sum(axis=1) <= 4)
 
 
-@pytest.mark.parametrize(("n", "k"), [((3, 3), 1), ((3, 3), 2), ((4, 4), 2)])
+@pytest.mark.parametrize(("n", "k"), [((3, 3), 1), ((3, 3), 2), ((4, 4), 2), ((2, 4), 2)])
 def test_sentence_models_stay_banded(n, k):
     topo = Topology(*n, k)
     K = topo.n_states
