@@ -287,6 +287,9 @@ def train_from_corpus(
     n_components: int | None = 20,
     variance: float | None = None,
     visual_deltas: bool = False,
+    front_end: FrontEnd | None = None,
+    perturb: int = 0,
+    perturb_seed: int = 0,
     n_jobs: int = 1,
     progress: bool = False,
     command: str | None = None,
@@ -297,7 +300,11 @@ def train_from_corpus(
     The held-out utterances (:func:`holdout_split`) never reach the features of the training
     set.  ``model.meta`` gains ``corpus``, ``corpus_root``, ``held_out``, ``marker_roles``,
     ``neutral_face_mm`` (every marker's neutral in the model's marker frame: the face
-    registration is fitted on it), ``recorded_neutral_mm``, ``train_seconds`` and ``command``.
+    registration is fitted on it), ``recorded_neutral_mm``, ``train_seconds``,
+    ``voice_perturbation`` and ``command``.  ``perturb`` adds that many voice-perturbed copies
+    of each training utterance (:func:`talkface.features.perturb.perturbed_features`, seeded by
+    ``perturb_seed``), interleaved so that W_lms's first minutes mix voices; ``front_end`` as
+    in :func:`train_model`.
 
     Raises
     ------
@@ -309,6 +316,7 @@ def train_from_corpus(
     from talkface.corpus import load_corpus
     from talkface.corpus.roles import MarkerRoles
     from talkface.features.optical import neutral_frame
+    from talkface.features.perturb import TRAINING_GRID
     from talkface.features.pipeline import corpus_features
 
     corpus = load_corpus(corpus_root)
@@ -317,7 +325,15 @@ def train_from_corpus(
     if not feats:
         raise DataError(corpus.root, "no usable training utterance")
     t0 = time.perf_counter()
-    model = train_model(list(feats.values()), config, lms_seconds=lms_seconds,
+    train = list(feats.values())
+    if perturb:  # voice-perturbed copies, interleaved so W_lms's first minutes mix voices
+        from talkface.features.perturb import perturbed_features
+
+        extra = perturbed_features(train, perturb, perturb_seed, n_jobs=n_jobs,
+                                   audio={u.id: u.audio for u in corpus.utterances})
+        train = [g for i, f in enumerate(train)
+                 for g in (f, *extra[i * perturb:(i + 1) * perturb])]
+    model = train_model(train, config, lms_seconds=lms_seconds, front_end=front_end,
                         n_components=None if variance else n_components, variance=variance,
                         visual_deltas=visual_deltas, phone_set=corpus.spec.inventory,
                         n_jobs=n_jobs, progress=progress)
@@ -334,7 +350,9 @@ def train_from_corpus(
                        "neutral_face_mm": neutral_face.round(6).tolist(),
                        "recorded_neutral_mm": np.nanmedian(
                            neutral.select(markers), axis=0).round(4).tolist(),
-                       "train_seconds": round(time.perf_counter() - t0, 2)})
+                       "train_seconds": round(time.perf_counter() - t0, 2),
+                       "voice_perturbation": None if not perturb else {
+                           "copies": perturb, "seed": perturb_seed, "grid": TRAINING_GRID}})
     if command is not None:
         model.meta["command"] = command
     return CorpusTraining(model, train_ids, held, dict(failures))

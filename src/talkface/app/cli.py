@@ -10,12 +10,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 from talkface import __version__
 from talkface.errors import TalkfaceError
+from talkface.signal import FRAME_RATE
 
 log = logging.getLogger("talkface")
 
@@ -24,14 +24,9 @@ class UsageError(TalkfaceError):
     """A command line that parses but makes no sense; exit status 2."""
 
 
-def _repo_dir() -> Path:
-    return Path(__file__).resolve().parents[3]
-
-
-def generator_script() -> Path:
-    """The GPL-3.0 corpus generator, a separate program that talkface runs and never imports."""
-    env = os.environ.get("TALKFACE_VTL_GENERATOR")
-    return Path(env) if env else _repo_dir() / "tools" / "vtl_corpus" / "generate.py"
+def _progress() -> bool:
+    """Progress bars on a terminal, or when TALKFACE_PROGRESS is set."""
+    return sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -53,24 +48,12 @@ def cmd_corpus_check(args: argparse.Namespace) -> int:
 
 
 def cmd_corpus_build(args: argparse.Namespace) -> int:
-    from talkface.corpus import check_corpus
+    from talkface.corpus.generator import build_corpus
 
-    script = generator_script()
-    if not script.is_file():
-        raise TalkfaceError(f"{script}: corpus generator not found (it ships in the source "
-                            "checkout under tools/vtl_corpus)")
-    cmd = [sys.executable, str(script), str(args.out), "--sentences", str(args.sentences),
-           "--seed", str(args.seed), "--jobs", str(args.jobs)]
-    for flag in ("no_timing_variation", "no_visual_only", "no_recording"):
-        if getattr(args, flag):
-            cmd.append("--" + flag.replace("_", "-"))
-    if args.noise != "none":
-        cmd += ["--noise", args.noise, "--snr", str(args.snr)]
-    log.info("running %s", " ".join(cmd))
-    rc = subprocess.call(cmd)
-    if rc != 0:
-        raise TalkfaceError(f"{args.out}: corpus generator failed (exit status {rc})")
-    report = check_corpus(args.out)
+    report = build_corpus(args.out, sentences=args.sentences, seed=args.seed, jobs=args.jobs,
+                          timing_variation=not args.no_timing_variation,
+                          visual_only=not args.no_visual_only, recording=not args.no_recording,
+                          noise=args.noise, snr=args.snr)
     for p in report.problems:
         print(p, file=sys.stderr)
     print(report.format_summary())
@@ -99,15 +82,16 @@ def cmd_features_corpus(args: argparse.Namespace) -> int:
     corpus = load_corpus(args.target[0])
     feats, failures, n_cached = corpus_features(
         corpus, n_jobs=args.jobs, cache_dir=args.cache_dir, use_cache=not args.no_cache,
-        progress=sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS")))
+        progress=_progress())
     for msg in failures.values():
         print(msg, file=sys.stderr)
     frames = sum(f.n_frames for f in feats.values())
     filled = sum(int(f.filled.sum()) for f in feats.values())
     samples = sum(f.filled.size for f in feats.values())
     dims = next(iter(feats.values())).vdisp.shape[1] if feats else 0
-    print(f"features: {len(feats)} utterances, {frames} frames ({frames / 120 / 60:.1f} min), "
-          f"lpcc 15 + lsp 17 dims, V_disp {dims} dims; {n_cached} from the cache")
+    print(f"features: {len(feats)} utterances, {frames} frames "
+          f"({frames / FRAME_RATE / 60:.1f} min), lpcc 15 + lsp 17 dims, V_disp {dims} dims; "
+          f"{n_cached} from the cache")
     if samples:
         print(f"gap fill: {filled} of {samples} marker samples reconstructed "
               f"({100 * filled / samples:.2f} %)")
@@ -117,18 +101,11 @@ def cmd_features_corpus(args: argparse.Namespace) -> int:
 
 
 def cmd_features_extract(args: argparse.Namespace) -> int:
-    import numpy as np
+    from talkface.features.acoustic import AcousticConfig
+    from talkface.features.pipeline import extract_audio_features
 
-    from talkface.audio import load_audio
-    from talkface.features.acoustic import AcousticConfig, acoustic_features
-    from talkface.io import atomic_output
-
-    y, sr = load_audio(args.audio)
     cfg = AcousticConfig(deltas=args.deltas, log_energy=args.log_energy)
-    feats = acoustic_features(y, sr, config=cfg)
-    with atomic_output(args.output, suffix=".npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **feats, sample_rate=np.array(sr), frame_rate=np.array(cfg.frame_rate))
+    feats, sr = extract_audio_features(args.audio, args.output, cfg)
     shapes = ", ".join(f"{k} {v.shape}" for k, v in feats.items())
     print(f"{args.output}: {shapes} at {cfg.frame_rate:g} Hz from {args.audio} ({sr} Hz)")
     return 0
@@ -138,88 +115,43 @@ def cmd_features_extract(args: argparse.Namespace) -> int:
 # train
 
 
-def _split_ids(corpus, exclude: str, holdout: int) -> tuple[list[str], list[str]]:
-    ids = [u.id for u in corpus.utterances]
-    held = [i for i in exclude.split(",") if i] if exclude else []
-    unknown = sorted(set(held) - set(ids))
-    if unknown:
-        raise UsageError(f"--exclude names utterances not in the corpus: {', '.join(unknown)}")
-    if holdout:
-        if not 0 < holdout < len(ids):
-            raise UsageError(f"--holdout must be between 1 and {len(ids) - 1}")
-        held += [i for i in ids[-holdout:] if i not in held]
-    return [i for i in ids if i not in held], held
+#: DBNConfig fields offered by ``talkface train`` (option names as they have always been)
+DBN_OPTIONS = {"kind": "--model", "n_states": "--states", "max_async": "--max-async",
+               "n_iter_init": "--iter-init", "n_iter_isolated": "--iter-isolated",
+               "n_iter_embedded": "--iter-embedded"}
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    import time
-
-    import numpy as np
-
-    from talkface.corpus import load_corpus
+    from talkface.app.options import config_from_options
     from talkface.dbn import DBNConfig
     from talkface.features.normalise import FrontEnd
-    from talkface.features.perturb import TRAINING_GRID, perturbed_features
-    from talkface.features.pipeline import corpus_features
-    from talkface.model import train_model
+    from talkface.model import train_from_corpus
 
-    corpus = load_corpus(args.corpus)
-    train_ids, held = _split_ids(corpus, args.exclude, args.holdout)
-    progress = sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS"))
-    feats, failures, _ = corpus_features(corpus, ids=train_ids, n_jobs=args.jobs,
-                                         progress=progress)
-    for msg in failures.values():
+    config = config_from_options(DBNConfig, args, DBN_OPTIONS)
+    run = train_from_corpus(
+        args.corpus, config, exclude=[i for i in args.exclude.split(",") if i],
+        holdout=args.holdout, lms_seconds=args.lms_seconds, n_components=args.components,
+        variance=args.variance, visual_deltas=args.visual_deltas,
+        front_end=FrontEnd(cmvn="cmvn" in args.front_end, lsp_mean="lsp-mean" in args.front_end),
+        perturb=args.perturb, perturb_seed=args.perturb_seed, n_jobs=args.jobs,
+        progress=_progress(), command=" ".join(["talkface", *sys.argv[1:]]))
+    for msg in run.failures.values():
         print(msg, file=sys.stderr)
-    if not feats:
-        raise TalkfaceError(f"{corpus.root}: no usable training utterance")
-    config = DBNConfig(kind=args.model, n_states=tuple(args.states), max_async=args.max_async,
-                       n_iter_init=args.iter_init, n_iter_isolated=args.iter_isolated,
-                       n_iter_embedded=args.iter_embedded)
-    t0 = time.perf_counter()
-    train = list(feats.values())
-    if args.perturb:  # voice-perturbed copies, interleaved so W_lms's first minutes mix voices
-        extra = perturbed_features(train, args.perturb, args.perturb_seed, n_jobs=args.jobs,
-                                   audio={u.id: u.audio for u in corpus.utterances})
-        train = [g for i, f in enumerate(train)
-                 for g in (f, *extra[i * args.perturb:(i + 1) * args.perturb])]
-    model = train_model(train, config, lms_seconds=args.lms_seconds,
-                        front_end=FrontEnd(cmvn="cmvn" in args.front_end,
-                                           lsp_mean="lsp-mean" in args.front_end),
-                        n_components=None if args.variance else args.components,
-                        variance=args.variance, visual_deltas=args.visual_deltas,
-                        phone_set=corpus.spec.inventory, n_jobs=args.jobs, progress=progress)
-    from talkface.corpus.roles import MarkerRoles
-    from talkface.features.optical import neutral_frame
-
-    neutral = corpus.neutral()
-    roles = dict(corpus.spec.roles, labels=corpus.spec.markers)
-    # every marker's neutral in the frame of the model's (the face registration is fitted on
-    # it; a per-axis median of the take would depend on the lab's axes)
-    neutral_face = neutral_frame(neutral.select(corpus.spec.markers),
-                                 MarkerRoles.from_mapping(roles, source=corpus.spec.root))
-    model.meta.update({"corpus": corpus.spec.name, "corpus_root": str(corpus.root),
-                       "held_out": held, "marker_roles": roles,
-                       "neutral_face_mm": neutral_face.round(6).tolist(),
-                       "recorded_neutral_mm": np.nanmedian(
-                           neutral.select(corpus.spec.markers), axis=0).round(4).tolist(),
-                       "train_seconds": round(time.perf_counter() - t0, 2),
-                       "voice_perturbation": None if not args.perturb else {
-                           "copies": args.perturb, "seed": args.perturb_seed,
-                           "grid": TRAINING_GRID},
-                       "command": " ".join(["talkface", *sys.argv[1:]])})
+    model = run.model
     model.save(args.output)
     hist = model.dbn.meta.get("history", {})
     last = {k: v[-1] for k, v in hist.items() if v}
     ll = "; ".join(f"{k} {v:.3f}" for k, v in last.items())
-    print(f"{args.output}: {args.model} [{args.states[0]},{args.states[1]}] async "
-          f"{args.max_async}, {config.topology.n_states} joint states, "
-          f"{len(model.phones)} phones, {len(feats)} utterances "
-          f"({model.meta['n_frames'] / 120 / 60:.1f} min), V_rpc {model.transform.n_components} "
-          f"dims, trained in {model.meta['train_seconds']:.1f} s")
+    na, nv = config.n_states
+    print(f"{args.output}: {config.kind} [{na},{nv}] async {config.max_async}, "
+          f"{config.topology.n_states} joint states, {len(model.phones)} phones, "
+          f"{run.n_used} utterances ({model.meta['n_frames'] / FRAME_RATE / 60:.1f} min), "
+          f"V_rpc {model.transform.n_components} dims, trained in "
+          f"{model.meta['train_seconds']:.1f} s")
     if ll:
         print(f"log-likelihood per frame: {ll}")
-    print(f"done {len(feats)} of {len(train_ids)}")
-    return 0 if len(feats) == len(train_ids) else 1
+    print(f"done {run.n_used} of {len(run.train_ids)}")
+    return 0 if run.n_used == len(run.train_ids) else 1
 
 
 # ----------------------------------------------------------------------------------------------
@@ -263,7 +195,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
                                                                   f"from {res.labels_from}")
     if res.phone_map_used:
         source += f", {res.phone_map_used} map"
-    print(f"{args.speech}: {T} frames ({T / 120:.2f} s), {len(res.segments)} phones "
+    print(f"{args.speech}: {T} frames ({T / FRAME_RATE:.2f} s), {len(res.segments)} phones "
           f"({source}), {len(res.labels)} markers; wrote {', '.join(map(str, res.outputs))}")
     return 0
 
@@ -356,12 +288,9 @@ def _grid(text: str) -> tuple[tuple[int, int, int], ...]:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    import time
     from dataclasses import replace
 
-    from talkface.corpus import load_corpus
-    from talkface.evaluation.experiment import ExperimentConfig, run_experiment
-    from talkface.evaluation.report import write_results
+    from talkface.evaluation.experiment import ExperimentConfig, experiment_report
 
     tables = ("1", "2", "3") if args.table == "all" else (args.table,)
     cfg = ExperimentConfig(tables=tables, seed=args.seed)
@@ -375,33 +304,15 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         cfg = replace(cfg, kinds=tuple(args.kinds.split(",")))
     if args.iterations:
         cfg = replace(cfg, n_iter=tuple(args.iterations))
-    corpus = load_corpus(args.corpus)
-    t0 = time.perf_counter()
-    progress = sys.stderr.isatty() or bool(os.environ.get("TALKFACE_PROGRESS"))
-    if args.report_only:  # whatever tasks have finished, e.g. of an interrupted run
-        import json
-
-        results = [json.loads(p.read_text())
-                   for p in sorted((args.output / "tasks").glob("*.json"))]
-        if not results:
-            raise TalkfaceError(f"{args.output / 'tasks'}: no finished task to report")
-    else:
-        results = run_experiment(corpus.root, args.output, cfg, n_jobs=args.jobs,
-                                 scheduler=args.scheduler, progress=progress,
-                                 limit=args.utterances)
-    doc = write_results(results, args.output, config=cfg.to_dict(),
-                        corpus={"name": corpus.spec.name, "root": str(corpus.root),
-                                "utterances": min(len(corpus.utterances),
-                                                  args.utterances or len(corpus.utterances)),
-                                "timing_variation": corpus.spec.provenance.get(
-                                    "timing_variation")},
-                        run_seconds=time.perf_counter() - t0, table2_config=cfg.table2_config)
+    doc, n_tasks = experiment_report(args.corpus, args.output, cfg, report_only=args.report_only,
+                            n_jobs=args.jobs, scheduler=args.scheduler, progress=_progress(),
+                            limit=args.utterances)
     for study, s in doc["studies"].items():
         best = sorted(s["methods"].items(), key=lambda kv: -kv[1]["metrics"]["r"]["mean"])
         print(f"{study}: " + "; ".join(f"{n} r={m['metrics']['r']['mean']:.3f}"
                                        for n, m in best[:8]))
     print(f"wrote {args.output / 'results.json'}, {args.output / 'report.md'} "
-          f"({len(results)} tasks, {doc['run_seconds']:.0f} s)")
+          f"({n_tasks} tasks, {doc['run_seconds']:.0f} s)")
     return 0
 
 
@@ -474,9 +385,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train a talking-face model (DBN + optical transform)")
     tr.add_argument("corpus", type=Path)
-    tr.add_argument("--model", choices=["ihmm", "chmm", "phmm"], default="chmm")
-    tr.add_argument("--states", type=int, nargs=2, default=[3, 3], metavar=("NA", "NV"))
-    tr.add_argument("--max-async", type=int, default=1)
+    from talkface.app.options import add_config_options
+    from talkface.dbn import KINDS, DBNConfig
+
+    add_config_options(tr, DBNConfig, DBN_OPTIONS, choices={"kind": KINDS},
+                       metavars={"n_states": ("NA", "NV")})
     tr.add_argument("-o", "--output", type=Path, required=True, help="model folder to write")
     tr.add_argument("--components", type=int, default=20, help="PCA dimensions of V_rpc")
     tr.add_argument("--variance", type=float, default=None,
@@ -492,9 +405,6 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--perturb-seed", type=int, default=0)
     tr.add_argument("--visual-deltas", action="store_true",
                     help="train the visual stream with deltas (needed by --trajectory mlpg)")
-    tr.add_argument("--iter-init", type=int, default=10)
-    tr.add_argument("--iter-isolated", type=int, default=20)
-    tr.add_argument("--iter-embedded", type=int, default=10)
     tr.add_argument("--exclude", default="", help="comma-separated utterance ids to hold out")
     tr.add_argument("--holdout", type=int, default=0, help="hold out the last N utterances")
     tr.add_argument("--jobs", type=int, default=os.cpu_count() or 1)

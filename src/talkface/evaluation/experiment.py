@@ -238,11 +238,13 @@ def finished_tasks(out_dir: str | Path) -> dict[str, dict[str, Any]]:
 
 def experiment_report(corpus_root: str | Path, out_dir: str | Path, cfg: ExperimentConfig, *,
                       report_only: bool = False, n_jobs: int = 1, scheduler: str | None = None,
-                      progress: bool = False, limit: int | None = None) -> dict[str, Any]:
+                      progress: bool = False, limit: int | None = None
+                      ) -> tuple[dict[str, Any], int]:
     """``talkface experiment``: run (or resume) the experiment, or with ``report_only`` take
     the finished tasks as they are, and write ``results.json`` and ``report.md``.
 
-    Returns the results document (:func:`talkface.evaluation.report.write_results`).
+    Returns the results document (:func:`talkface.evaluation.report.write_results`) and the
+    number of task results it was made from.
 
     Raises
     ------
@@ -262,12 +264,13 @@ def experiment_report(corpus_root: str | Path, out_dir: str | Path, cfg: Experim
         results = run_experiment(corpus.root, out_dir, cfg, n_jobs=n_jobs, scheduler=scheduler,
                                  progress=progress, limit=limit)
     n_utt = len(corpus.utterances)
-    return write_results(results, out_dir, config=cfg.to_dict(),
-                         corpus={"name": corpus.spec.name, "root": str(corpus.root),
-                                 "utterances": min(n_utt, limit or n_utt),
-                                 "timing_variation": corpus.spec.provenance.get(
-                                     "timing_variation")},
-                         run_seconds=time.perf_counter() - t0, table2_config=cfg.table2_config)
+    doc = write_results(results, out_dir, config=cfg.to_dict(),
+                        corpus={"name": corpus.spec.name, "root": str(corpus.root),
+                                "utterances": min(n_utt, limit or n_utt),
+                                "timing_variation": corpus.spec.provenance.get(
+                                    "timing_variation")},
+                        run_seconds=time.perf_counter() - t0, table2_config=cfg.table2_config)
+    return doc, len(results)
 
 
 def run_experiment(corpus_root: str | Path, out_dir: str | Path, cfg: ExperimentConfig, *,
