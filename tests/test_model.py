@@ -176,7 +176,7 @@ def test_train_from_corpus_keeps_the_held_out_out_and_records_provenance(tmp_pat
     ids = sorted(p.stem for p in root.glob("utt*.c3d"))
     assert run.train_ids == ids[:2] and run.held_out == ids[2:] and not run.failures
     meta = run.model.meta
-    assert meta["training_utterances"] == ids[:2] and run.n_used == 2
+    assert meta["training_utterances"] == ids[:2] and run.used_ids == ids[:2]
     assert meta["held_out"] == ids[2:] and meta["command"] == "talkface train x"
     labels = meta["marker_roles"]["labels"]
     assert np.asarray(meta["neutral_face_mm"]).shape == (len(labels), 3)

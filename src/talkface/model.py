@@ -268,13 +268,16 @@ class CorpusTraining:
     model: TalkingFaceModel
     train_ids: list[str]
     held_out: list[str]
+    #: the training utterances that gave features and reached the model (before any
+    #: voice-perturbed copies)
+    used_ids: list[str] = field(default_factory=list)
     #: utterance id -> one-line reason, for training utterances whose features failed
     failures: dict[str, str] = field(default_factory=dict)
 
     @property
     def n_used(self) -> int:
-        """Training utterances that reached the model."""
-        return len(self.model.meta.get("training_utterances", []))
+        """Training utterances that reached the model (each counted once)."""
+        return len(self.used_ids)
 
 
 def train_from_corpus(
@@ -355,7 +358,7 @@ def train_from_corpus(
                            "copies": perturb, "seed": perturb_seed, "grid": TRAINING_GRID}})
     if command is not None:
         model.meta["command"] = command
-    return CorpusTraining(model, train_ids, held, dict(failures))
+    return CorpusTraining(model, train_ids, held, list(feats), dict(failures))
 
 
 @dataclass
