@@ -11,6 +11,7 @@ from talkface.io import load_artifact, save_artifact
 from talkface.synthesis.blendshapes import (
     ARKIT_NAMES,
     BLENDSHAPE_KIND,
+    EXCLUSIVE_PAIRS,
     LIVE_MM,
     fit_residual,
     load_blendshape_face,
@@ -106,28 +107,31 @@ def test_the_file_is_checked_against_the_mesh_and_its_checksum(tmp_path):
         load_blendshape_face(tmp_path / "bad.npz")
 
 
-def _ref_frame(a, d_t, w_prev, mu, lam):
-    """scipy's bounded least squares on the stacked rows [A; sqrt(mu) I; sqrt(lam) S]."""
+def _ref_frame(a, d_t, w_prev, mu, lam, sigma=0.0):
+    """scipy's bounded least squares on the stacked rows [A; sqrt(mu) I; sqrt(lam) S]; the
+    lasso term sigma * sum(w) folded into the right-hand side (b - c with A'c = sigma / 2)."""
     s = np.linalg.norm(a, axis=0)
     k = a.shape[1]
     big = np.vstack([a, np.sqrt(mu) * np.eye(k), np.sqrt(lam) * np.diag(s)])
     rhs = np.concatenate([d_t, np.zeros(k), np.sqrt(lam) * s * w_prev])
+    rhs = rhs - big @ np.linalg.solve(big.T @ big, np.full(k, 0.5 * sigma))
     return lsq_linear(big, rhs, bounds=(0, 1), method="bvls", tol=1e-13).x
 
 
-@pytest.mark.parametrize("lam", [0.0, 0.25, 3.0])
-def test_each_frame_is_scipys_bounded_least_squares(basis, lam):
+@pytest.mark.parametrize("lam, sigma", [(0.0, 0.0), (0.25, 2.0), (3.0, 10.0)])
+def test_each_frame_is_scipys_bounded_least_squares(basis, lam, sigma):
     rng = np.random.default_rng(7)
     live = np.flatnonzero(np.linalg.norm(basis.reshape(52, -1), axis=1) > LIVE_MM)
     # displacements a face can roughly make, plus noise it cannot: bounds become active
     w_true = rng.uniform(-0.3, 0.8, (40, 52)) * (rng.uniform(size=(40, 52)) < 0.3)
     d = np.einsum("tk,kmd->tmd", w_true, basis) + rng.normal(0, 1.0, (40,) + basis.shape[1:])
-    w = solve_weights(basis, d, smoothness=lam, ridge=0.1, close_le_open=False)
+    w = solve_weights(basis, d, smoothness=lam, ridge=0.1, sparsity=sigma, close_le_open=False,
+                      exclusive=False)
     a = basis.reshape(52, -1).T[:, live]
     prev = np.zeros(len(live))
     n_bound = 0
     for t in range(len(d)):
-        ref = _ref_frame(a, d[t].ravel(), prev, 0.1, lam)
+        ref = _ref_frame(a, d[t].ravel(), prev, 0.1, lam, sigma)
         np.testing.assert_allclose(w[t, live], ref, atol=1e-8)
         n_bound += int(((ref < 1e-9) | (ref > 1 - 1e-9)).sum())
         prev = w[t, live]
@@ -142,8 +146,12 @@ def test_known_weights_are_recovered(basis):
     w_true = rng.uniform(0, 0.7, (60, 52)) * (rng.uniform(size=(60, 52)) < 0.4) * live
     jaw, close = ARKIT_NAMES.index("jawOpen"), ARKIT_NAMES.index("mouthClose")
     w_true[:, close] = np.minimum(w_true[:, close], w_true[:, jaw])
+    for p, q in EXCLUSIVE_PAIRS:  # a face makes one of two opposite motions at a time
+        i, j = ARKIT_NAMES.index(p), ARKIT_NAMES.index(q)
+        w_true[rng.uniform(size=60) < 0.5, i] = 0.0
+        w_true[w_true[:, i] > 0, j] = 0.0
     d = np.einsum("tk,kmd->tmd", w_true, basis)
-    w = solve_weights(basis, d, smoothness=0.0, ridge=1e-9)
+    w = solve_weights(basis, d, smoothness=0.0, ridge=1e-9, sparsity=0.0)
     np.testing.assert_allclose(w, w_true, atol=1e-5)
     assert fit_residual(basis, d, w).max() < 1e-5
 
@@ -152,9 +160,10 @@ def test_mouth_close_never_exceeds_jaw_open_and_matches_a_constrained_reference(
     jaw, close = ARKIT_NAMES.index("jawOpen"), ARKIT_NAMES.index("mouthClose")
     # mouthClose alone: the unconstrained fit takes it, the constrained one must not
     d = np.stack([s * basis[close] for s in (0.1, 0.3, 0.5)])
-    free = solve_weights(basis, d, smoothness=0.0, close_le_open=False)
+    free = solve_weights(basis, d, smoothness=0.0, sparsity=0.0, close_le_open=False,
+                         exclusive=False)
     assert (free[:, close] > free[:, jaw] + 0.05).all()
-    w = solve_weights(basis, d, smoothness=0.0)
+    w = solve_weights(basis, d, smoothness=0.0, sparsity=0.0, exclusive=False)
     assert (w[:, close] <= w[:, jaw] + 1e-12).all()
     live = np.flatnonzero(np.linalg.norm(basis.reshape(52, -1), axis=1) > LIVE_MM)
     a = basis.reshape(52, -1).T[:, live]
@@ -174,6 +183,28 @@ def test_mouth_close_never_exceeds_jaw_open_and_matches_a_constrained_reference(
                                      "jac": lambda x: unit[ji] - unit[ci]}])
         assert cost(w[t, live]) <= res.fun + 1e-6
         np.testing.assert_allclose(w[t, live], res.x, atol=1e-4)
+
+
+def test_opposite_shapes_are_never_on_together(basis):
+    rng = np.random.default_rng(5)
+    pairs = [(ARKIT_NAMES.index(p), ARKIT_NAMES.index(q)) for p, q in EXCLUSIVE_PAIRS]
+    # both directions at once plus noise: the unconstrained fit turns both on
+    d = np.stack([s * (basis[i] + basis[j]) for (i, j) in pairs for s in (0.3, 0.6)])
+    d = d + rng.normal(0, 0.3, d.shape)
+    free = solve_weights(basis, d, smoothness=0.0, sparsity=0.0, exclusive=False)
+    assert all(((free[:, i] > 0) & (free[:, j] > 0)).any() for i, j in pairs)
+    w = solve_weights(basis, d, smoothness=0.0, sparsity=0.0, close_le_open=False)
+    live = np.flatnonzero(np.linalg.norm(basis.reshape(52, -1), axis=1) > LIVE_MM)
+    for t in range(len(d)):
+        for i, j in pairs:
+            assert w[t, i] == 0.0 or w[t, j] == 0.0
+        # exact for the shapes left: lsq_linear without the pairs' shapes at 0 (pinned, or at
+        # their bound anyway, which leaves the optimum where it is)
+        pinned = [k for pair in pairs for k in pair if w[t, k] == 0.0]
+        keep = np.array([k for k in live if k not in pinned])
+        a = basis.reshape(52, -1).T[:, keep]
+        ref = _ref_frame(a, d[t].ravel(), np.zeros(len(keep)), 0.1, 0.0)
+        np.testing.assert_allclose(w[t, keep], ref, atol=1e-7)
 
 
 def test_solver_refuses_bad_input(basis):

@@ -21,23 +21,33 @@ displacements ``d_t`` (T, M, 3) (the same registration as the RBF face,
 :func:`talkface.synthesis.mesh.markers_to_keypoints`: ``d_t = v_m(t) - v_m(0)``), frame t's
 weights are
 
-.. math::  w_t = \arg\min_{0 \le w \le 1,\; w_{\text{mouthClose}} \le w_{\text{jawOpen}}}
-           \lVert A w - d_t \rVert^2 + \mu \lVert w \rVert^2
-           + \lambda \sum_k s_k^2 (w_k - w_{t-1,k})^2
+.. math::  w_t = \arg\min_{w \in C} \lVert A w - d_t \rVert^2 + \mu \lVert w \rVert^2
+           + \sigma \sum_k w_k + \lambda \sum_k s_k^2 (w_k - w_{t-1,k})^2
 
 (A = the basis as a (3M, K) matrix, mm per unit weight; ``s_k`` = the norm of column k, so the
 smoothness term penalises how far each shape moves the markers between frames, in mm^2,
-uniformly over the shapes; ``w_0`` = 0, the neutral face). Each frame is an exact bounded
-least-squares problem (a primal active-set method, Nocedal & Wright Alg. 16.3, in numba),
-warm started from the previous frame's solution and active set, so most frames take one or two
-small solves; shapes that move no marker (the eyes, ``tongueOut``: ``LIVE_MM``) stay 0.
-``mouthClose <= jawOpen`` is ARKit's convention (mouthClose closes the lips *against* an open
-jaw; alone it drives this rig's lower lip 27 mm up through the upper one); it is a bound after
-the change of variables ``c = mouthClose``, ``e = jawOpen - mouthClose >= 0`` (the column of c
-is mouthClose's plus jawOpen's; the ridge and smoothness terms are rewritten in c, e, so the
-objective above is the one minimised), with jawOpen = c + e capped at 1: the bound c + e <= 1
-is not imposed, so a frame asking for jawOpen = 1 with mouthClose > 0 is not exact (never
-reached in speech: jawOpen at most 0.58 over 2,618 recorded frames).
+uniformly over the shapes; ``w_0`` = 0, the neutral face). The set ``C``: ``0 <= w <= 1``;
+``mouthClose <= jawOpen``; at most one of each pair in ``EXCLUSIVE_PAIRS`` (mouthLeft /
+mouthRight, jawLeft / jawRight) non-zero. The lasso term ``sigma`` (mm^2 per unit weight)
+and the exclusive pairs keep the solver from explaining motion the rig cannot make (the
+corpus's lip protrusion and retraction) by stacking antagonists: without them it drove
+mouthLeft and mouthRight both to 1 (the corners pulled back, the alae dragged 2.5 mm each) and
+folded the upper lip's vermilion with mouthFunnel + mouthPucker + mouthRollUpper (flipped
+triangles in 181 of the first 3,182 truth frames); with them, none (``bench/face_truth.py``).
+
+Each frame is an exact bounded least-squares problem (a primal active-set method, Nocedal &
+Wright Alg. 16.3, in numba), warm started from the previous frame's solution and active set,
+so most frames take one or two small solves; shapes that move no marker (the eyes,
+``tongueOut``: ``LIVE_MM``) stay 0. ``mouthClose <= jawOpen`` is ARKit's convention
+(mouthClose closes the lips *against* an open jaw; alone it drives this rig's lower lip 27 mm
+up through the upper one); it is a bound after the change of variables ``c = mouthClose``,
+``e = jawOpen - mouthClose >= 0`` (the column of c is mouthClose's plus jawOpen's; the ridge,
+lasso and smoothness terms are rewritten in c, e, so the objective above is the one
+minimised), with jawOpen = c + e capped at 1: the bound c + e <= 1 is not imposed, so a frame
+asking for jawOpen = 1 with mouthClose > 0 is not exact (never reached in speech: jawOpen at
+most 0.58 over 2,618 recorded frames). An exclusive pair is enforced
+greedily: when both come out non-zero the weaker is pinned at 0 for that frame and the
+active-set steps go on (exact for the pins chosen, not a search over all of them).
 
 Why frame by frame with a warm start, not all frames at once: it is exact per frame (checked
 against ``scipy.optimize.lsq_linear``), streams (a live source can be solved as it arrives),
@@ -91,7 +101,11 @@ BLENDSHAPE_VERSION = 1
 #: defaults of :func:`solve_weights` (mm^2; see the module docstring)
 DEFAULT_SMOOTHNESS = 0.25
 DEFAULT_RIDGE = 0.1
+DEFAULT_SPARSITY = 2.0
 MAX_ITERATIONS = 500
+#: opposite directions of one motion: never both in one frame (together they are no expression:
+#: mouthLeft + mouthRight pulls both corners back and drags the alae of the nose)
+EXCLUSIVE_PAIRS = (("mouthLeft", "mouthRight"), ("jawLeft", "jawRight"))
 #: a shape whose marker points move less than this (mm at weight 1) is left at 0
 LIVE_MM = 1e-6
 
@@ -177,14 +191,16 @@ def load_blendshape_face(path: str | Path | None = None, mesh=None) -> Blendshap
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _box_qp_frames(hess, lin, pull, upper, max_iter):
+def _box_qp_frames(hess, lin, pull, upper, exclusive, max_iter):
     """Frame by frame: w_t = argmin 1/2 w'Hw - (lin_t + pull w_{t-1})'w, 0 <= w <= upper.
 
     ``hess`` (K, K) SPD, ``lin`` (T, K), ``pull`` (K, K) the smoothness term's matrix (which
-    ``hess`` already contains), ``upper`` (K,). A primal active-set method (Nocedal &
+    ``hess`` already contains), ``upper`` (K,), ``exclusive`` (P, 2) pairs of shapes of
+    which at most one may be non-zero in a frame. A primal active-set method (Nocedal &
     Wright, Algorithm 16.3, with bounds as the constraints), warm started from the previous
-    frame's solution and active set. Returns the weights (T, K) and the number of frames that
-    hit ``max_iter`` (0 when all are exact).
+    frame's solution and active set; when both shapes of an exclusive pair come out non-zero,
+    the smaller is pinned at 0 for that frame and the active-set steps continue. Returns the
+    weights (T, K) and the number of frames that hit ``max_iter`` (0 when all are exact).
     """
     n_t, k = lin.shape
     out = np.empty((n_t, k))
@@ -192,11 +208,15 @@ def _box_qp_frames(hess, lin, pull, upper, max_iter):
     state = np.full(k, -1, np.int8)  # -1 at 0, +1 at its upper bound, 0 free
     failed = 0
     g = np.empty(k)
+    ub = np.empty(k)
+    pinned = np.zeros(k, np.bool_)
     for t in range(n_t):
         for i in range(k):
             g[i] = lin[t, i]
             for j in range(k):
                 g[i] += pull[i, j] * x[j]
+            ub[i] = upper[i]
+            pinned[i] = False
         scale = 1.0
         for i in range(k):
             scale = max(scale, abs(g[i]))
@@ -229,33 +249,49 @@ def _box_qp_frames(hess, lin, pull, upper, max_iter):
                     s = -x[i] / p
                     if s < step:
                         step, block, side = s, i, -1
-                elif y[i] > upper[i] and p > 0.0:
-                    s = (upper[i] - x[i]) / p
+                elif y[i] > ub[i] and p > 0.0:
+                    s = (ub[i] - x[i]) / p
                     if s < step:
                         step, block, side = s, i, 1
             for a in range(nf):
                 i = free[a]
                 x[i] += step * (y[i] - x[i])
             if block >= 0:
-                x[block] = 0.0 if side < 0 else upper[block]
+                x[block] = 0.0 if side < 0 else ub[block]
                 state[block] = side
                 continue
             # at the subproblem's minimum: release the bound with the most wrong multiplier
             worst, release = 1e-10 * scale, -1
             for i in range(k):
-                if state[i] != 0:
+                if state[i] != 0 and not pinned[i]:
                     grad = -g[i]
                     for j in range(k):
                         grad += hess[i, j] * x[j]
                     wrong = -grad if state[i] < 0 else grad
                     if wrong > worst:
                         worst, release = wrong, i
-            if release < 0:
+            if release >= 0:
+                state[release] = 0
+                continue
+            # optimal for the current pins; pin the weaker shape of a pair that is both on
+            pin = -1
+            for q in range(exclusive.shape[0]):
+                i, j = exclusive[q, 0], exclusive[q, 1]
+                if x[i] > 0.0 and x[j] > 0.0:
+                    pin = i if x[i] < x[j] else j
+                    break
+            if pin < 0:
                 done = True
                 break
-            state[release] = 0
+            pinned[pin] = True
+            ub[pin] = 0.0
+            x[pin] = 0.0
+            state[pin] = -1
         if not done:
             failed += 1
+        for i in range(k):  # the pins hold for this frame only
+            if pinned[i]:
+                state[i] = -1
         out[t] = x
     return out, failed
 
@@ -266,8 +302,10 @@ def solve_weights(
     *,
     smoothness: float = DEFAULT_SMOOTHNESS,
     ridge: float = DEFAULT_RIDGE,
+    sparsity: float = DEFAULT_SPARSITY,
     names: tuple[str, ...] | None = ARKIT_NAMES,
     close_le_open: bool = True,
+    exclusive: bool = True,
     max_iterations: int = MAX_ITERATIONS,
 ) -> np.ndarray:
     """Blendshape weights whose marker points follow the given displacements (module docstring).
@@ -282,10 +320,14 @@ def solve_weights(
         lambda >= 0 (dimensionless; 0: frames independent).
     ridge : float
         mu > 0, mm^2 per squared unit weight.
+    sparsity : float
+        sigma >= 0, mm^2 per unit weight (a lasso term: sigma * sum_k w_k).
     names : tuple of str, optional
         The shapes' names (to find mouthClose and jawOpen); ``None`` for an anonymous basis.
     close_le_open : bool
         Impose ``mouthClose <= jawOpen`` (when both are in ``names``).
+    exclusive : bool
+        At most one shape of each pair in ``EXCLUSIVE_PAIRS`` is non-zero per frame.
 
     Returns
     -------
@@ -301,9 +343,9 @@ def solve_weights(
         raise ParameterError(f"displacements: expected shape (T, {m}, 3), got {d.shape}")
     if not np.isfinite(d).all():
         raise ParameterError("displacements: must be finite (fill marker gaps first)")
-    if not (smoothness >= 0 and ridge > 0):
-        raise ParameterError(f"smoothness >= 0 and ridge > 0 are required, got {smoothness}, "
-                             f"{ridge}")
+    if not (smoothness >= 0 and ridge > 0 and sparsity >= 0):
+        raise ParameterError(f"smoothness >= 0, ridge > 0 and sparsity >= 0 are required, got "
+                             f"{smoothness}, {ridge}, {sparsity}")
     a = basis.reshape(k, 3 * m).T.copy()                # (3M, K) columns = shapes
     live = np.flatnonzero(np.linalg.norm(a, axis=0) > LIVE_MM)
     pair = None
@@ -314,17 +356,25 @@ def solve_weights(
     x = a[:, live]
     col = (x**2).sum(axis=0)                            # s_k^2, mm^2 per unit weight
     # Solved for z, w = to_w z: with the pair, z = (c = mouthClose, e = jawOpen - mouthClose),
-    # both >= 0. The ridge and the smoothness stay on w (the stated objective), so they become
-    # to_w' (.) to_w in z (on z itself they would weigh jawOpen - mouthClose instead of jawOpen).
+    # both >= 0. The ridge, lasso and smoothness stay on w (the stated objective), so they
+    # become to_w' (.) to_w in z (on z itself they would weigh jawOpen - mouthClose instead of
+    # jawOpen).
     to_w = np.eye(len(live))
     if pair is not None:
         to_w[pair[1], pair[0]] = 1.0                    # jawOpen = c + e
     pull = smoothness * to_w.T @ (col[:, None] * to_w)
     xz = x @ to_w
     hess = xz.T @ xz + ridge * to_w.T @ to_w + pull
-    lin = d.reshape(len(d), 3 * m) @ xz
+    # the lasso term sigma * sum(w) = sigma * 1' to_w z, halved like the rest of the objective
+    cost = 0.5 * sparsity * to_w.sum(axis=0)
+    lin = d.reshape(len(d), 3 * m) @ xz - cost
+    pos = {int(c): n for n, c in enumerate(live)}
+    excl = np.array([(pos[names.index(p)], pos[names.index(q)]) for p, q in EXCLUSIVE_PAIRS
+                     if names is not None and p in names and q in names
+                     and names.index(p) in pos and names.index(q) in pos],
+                    dtype=np.int64).reshape(-1, 2) if exclusive else np.zeros((0, 2), np.int64)
     sol, failed = _box_qp_frames(hess, np.ascontiguousarray(lin), pull,
-                                 np.ones(len(live)), max_iterations)
+                                 np.ones(len(live)), excl, max_iterations)
     if failed:
         raise ParameterError(f"blendshape solve: {failed} frames did not converge in "
                              f"{max_iterations} active-set steps")
