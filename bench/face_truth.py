@@ -6,7 +6,8 @@ For each utterance of the built-in corpus with a clean head-fixed recording in `
 neutral) and drive
 
 * the **blendshape face**: weights from :func:`talkface.synthesis.blendshapes.solve_weights`,
-  vertices from the 52 targets;
+  vertices from the 52 targets; then :func:`talkface.synthesis.facecheck.hold_unbroken` (what
+  ``talkface animate`` shows); the raw solve's breakage is counted too;
 * the **RBF face** (the paper's Eq. 3-5, geodesic kernel, rigid jaw parts):
   :func:`talkface.synthesis.mesh.deform_face`.
 
@@ -27,13 +28,15 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 
-def truth_takes(limit: int | None = None):
+def truth_takes(limit: int | None = None, start: int = 0):
     """(utterance id, truth markers (T, M, 3), labels, neutral (M, 3), the corpus's marker
     roles) of the built-in corpus."""
     from talkface.corpus import builtin_corpus_dir, load_corpus
@@ -43,7 +46,7 @@ def truth_takes(limit: int | None = None):
     neutral = read_c3d(corpus.spec.truth_folder / "neutral.c3d")
     labels = list(neutral.labels)
     n0 = np.nanmean(neutral.points, axis=0)
-    for utt in corpus.utterances[:limit]:
+    for utt in corpus.utterances[start:limit]:
         m = utt.truth_markers()
         if m is None:
             continue
@@ -55,7 +58,7 @@ def truth_takes(limit: int | None = None):
 
 def main(argv: list[str] | None = None) -> int:
     from talkface.synthesis.blendshapes import load_blendshape_face, solve_weights
-    from talkface.synthesis.facecheck import KINDS, check_frames, face_regions
+    from talkface.synthesis.facecheck import KINDS, check_frames, face_regions, hold_unbroken
     from talkface.synthesis.mesh import (
         deform_face,
         load_face_rig,
@@ -64,18 +67,25 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--limit", type=int, default=None, help="only the first N utterances")
+    ap.add_argument("--limit", type=int, default=None, help="stop before utterance N")
+    ap.add_argument("--start", type=int, default=0, help="start at utterance N (0-based)")
+    ap.add_argument("--parts", type=Path, nargs="*", default=None,
+                    help="merge the --save files of runs over parts of the corpus")
+    ap.add_argument("--save", type=Path, default=None, help="write the sums to this JSON")
     args = ap.parse_args(argv)
+    if args.parts:
+        return report(*merge([json.loads(p.read_text()) for p in args.parts]))
     face = load_blendshape_face()
     mesh, rig = face.mesh, load_face_rig()
     regions = face_regions(mesh, rig)
     sq, n_frames, n_utts = None, 0, 0
-    broken = {f: dict.fromkeys(KINDS, 0) for f in ("blendshape", "rbf")}
+    broken = {f: dict.fromkeys(KINDS, 0) for f in ("blendshape", "blendshape (raw solve)", "rbf")}
+    sq_raw, held, alpha_min = None, 0, 1.0
     any_broken = dict.fromkeys(broken, 0)
     worst = {f: {} for f in broken}
     t_solve = 0.0
     sub = dist = None
-    for uid, pts, labels, n0, corpus_roles in truth_takes(args.limit):
+    for uid, pts, labels, n0, corpus_roles in truth_takes(args.limit, args.start):
         roles = corpus_roles
         if sub is None:
             sub = rig.select(labels)
@@ -86,11 +96,17 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         w = solve_weights(basis, d)
         t_solve += time.perf_counter() - t0
-        err = np.einsum("tk,kmd->tmd", w, basis) - d
+        w_held, alpha = hold_unbroken(face, w, regions)
+        held += int((alpha < 1).sum())
+        alpha_min = min(alpha_min, float(alpha.min()))
+        err = np.einsum("tk,kmd->tmd", w_held, basis) - d
         sq = (err**2).sum(0) if sq is None else sq + (err**2).sum(0)
+        err = np.einsum("tk,kmd->tmd", w, basis) - d
+        sq_raw = (err**2).sum(0) if sq_raw is None else sq_raw + (err**2).sum(0)
         n_frames += len(d)
         n_utts += 1
-        for name, verts in (("blendshape", face.vertices(w)),
+        for name, verts in (("blendshape", face.vertices(w_held)),
+                            ("blendshape (raw solve)", face.vertices(w)),
                             ("rbf", deform_face(mesh, sub, k0, keys, distances=dist))):
             v = check_frames(verts, mesh, regions)
             for kind, c in v.counts.items():
@@ -100,15 +116,52 @@ def main(argv: list[str] | None = None) -> int:
                 old = worst[name].get(key)
                 better = min if key == "min_cos" else max
                 worst[name][key] = val if old is None else better(old, val)
-            if name == "blendshape" and v.broken_frames().any():
-                print(f"  {uid}: blendshape breaks in {int(v.broken_frames().sum())} frames "
+            if name != "rbf" and v.broken_frames().any():
+                print(f"  {uid}: {name} breaks in {int(v.broken_frames().sum())} frames "
                       f"{v.frames_per_kind()}")
+    sums = {"sq": sq.tolist(), "sq_raw": sq_raw.tolist(), "n_frames": n_frames,
+            "n_utts": n_utts, "t_solve": t_solve, "held": held, "alpha_min": alpha_min,
+            "broken": broken, "any_broken": any_broken, "worst": worst, "labels": labels,
+            "roles": roles}
+    if args.save is not None:
+        args.save.write_text(json.dumps(sums))
+    return report(sums)
+
+
+def merge(parts: list[dict]) -> list[dict]:
+    """Sums of several --save files as one."""
+    out = parts[0]
+    for p in parts[1:]:
+        for key in ("sq", "sq_raw"):
+            out[key] = (np.asarray(out[key]) + np.asarray(p[key])).tolist()
+        for key in ("n_frames", "n_utts", "t_solve", "held"):
+            out[key] += p[key]
+        out["alpha_min"] = min(out["alpha_min"], p["alpha_min"])
+        for face in out["broken"]:
+            out["any_broken"][face] += p["any_broken"][face]
+            for kind in out["broken"][face]:
+                out["broken"][face][kind] += p["broken"][face][kind]
+            for key, val in p["worst"][face].items():
+                better = min if key == "min_cos" else max
+                out["worst"][face][key] = better(out["worst"][face][key], val)
+    return [out]
+
+
+def report(sums: dict) -> int:
+    n_frames, n_utts, labels, roles = (sums["n_frames"], sums["n_utts"], sums["labels"],
+                                       sums["roles"])
+    broken, any_broken, worst = sums["broken"], sums["any_broken"], sums["worst"]
     if not n_utts:
         print("no truth utterances found", file=sys.stderr)
         return 1
-    rms = np.sqrt(sq / n_frames)  # (M, 3)
+    rms = np.sqrt(np.asarray(sums["sq"]) / n_frames)  # (M, 3)
+    rms_raw = np.sqrt(np.asarray(sums["sq_raw"]) / n_frames)
     print(f"{n_utts} truth utterances, {n_frames} frames; blendshape solve "
-          f"{n_frames / t_solve:.0f} frames/s (one core)")
+          f"{n_frames / sums['t_solve']:.0f} frames/s (one core, while the machine was shared)")
+    print(f"frames held by hold_unbroken: {sums['held']} of {n_frames} (smallest alpha "
+          f"{sums['alpha_min']:.3f})")
+    print(f"blendshape fit residual, all markers: {np.sqrt((rms**2).sum(1).mean()):.3f} mm "
+          f"(raw solve {np.sqrt((rms_raw**2).sum(1).mean()):.3f} mm)")
     groups = {"lips": roles.get("lips", []), "jaw": roles.get("jaw", []),
               "cheeks": roles.get("cheeks", []), "eyebrows": roles.get("eyebrows", []),
               "head reference": roles.get("head_reference", [])}

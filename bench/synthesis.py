@@ -9,6 +9,14 @@
   tied emissions); both must give the same path.
   Printed as a real-time factor: seconds of computation per second of speech (lower = faster).
 * **deformation and rendering**: from ``bench/synthesis_face.py`` (same workload and peers).
+* **blendshape solve** (one core): the 20 markers of that workload -> the 52 ARKit weights
+  (``talkface.synthesis.blendshapes.solve_weights``, defaults), frames per second; the peer is
+  ``scipy.optimize.lsq_linear`` (BVLS) frame by frame on the plain bounded problem (no
+  smoothness, lasso, pair or exclusivity terms), against which talkface's solver on the same
+  plain problem must agree to 1e-6.
+* **face violations** (``talkface.synthesis.facecheck``): frames per 1000 of that workload in
+  which the blendshape face (as ``animate`` poses it) and the RBF face break; the figure over
+  all 320 truth utterances is ``bench/face_truth.py``'s.
 
 Run: ``.venv/bin/python bench/synthesis.py``; the last three lines are the headline numbers.
 """
@@ -98,6 +106,47 @@ def dense_peer(model, lpcc, phones):
     return dense_viterbi(A, start, final, la)
 
 
+def bench_blendshapes(mesh, rig, k0, k) -> dict:
+    """Blendshape solve speed against lsq_linear, and breakage counts (see the docstring)."""
+    from scipy.optimize import lsq_linear
+
+    from talkface.synthesis.blendshapes import LIVE_MM, load_blendshape_face, solve_weights
+    from talkface.synthesis.facecheck import check_frames, face_regions, hold_unbroken
+    from talkface.synthesis.mesh import deform_face
+
+    face = load_blendshape_face()
+    basis = face.marker_basis(rig)
+    d = k - k0
+    plain = {"smoothness": 0.0, "sparsity": 0.0, "close_le_open": False, "exclusive": False}
+    solve_weights(basis, d[:10])  # compile
+    best, best_plain = np.inf, np.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        w = solve_weights(basis, d)
+        best = min(best, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        w_plain = solve_weights(basis, d, **plain)
+        best_plain = min(best_plain, time.perf_counter() - t0)
+    live = np.flatnonzero(np.linalg.norm(basis.reshape(len(basis), -1), axis=1) > LIVE_MM)
+    a = basis.reshape(len(basis), -1).T[:, live]
+    big = np.vstack([a, np.sqrt(0.1) * np.eye(len(live))])  # the default ridge, 0.1 mm^2
+    t0 = time.perf_counter()
+    ref = np.stack([lsq_linear(big, np.r_[d[t].ravel(), np.zeros(len(live))], bounds=(0, 1),
+                               method="bvls").x for t in range(len(d))])
+    t_peer = time.perf_counter() - t0
+    diff = float(np.abs(ref - w_plain[:, live]).max())
+    if diff > 1e-6:
+        raise SystemExit(f"error: the blendshape solver and lsq_linear differ by {diff}")
+    regions = face_regions(mesh, rig)
+    held, _ = hold_unbroken(face, w, regions)
+    n = len(d)
+    per_k = {name: 1000.0 * check_frames(v, mesh, regions).broken_frames().sum() / n
+             for name, v in (("viol_bs", face.vertices(held)), ("viol_raw", face.vertices(w)),
+                             ("viol_rbf", deform_face(mesh, rig, k0, k)))}
+    return {"fps": n / best, "fps_plain": n / best_plain, "fps_peer": n / t_peer,
+            "diff": diff, "n": n} | per_k
+
+
 def main() -> int:
     from threadpoolctl import threadpool_limits
 
@@ -130,6 +179,7 @@ def main() -> int:
         mesh, rig = load_face_mesh(), load_face_rig()
         k0, k, source = face.workload(mesh, rig)
         rates, traj = face.bench_deformation(mesh, rig, k0, k)
+        bs = bench_blendshapes(mesh, rig, k0, k)
         fps_gl, backend = face.bench_egl(mesh, traj)
         fps_mpl = face.bench_trisurf(mesh, traj)
     print(f"rendering: {fps_gl:.1f} frames/s ({backend}, 512x512), {fps_mpl:.1f} frames/s "
@@ -137,6 +187,12 @@ def main() -> int:
     # the headline deformation is what talkface animate runs: deform_face, geodesic kernel
     print(f"synthesis real-time factor: {t_fast / SECONDS:.4f}")
     print(f"deformation frames per second: {rates['face']:.0f}")
+    print(f"blendshape solve frames per second: {bs['fps']:.0f} (plain bounded problem "
+          f"{bs['fps_plain']:.0f}; scipy lsq_linear per frame {bs['fps_peer']:.0f}, "
+          f"{bs['fps_plain'] / bs['fps_peer']:.0f}x slower; max weight difference "
+          f"{bs['diff']:.1e})")
+    print(f"face violations per 1000 frames (blendshape / rbf): {bs['viol_bs']:.1f} / "
+          f"{bs['viol_rbf']:.1f} (raw solve {bs['viol_raw']:.1f}; {bs['n']} frames)")
     print(f"rendering frames per second: {fps_gl:.0f}")
     return 0
 

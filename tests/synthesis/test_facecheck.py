@@ -166,3 +166,24 @@ def test_blendshape_face_does_not_break_where_the_rbf_face_does(face, regions, t
                            regions)
         rbf_broken += int(rbf.broken_frames().sum())
     assert rbf_broken > 0  # the check sees the RBF's breakage on the same motion
+
+
+def test_hold_unbroken_scales_breaking_frames_just_enough(face, regions):
+    from talkface.synthesis.facecheck import HOLD_STEPS, hold_unbroken
+
+    w = np.zeros((4, 52))
+    w[0, face.index("jawOpen")] = 0.3                          # whole
+    w[1, face.index("mouthClose")] = 1.0                       # lower lip through the upper
+    w[2, face.index("mouthFunnel")] = 1.0                      # folds the inner lip
+    w[3, [face.index("mouthFunnel"), face.index("mouthRollUpper")]] = 0.8
+    before = check_frames(face.vertices(w), face.mesh, regions).broken_frames()
+    assert list(before) == [False, True, True, True]
+    held, alpha = hold_unbroken(face, w, regions)
+    assert alpha[0] == 1.0 and np.array_equal(held[0], w[0])
+    assert (alpha[1:] < 1).all() and (alpha[1:] > 0).all()
+    assert not check_frames(face.vertices(held), face.mesh, regions).broken_frames().any()
+    # as much of the pose as the bisection can keep: a step further breaks it
+    step = 0.5 ** HOLD_STEPS
+    more = np.minimum(alpha[1:] + step, 1.0)[:, None] * w[1:]
+    assert check_frames(face.vertices(more), face.mesh, regions).broken_frames().all()
+    np.testing.assert_allclose(held[1:], alpha[1:, None] * w[1:])

@@ -3,13 +3,15 @@
 audio -> LPCC/LSP (120 Hz) -> audio-only DBN decoding with the utterance's phone labels (see
 :func:`phone_source` for where they come from: a label file, the words aligned by pocketsphinx,
 English phones recognised by pocketsphinx, or the model's own phone loop) ->
-trajectory -> Eq. 2 -> markers -> RBF deformation of the face mesh (surface-distance kernel,
-so the lips part; teeth and tongue ride on the jaw) -> MP4 with the speech;
+trajectory -> Eq. 2 -> markers -> the face: by default the ARKit-52 blendshape face posed by
+weights solved from the markers (``--deform rbf``: the paper's RBF deformation of the mesh,
+surface-distance kernel, teeth and tongue riding on the jaw) -> MP4 with the speech;
 optionally markers as C3D / CSV and the mesh animation as glTF (.glb).
 
 Public API
 ----------
-phones_from_labels, phone_source, animate_file, AnimateResult, DeformedFace, PHONE_SOURCES
+phones_from_labels, phone_source, animate_file, AnimateResult, DeformedFace, BlendshapeFrames,
+choose_deform, PHONE_SOURCES
 """
 
 from __future__ import annotations
@@ -41,6 +43,14 @@ class AnimateResult:
     outputs: list[Path] = field(default_factory=list)
     labels_from: str = ""          # the label file, "aligned", "pocketsphinx" or "recognised"
     phone_map_used: str = ""       # the shipped map applied to the labels (ARPAbet, IPA) or ""
+    deform: str = ""               # the face that moved: "blendshape" or "rbf"
+    #: (T, 52) ARKit blendshape weights at 120 Hz (names: blendshapes.ARKIT_NAMES), when the
+    #: blendshape face was posed or the ARKit exports written; else None
+    weights: np.ndarray | None = None
+    #: the posed face as a lazy frame source (``len()``, ``[index_array] -> (n, V, 3)`` mm) and
+    #: the face driven by ``--compare``'s recording; None without video / glb output
+    frames: object = None
+    compare_frames: object = None
 
 
 def phones_from_labels(path: str | Path, model_phones, *, n_frames: int, duration: float,
@@ -77,22 +87,66 @@ class DeformedFace:
 
     ``len()`` is the number of frames T; ``face[index_array]`` deforms just those frames,
     (n, V, 3) mm (Eq. 3-5 are per frame). See :func:`talkface.synthesis.mesh.deform_face`.
+    The surface distances are computed on the first frame asked for (or taken from ``share``,
+    another source on the same rig), so a source nobody reads costs nothing.
     """
 
     def __init__(self, mesh, rig, keys_neutral: np.ndarray, keys: np.ndarray,
-                 distances=None) -> None:
-        self.mesh, self.rig, self.distances = mesh, rig, distances
+                 distances=None, share: DeformedFace | None = None) -> None:
+        self.mesh, self.rig, self.distances, self.share = mesh, rig, distances, share
         self.keys_neutral, self.keys = keys_neutral, keys
 
     def __len__(self) -> int:
         return len(self.keys)
+
+    def surface_distances(self):
+        if self.distances is None:
+            from talkface.synthesis.mesh import skin_distances
+
+            self.distances = (self.share.surface_distances() if self.share is not None
+                              else skin_distances(self.mesh, self.rig))
+        return self.distances
 
     def __getitem__(self, index) -> np.ndarray:
         from talkface.synthesis.mesh import deform_face
 
         index = np.atleast_1d(np.asarray(index, dtype=np.int64))
         return deform_face(self.mesh, self.rig, self.keys_neutral, self.keys[index],
-                           distances=self.distances)
+                           distances=self.surface_distances())
+
+
+class BlendshapeFrames:
+    """The blendshape face posed by solved weights (a lazy frame source like DeformedFace).
+
+    ``face[index_array]`` gives (n, V, 3) mm from ``weights[index_array]`` (T, 52); see
+    :class:`talkface.synthesis.blendshapes.BlendshapeFace`.
+    """
+
+    def __init__(self, face, weights: np.ndarray) -> None:
+        self.face, self.weights = face, weights
+
+    def __len__(self) -> int:
+        return len(self.weights)
+
+    def __getitem__(self, index) -> np.ndarray:
+        index = np.atleast_1d(np.asarray(index, dtype=np.int64))
+        return self.face.vertices(self.weights[index])
+
+
+DEFORMS = ("blendshape", "rbf")
+
+
+def choose_deform(deform: str | None, face_mesh) -> str:
+    """The face to pose: the blendshape face unless asked otherwise or a mesh of the user's own
+    (which has no blendshapes) is given."""
+    if deform is None:
+        return "rbf" if face_mesh is not None else "blendshape"
+    if deform not in DEFORMS:
+        raise ParameterError(f"deform: expected one of {', '.join(DEFORMS)}, got {deform!r}")
+    if deform == "blendshape" and face_mesh is not None:
+        raise ParameterError("the blendshape face exists for the built-in mesh only; give "
+                             "--deform rbf with --mesh")
+    return deform
 
 
 def recognize_loop(model, lpcc: np.ndarray) -> list[tuple[str, int, int]]:
@@ -193,6 +247,7 @@ def animate_file(
     marker_map_source: str | Path | None = None,
     arkit_csv: str | Path | None = None,
     arkit_rate: float = 60.0,
+    deform: str | None = None,
 ) -> AnimateResult:
     """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
 
@@ -208,11 +263,17 @@ def animate_file(
     ``arkit_csv`` writes the ARKit-52 weights solved from the markers as a Live Link Face CSV
     at ``arkit_rate`` fps; with the built-in face the ``glb`` carries the 52 ARKit-named
     morph targets and their weights (docs/exports.md), with another mesh its PCA targets.
+    ``deform`` picks the face: ``"blendshape"`` (the default with the built-in mesh: the
+    ARKit-52 rig posed by weights solved from the markers, :mod:`talkface.synthesis.blendshapes`,
+    and held back where the pose would break, :func:`talkface.synthesis.facecheck.hold_unbroken`;
+    the weights are in ``AnimateResult.weights``) or ``"rbf"`` (the paper's Eq. 3-5; the
+    default with ``face_mesh``).
     """
     from talkface.audio import check_audio_quality, load_audio
     from talkface.features.acoustic import acoustic_features, default_n_frames
     from talkface.model import synthesize
 
+    deform = choose_deform(deform, face_mesh)
     audio_path = Path(audio_path)
     y, sr = load_audio(audio_path)
     warnings = check_audio_quality(y, sr, audio_path)
@@ -246,7 +307,7 @@ def animate_file(
         out.outputs.append(write_markers_csv(markers_csv, res.markers, model.labels))
     if video is None and glb is None and arkit_csv is None:
         return out
-    from talkface.synthesis.mesh import load_face_mesh, load_face_rig, skin_distances
+    from talkface.synthesis.mesh import load_face_mesh, load_face_rig
 
     mesh = load_face_mesh(face_mesh)
     rig = load_face_rig(face_rig, n_vertices=len(mesh.vertices))
@@ -254,9 +315,15 @@ def animate_file(
                       rig_source=face_rig)
     out.warnings.extend(face.warnings)
     keys0, keys = face.keypoints(res.markers)
-    arkit = None
-    if arkit_csv is not None or glb is not None:
-        arkit = arkit_weights(face, keys0, keys)
+    rec_keys = None
+    if compare_c3d is not None:
+        rec_keys = face.keypoints(recorded_markers(model, compare_c3d))[1]
+    out.deform = deform
+    arkit = None  # (the blendshape face, its weights (T, 52)): posed, and the ARKit exports
+    if deform == "blendshape" or arkit_csv is not None or glb is not None:
+        arkit = arkit_weights(face, keys0, keys, warnings=out.warnings, source=audio_path)
+        if arkit is not None:
+            out.weights = arkit[1]
     if arkit_csv is not None:
         from talkface.synthesis.export import write_arkit_csv
 
@@ -265,16 +332,20 @@ def animate_file(
                                        "needs the built-in face")
         out.outputs.append(write_arkit_csv(arkit_csv, arkit[0].names, arkit[1],
                                            out_rate=arkit_rate))
+    compare = None
+    if deform == "blendshape":
+        frames = BlendshapeFrames(*arkit)
+        if rec_keys is not None:
+            compare = BlendshapeFrames(*arkit_weights(face, keys0, rec_keys))
+    else:
+        frames = DeformedFace(mesh, face.rig, keys0, keys)
+        if rec_keys is not None:  # the recording shares the synthesis's surface distances
+            compare = DeformedFace(mesh, face.rig, keys0, rec_keys, share=frames)
+    out.frames, out.compare_frames = frames, compare
     if video is None and (glb is None or arkit is not None):
         if glb is not None:
             out.outputs.append(_write_arkit_glb(glb, *arkit))
         return out
-    distances = skin_distances(mesh, face.rig)  # shared by the synthesis and the recording
-    frames = DeformedFace(mesh, face.rig, keys0, keys, distances)
-    compare = None
-    if compare_c3d is not None:
-        rec_keys = face.keypoints(recorded_markers(model, compare_c3d))[1]
-        compare = DeformedFace(mesh, face.rig, keys0, rec_keys, distances)
     # the outputs fetch only the frames they show (the video's 30 fps, the glb's keys) and in
     # blocks, so long speech never holds every deformed frame in memory
     if glb is not None and arkit is not None:
@@ -296,12 +367,16 @@ def animate_file(
     return out
 
 
-def arkit_weights(face: FaceDrive, keys0: np.ndarray, keys: np.ndarray):
+def arkit_weights(face: FaceDrive, keys0: np.ndarray, keys: np.ndarray, *,
+                  warnings: list[str] | None = None, source: str | Path = ""):
     """The ARKit-52 weights (T, 52) that put the blendshape face's marker points on the key
-    points (:func:`talkface.synthesis.blendshapes.solve_weights`), with the face; None when
-    the face mesh is not the built-in one (the blendshapes are made for that mesh only)."""
+    points (:func:`talkface.synthesis.blendshapes.solve_weights`), held back where the pose
+    would break (:func:`talkface.synthesis.facecheck.hold_unbroken`; a line is added to
+    ``warnings`` when it acted), with the face; None when the face mesh is not the built-in
+    one (the blendshapes are made for that mesh only)."""
     from talkface.synthesis.blendshapes import load_blendshape_face, solve_weights
-    from talkface.synthesis.mesh import load_face_mesh
+    from talkface.synthesis.facecheck import face_regions, hold_unbroken
+    from talkface.synthesis.mesh import load_face_mesh, load_face_rig
 
     builtin = load_face_mesh()
     if not (np.array_equal(face.mesh.vertices, builtin.vertices)
@@ -310,6 +385,12 @@ def arkit_weights(face: FaceDrive, keys0: np.ndarray, keys: np.ndarray):
     bface = load_blendshape_face(mesh=face.mesh)
     weights = solve_weights(bface.marker_basis(face.rig), keys - keys0[None],
                             names=bface.names)
+    # the checks' regions come from the built-in face's own landmarks, whatever the rig
+    weights, alpha = hold_unbroken(bface, weights, face_regions(bface.mesh, load_face_rig()))
+    if warnings is not None and (alpha < 1).any():
+        warnings.append(f"{source}: the blendshape face would have broken in "
+                        f"{int((alpha < 1).sum())} of {len(alpha)} frames and was held back "
+                        f"there (down to {alpha.min():.2f} of the pose; docs/face.md)")
     return bface, weights
 
 

@@ -182,7 +182,8 @@ def cmd_animate(args: argparse.Namespace) -> int:
         markers_csv=args.csv, glb=args.glb, compare_c3d=args.compare, method=method,
         trajectory=trajectory, size=args.size, recognize=args.recognize,
         smooth_hz=args.smooth if args.smooth > 0 else None, face_mesh=args.mesh,
-        face_rig=args.rig, phones=args.phones, language=args.language, **_transcript(args),
+        face_rig=args.rig, deform=args.deform, phones=args.phones, language=args.language,
+        **_transcript(args),
         phone_map=read_phone_map(args.phone_map) if args.phone_map else None,
         marker_map=read_marker_map(args.marker_map) if args.marker_map else None,
         marker_map_source=args.marker_map, arkit_csv=args.arkit, arkit_rate=args.arkit_rate)
@@ -333,7 +334,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(p, file=sys.stderr)
     if report.problems:
         return 1
-    res = run_demo(args.output, n_sentences=args.sentences, model_dir=args.model)
+    res = run_demo(args.output, n_sentences=args.sentences, model_dir=args.model,
+                   deform=args.deform)
     print()
     print("\n".join(res["table"]))
     print(f"\ndemo: {len(res['outputs'])} files in {args.output} "
@@ -453,6 +455,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "markers.json (default: the built-in face's)")
     an.add_argument("--marker-map", type=Path, help="file of 'marker point' lines: the face "
                     "point of each marker (default: the model's corpus.toml [markers.face])")
+    an.add_argument("--deform", choices=["blendshape", "rbf"], default=None,
+                    help="the face: the ARKit-52 blendshape face solved from the markers "
+                    "(default with the built-in mesh) or the paper's RBF deformation (default "
+                    "with --mesh); docs/face.md")
     an.set_defaults(func=cmd_animate)
 
     face = sub.add_parser("face", help="the face rig: place a new point on the mesh")
@@ -498,6 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("-o", "--output", type=Path, default=Path("demo-output"))
     demo.add_argument("--sentences", type=int, default=2, help="held-out sentences to animate")
     demo.add_argument("--model", type=Path, default=None, help="default: the shipped C-HMM")
+    demo.add_argument("--deform", choices=["blendshape", "rbf"], default="blendshape",
+                      help="the face: the ARKit-52 blendshape face (default) or the paper's RBF")
     demo.set_defaults(func=cmd_demo)
     return ap
 

@@ -40,7 +40,7 @@ REAL_ENGLISH_LABELS = REAL_ENGLISH.with_name("arctic_a0009_phone.lab")
 
 
 def _real_english(model, out: Path, roles: dict, size: int, smooth_hz: float,
-                  real: Path) -> tuple[list, list[str], list[Path]]:
+                  real: Path, deform: str = "blendshape") -> tuple[list, list[str], list[Path]]:
     """Animate the real recording as a user would (no labels): table rows and notes."""
     from talkface.app.animate import animate_file
     from talkface.corpus.formats import Segment
@@ -49,7 +49,7 @@ def _real_english(model, out: Path, roles: dict, size: int, smooth_hz: float,
 
     res = animate_file(model, real, video=out / f"{real.stem}.mp4",
                        markers_c3d=out / f"{real.stem}.c3d", glb=out / f"{real.stem}.glb",
-                       size=size, smooth_hz=smooth_hz, phones="pocketsphinx")
+                       size=size, smooth_hz=smooth_hz, phones="pocketsphinx", deform=deform)
     name = f"{real.stem} (real English, CMU ARCTIC)"
     rows = [(name, "C-HMM spline, pocketsphinx phones (the video)", None)]
     notes = []
@@ -90,7 +90,8 @@ def figure4(path: Path, title: str, recorded: np.ndarray, curves: dict[str, np.n
 
 def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path | None = None,
              corpus_dir: str | Path | None = None, size: int = 384,
-             real_recording: str | Path | None = REAL_ENGLISH) -> dict:
+             real_recording: str | Path | None = REAL_ENGLISH,
+             deform: str = "blendshape") -> dict:
     from talkface.app.animate import animate_file, recognize_loop
     from talkface.corpus import builtin_corpus_dir, load_corpus
     from talkface.evaluation.metrics import utterance_metrics
@@ -118,7 +119,8 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
         f = feats[utt.id]
         res = animate_file(model, utt.audio, labels_path=utt.labels, video=out / f"{utt.id}.mp4",
                            markers_c3d=out / f"{utt.id}.c3d", glb=out / f"{utt.id}.glb",
-                           compare_c3d=utt.c3d, size=size, smooth_hz=DEFAULT_SMOOTH_HZ)
+                           compare_c3d=utt.c3d, size=size, smooth_hz=DEFAULT_SMOOTH_HZ,
+                           deform=deform)
         written += res.outputs
         curves = {}
         recognised = [p for p, _, _ in recognize_loop(model, f.lpcc)]
@@ -145,7 +147,8 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
     notes: list[str] = []
     if real_recording is not None and Path(real_recording).is_file():
         real_rows, real_notes, real_out = _real_english(model, out, roles, size,
-                                                        DEFAULT_SMOOTH_HZ, Path(real_recording))
+                                                        DEFAULT_SMOOTH_HZ, Path(real_recording),
+                                                        deform)
         rows += real_rows
         notes += real_notes
         written += real_out

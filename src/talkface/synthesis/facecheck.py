@@ -33,6 +33,7 @@ FaceRegions      vertex / triangle index sets the checks use
 face_regions     find them on a mesh from its rig (UL, LL, MLS, LCL, NR placed)
 FaceViolations   per-frame counts of each kind and the worst values
 check_frames     run the five checks on posed meshes
+hold_unbroken    scale the blendshape weights of breaking frames until the face is whole
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ TOOTH_MARGIN_MM = 0.0
 NOSE_MM = 3.0
 #: |x| below this is the midline (the mesh is symmetric; midline vertices have x = 0)
 MIDLINE_MM = 0.5
+#: bisection steps of :func:`hold_unbroken` (alpha to 1/64)
+HOLD_STEPS = 6
 KINDS = ("flipped", "stretched", "lips_cross", "tooth_out", "nose_moved")
 
 
@@ -155,25 +158,66 @@ def _face_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
+def _flips_and_stretch(verts, faces, rest_normals, edges, rest_lengths, max_ratio):
+    """Per frame: triangles with n_t . n_0 < 0, edges longer than max_ratio x rest; the smallest
+    cosine and the largest ratio over all frames."""
+    n_t = verts.shape[0]
+    flipped = np.zeros(n_t, np.int64)
+    stretched = np.zeros(n_t, np.int64)
+    min_cos, max_r = np.inf, 0.0
+    for t in range(n_t):
+        for f in range(faces.shape[0]):
+            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+            ux = verts[t, b, 0] - verts[t, a, 0]
+            uy = verts[t, b, 1] - verts[t, a, 1]
+            uz = verts[t, b, 2] - verts[t, a, 2]
+            vx = verts[t, c, 0] - verts[t, a, 0]
+            vy = verts[t, c, 1] - verts[t, a, 1]
+            vz = verts[t, c, 2] - verts[t, a, 2]
+            nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+            norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+            cos = (nx * rest_normals[f, 0] + ny * rest_normals[f, 1] + nz * rest_normals[f, 2])
+            cos = cos / norm if norm > 0 else -1.0  # a collapsed triangle counts as turned
+            min_cos = min(min_cos, cos)
+            if cos < 0.0:
+                flipped[t] += 1
+        for e in range(edges.shape[0]):
+            i, j = edges[e, 0], edges[e, 1]
+            dx = verts[t, i, 0] - verts[t, j, 0]
+            dy = verts[t, i, 1] - verts[t, j, 1]
+            dz = verts[t, i, 2] - verts[t, j, 2]
+            r = np.sqrt(dx * dx + dy * dy + dz * dz) / rest_lengths[e]
+            max_r = max(max_r, r)
+            if r > max_ratio:
+                stretched[t] += 1
+    return flipped, stretched, min_cos, max_r
+
+
+@njit(cache=True, nogil=True)
 def _teeth_in_front(verts, teeth, tris, margin):
     """Per frame: tooth vertices inside a front-facing triangle's (x, y) outline and more than
     ``margin`` in front of it (counts (T,), the largest depth)."""
-    n_t = verts.shape[0]
+    n_t, n_f = verts.shape[0], tris.shape[0]
     counts = np.zeros(n_t, np.int64)
     deepest = -np.inf
+    box = np.empty((n_f, 4))
     for t in range(n_t):
+        for b in range(n_f):  # the triangles' (x, y) boxes, once per frame
+            i, j, k = tris[b, 0], tris[b, 1], tris[b, 2]
+            box[b, 0] = min(verts[t, i, 0], verts[t, j, 0], verts[t, k, 0])
+            box[b, 1] = max(verts[t, i, 0], verts[t, j, 0], verts[t, k, 0])
+            box[b, 2] = min(verts[t, i, 1], verts[t, j, 1], verts[t, k, 1])
+            box[b, 3] = max(verts[t, i, 1], verts[t, j, 1], verts[t, k, 1])
         for a in range(teeth.size):
             px, py, pz = verts[t, teeth[a], 0], verts[t, teeth[a], 1], verts[t, teeth[a], 2]
             out = False
-            for b in range(tris.shape[0]):
+            for b in range(n_f):
+                if px < box[b, 0] or px > box[b, 1] or py < box[b, 2] or py > box[b, 3]:
+                    continue
                 i, j, k = tris[b, 0], tris[b, 1], tris[b, 2]
                 ax, ay, az = verts[t, i, 0], verts[t, i, 1], verts[t, i, 2]
                 bx, by, bz = verts[t, j, 0], verts[t, j, 1], verts[t, j, 2]
                 cx, cy, cz = verts[t, k, 0], verts[t, k, 1], verts[t, k, 2]
-                if px < min(ax, bx, cx) or px > max(ax, bx, cx):
-                    continue
-                if py < min(ay, by, cy) or py > max(ay, by, cy):
-                    continue
                 den = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
                 if den <= 1e-12:  # back-facing seen from +Z, or degenerate
                     continue
@@ -207,28 +251,66 @@ def check_frames(vertices: np.ndarray, mesh, regions: FaceRegions) -> FaceViolat
     if v.ndim != 3 or v.shape[1:] != mesh.vertices.shape:
         raise ParameterError(f"vertices: expected shape (T, {len(mesh.vertices)}, 3), got "
                              f"{v.shape}")
-    faces = mesh.faces
+    faces = mesh.faces.astype(np.int64)
     n0 = _face_normals(mesh.vertices, faces)
     n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
-    nt = _face_normals(v, faces)
-    cos = (nt * n0).sum(-1) / np.maximum(np.linalg.norm(nt, axis=-1), 1e-300)
     edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]],
                                               faces[:, [2, 0]]]), axis=1), axis=0)
     rest = np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1)
-    ratio = np.linalg.norm(v[:, edges[:, 0]] - v[:, edges[:, 1]], axis=-1) / rest
+    v = np.ascontiguousarray(v)
+    flipped, stretched, min_cos, max_ratio = _flips_and_stretch(v, faces, n0, edges, rest,
+                                                                MAX_STRETCH)
     overlap = v[:, regions.lower_lip, 1].max(1) - v[:, regions.upper_lip, 1].min(1)
     tooth_counts, deepest = _teeth_in_front(v, regions.teeth.astype(np.int64),
-                                            faces[regions.mouth_triangles].astype(np.int64),
-                                            TOOTH_MARGIN_MM)
+                                            faces[regions.mouth_triangles], TOOTH_MARGIN_MM)
     nose = np.linalg.norm(v[:, regions.nose] - mesh.vertices[regions.nose], axis=-1)
     counts = {
-        "flipped": (cos < 0).sum(1),
-        "stretched": (ratio > MAX_STRETCH).sum(1),
+        "flipped": flipped,
+        "stretched": stretched,
         "lips_cross": (overlap > CONTACT_MM).astype(np.int64),
         "tooth_out": tooth_counts,
         "nose_moved": (nose > NOSE_MM).sum(1),
     }
-    worst = {"stretch": float(ratio.max(initial=0)), "lip_overlap_mm": float(overlap.max()),
+    worst = {"stretch": float(max_ratio), "lip_overlap_mm": float(overlap.max()),
              "tooth_depth_mm": float(deepest), "nose_mm": float(nose.max(initial=0)),
-             "min_cos": float(cos.min())}
+             "min_cos": float(min_cos)}
     return FaceViolations(counts, worst)
+
+
+def hold_unbroken(face, weights: np.ndarray, regions: FaceRegions,
+                  steps: int = HOLD_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """Blendshape weights with every breaking frame scaled towards the neutral face until whole.
+
+    A frame whose pose ``face.vertices(w_t)`` breaks any check gets ``alpha_t * w_t`` with the
+    largest ``alpha_t`` in [0, 1] found by ``steps`` bisections for which the frame passes (the
+    neutral face, alpha = 0, passes all checks, so some alpha always does). Frames that pass
+    are untouched. The rig's weights stay in [0, 1] and ``mouthClose <= jawOpen`` still holds.
+
+    Parameters
+    ----------
+    face : talkface.synthesis.blendshapes.BlendshapeFace
+    weights : ndarray of shape (T, 52)
+    regions : FaceRegions
+        Of ``face.mesh``.
+
+    Returns
+    -------
+    weights : ndarray of shape (T, 52)
+    alpha : ndarray of shape (T,)
+        1 where the frame was whole.
+    """
+    w = np.array(weights, dtype=np.float64)
+    alpha = np.ones(len(w))
+    if not len(w):
+        return w, alpha
+    broken = np.flatnonzero(check_frames(face.vertices(w), face.mesh, regions).broken_frames())
+    for t in broken:
+        lo, hi = 0.0, 1.0  # lo passes, hi breaks
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            ok = not check_frames(face.vertices(mid * w[t])[None], face.mesh,
+                                  regions).broken_frames()[0]
+            lo, hi = (mid, hi) if ok else (lo, mid)
+        alpha[t] = lo
+        w[t] *= lo
+    return w, alpha
