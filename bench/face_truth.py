@@ -17,7 +17,12 @@ z protrusion) and, for both faces, the breakage counts of
 :mod:`talkface.synthesis.facecheck` (frames with a violation per kind, per 1000 frames, and
 the worst values).
 
-Run: ``.venv/bin/python bench/face_truth.py [--limit N]``.
+``--demo`` instead animates what ``talkface demo`` animates (its held-out sentences with their
+recordings, and the real English recording) through ``animate_file`` with each face and counts
+the broken frames of every face the demo's videos and glbs show.
+
+Run: ``.venv/bin/python bench/face_truth.py [--start N] [--limit N] [--save F.json]``, several
+parts merged with ``--parts A.json B.json ...``; ``--demo``.
 """
 
 from __future__ import annotations
@@ -72,7 +77,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parts", type=Path, nargs="*", default=None,
                     help="merge the --save files of runs over parts of the corpus")
     ap.add_argument("--save", type=Path, default=None, help="write the sums to this JSON")
+    ap.add_argument("--demo", action="store_true", help="check the demo's faces instead")
     args = ap.parse_args(argv)
+    if args.demo:
+        return demo_check()
     if args.parts:
         return report(*merge([json.loads(p.read_text()) for p in args.parts]))
     face = load_blendshape_face()
@@ -126,6 +134,50 @@ def main(argv: list[str] | None = None) -> int:
     if args.save is not None:
         args.save.write_text(json.dumps(sums))
     return report(sums)
+
+
+def demo_check() -> int:
+    """Broken frames of every face the demo shows, blendshape and RBF."""
+    import tempfile
+
+    from talkface.app.animate import animate_file
+    from talkface.app.demo import REAL_ENGLISH, default_model_dir
+    from talkface.corpus import builtin_corpus_dir, load_corpus
+    from talkface.model import TalkingFaceModel
+    from talkface.synthesis.blendshapes import load_blendshape_face
+    from talkface.synthesis.facecheck import check_frames, face_regions
+    from talkface.synthesis.inversion import DEFAULT_SMOOTH_HZ
+    from talkface.synthesis.mesh import load_face_rig
+
+    model = TalkingFaceModel.load(default_model_dir())
+    corpus = load_corpus(builtin_corpus_dir())
+    held = [u for u in corpus.utterances if u.id in set(model.meta["held_out"])][:2]
+    face = load_blendshape_face()
+    regions = face_regions(face.mesh, load_face_rig())
+    jobs = [(u.id, u.audio, {"labels_path": u.labels, "compare_c3d": u.c3d}) for u in held]
+    jobs.append((REAL_ENGLISH.stem, REAL_ENGLISH, {"phones": "pocketsphinx"}))
+    total = {"blendshape": [0, 0], "rbf": [0, 0]}
+    with tempfile.TemporaryDirectory() as tmp:
+        for uid, audio, kw in jobs:
+            for deform in total:
+                res = animate_file(model, audio, glb=f"{tmp}/{uid}.glb", deform=deform,
+                                   smooth_hz=DEFAULT_SMOOTH_HZ, **kw)
+                for which, frames in (("synthesised", res.frames),
+                                      ("recorded", res.compare_frames)):
+                    if frames is None:
+                        continue
+                    v = check_frames(frames[np.arange(len(frames))], face.mesh, regions)
+                    n_bad = int(v.broken_frames().sum())
+                    total[deform][0] += n_bad
+                    total[deform][1] += len(frames)
+                    print(f"{uid} {which:11s} {deform:10s}: {n_bad:4d} of {len(frames)} frames "
+                          f"broken {v.frames_per_kind()}; worst stretch "
+                          f"{v.worst['stretch']:.2f}, nose {v.worst['nose_mm']:.1f} mm, tooth "
+                          f"{v.worst['tooth_depth_mm']:.1f} mm")
+    for deform, (bad, n) in total.items():
+        print(f"demo faces, {deform}: {bad} broken frames of {n} ({1000.0 * bad / n:.1f} per "
+              "1000)")
+    return 0
 
 
 def merge(parts: list[dict]) -> list[dict]:
