@@ -49,7 +49,9 @@ def test_the_documented_objective_with_mouth_close_at_most_jaw_open(basis, lam):
     w_true[:, jaw] = rng.uniform(0.0, 0.6, 40)
     w_true[:, close] = rng.uniform(0.0, 0.5, 40)  # often above jawOpen: the constraint binds
     d = np.einsum("tk,kmd->tmd", w_true, basis) + rng.normal(0, 0.5, (40,) + basis.shape[1:])
-    w = solve_weights(basis, d, smoothness=lam, ridge=0.1)
+    # the lasso term and the exclusive pairs are off: this reference has neither (they are
+    # tested against their own references in test_blendshapes.py)
+    w = solve_weights(basis, d, smoothness=lam, ridge=0.1, sparsity=0.0, exclusive=False)
     a_full = basis.reshape(k, -1).T
     live = np.flatnonzero(np.linalg.norm(a_full, axis=0) > LIVE_MM)
     a = a_full[:, live]
