@@ -504,9 +504,11 @@ class _Product(_Kind):
         new = np.where(visited[:, src], free, params.arc_p)
         params.arc_p = np.where((tied & visited)[:, src], coupled, new)
         for p, k in zip(*np.nonzero(tied & visited), strict=True):
-            ctx.record(stage, int(p), "row-tied", f"joint state {int(k)} visited "
-                       f"{total[p, k]:.3g} times: transition row tied to the factored (C-HMM) "
-                       "estimate")
+            # The visits go to ``detail``: in ``what`` (the record's key) they made one record
+            # per EM iteration instead of one per stage.
+            ctx.record(stage, int(p), "row-tied", f"joint state {int(k)} visited fewer than "
+                       f"{cfg.min_trans_count:g} times: transition row tied to the factored "
+                       "(C-HMM) estimate", detail={"visits": float(total[p, k])})
 
     def step_probs(self, params):
         nan = np.full(params.step_a.shape, np.nan)
