@@ -76,6 +76,7 @@ def test_animate_writes_video_markers_and_glb(tmp_path, model_dir, held_out):
     assert len(scene.geometry) == 1
 
 
+@pytest.mark.slow
 def test_speech_without_labels_is_recognised(tmp_path, model_dir, held_out):
     from talkface.corpus.formats import read_c3d
 
@@ -105,6 +106,7 @@ def test_speech_without_labels_is_recognised(tmp_path, model_dir, held_out):
     np.testing.assert_array_equal(read_c3d(tmp_path / "rec3.c3d").points, rec)
 
 
+@pytest.mark.slow
 def test_english_speech_gets_pocketsphinx_phones_or_its_aligned_words(tmp_path, model_dir):
     from talkface.corpus.formats import read_c3d
 
@@ -210,6 +212,7 @@ def test_silent_and_clipped_audio_warn(tmp_path, model_dir, held_out):
         assert r.returncode == 0 and (tmp_path / f"{name}.c3d").is_file()
 
 
+@pytest.mark.slow
 def test_demo_writes_videos_plot_and_table(tmp_path, model_dir):
     builtin_or_skip()
     r = run("demo", "-o", tmp_path / "demo", "--sentences", 1)
@@ -238,6 +241,7 @@ def test_demo_figure_draws_the_synthesised_curves(tmp_path, model_dir):
                              "baseline (true labels)"]
 
 
+@pytest.mark.slow
 def test_markers_the_face_rig_does_not_know(tmp_path, model_dir, held_out):
     # another lab's marker set: one marker has a name the built-in face does not place
     audio, labels, _ = held_out

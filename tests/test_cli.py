@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
 from corpus_helpers import mini_corpus
 
 
@@ -62,6 +63,7 @@ def test_features_extract_bad_audio(tmp_path):
     assert not (tmp_path / "o.npz").exists()
 
 
+@pytest.mark.slow
 def test_train_all_three_kinds_then_animate_markers(tmp_path):
     import json
 

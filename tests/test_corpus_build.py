@@ -12,6 +12,7 @@ pytest.importorskip("vocaltractlab_cython")
 GENERATOR = REPO / "tools" / "vtl_corpus" / "generate.py"
 
 
+@pytest.mark.slow
 def test_regenerates_two_builtin_utterances_bit_for_bit(tmp_path):
     root = builtin_or_skip()
     prov = (root / "corpus.toml").read_text()
@@ -27,6 +28,7 @@ def test_regenerates_two_builtin_utterances_bit_for_bit(tmp_path):
             assert (out / rel).read_bytes() == (root / rel).read_bytes(), rel
 
 
+@pytest.mark.slow
 def test_build_checks_and_resumes(tmp_path):
     out = tmp_path / "c"
     cmd = [sys.executable, "-m", "talkface.cli", "corpus", "build", str(out), "--sentences", "2",

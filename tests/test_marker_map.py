@@ -141,6 +141,7 @@ def _face(model, markers, rig, mesh) -> np.ndarray:
     return deform_face(mesh, drive.rig, k0, k)
 
 
+@pytest.mark.slow
 def test_other_names_and_lab_frame_move_the_face_the_same_way(two_models):
     tmp, orig, conv = two_models
     assert conv.labels == [RENAME[k] for k in orig.labels]  # what the model learnt is renamed

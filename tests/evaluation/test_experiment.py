@@ -39,6 +39,7 @@ def test_plan_tasks_covers_tables():
     assert any(t.deltas for t in t1) and len({t.key for t in tasks}) == len(tasks)
 
 
+@pytest.mark.slow
 def test_no_test_utterance_reaches_any_fitted_part(tmp_path, monkeypatch):
     """Poison the test utterance's features; the fitted model must equal a train-only fit."""
     from talkface.corpus import load_corpus
@@ -73,6 +74,7 @@ def test_no_test_utterance_reaches_any_fitted_part(tmp_path, monkeypatch):
     assert np.abs(seen["model"].transform.w_lms_).max() < 1e4
 
 
+@pytest.mark.slow
 def test_dask_gives_the_local_numbers_and_resumes(tmp_path):
     distributed = pytest.importorskip("dask.distributed")
     from talkface.evaluation.report import write_results

@@ -118,6 +118,7 @@ def _ref_frame(a, d_t, w_prev, mu, lam, sigma=0.0):
     return lsq_linear(big, rhs, bounds=(0, 1), method="bvls", tol=1e-13).x
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lam, sigma", [(0.0, 0.0), (0.25, 2.0), (3.0, 10.0)])
 def test_each_frame_is_scipys_bounded_least_squares(basis, lam, sigma):
     rng = np.random.default_rng(7)
