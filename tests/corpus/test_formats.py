@@ -135,3 +135,19 @@ def test_textgrid_without_phone_tier(tmp_path):
     tg.save(str(tmp_path / "w.TextGrid"), format="short_textgrid", includeBlankSpaces=True)
     with pytest.raises(DataError, match="no phone tier found"):
         read_textgrid(tmp_path / "w.TextGrid")
+
+
+def test_read_pairs(tmp_path):
+    from talkface.corpus.formats import read_pairs
+
+    p = tmp_path / "map.txt"
+    p.write_text("# a comment\nAA a:  # trailing comment\n\n  EH E\n")
+    assert read_pairs(p, "phone map", "'label phone'") == [(2, "AA", "a:"), (4, "EH", "E")]
+    p.write_text("AA a:\nAA\n")
+    with pytest.raises(DataError, match="map.txt: line 2: expected 'label phone', got 'AA'"):
+        read_pairs(p, "phone map", "'label phone'")
+    with pytest.raises(DataError, match="nope.txt: file not found"):
+        read_pairs(tmp_path / "nope.txt", "phone map", "'label phone'")
+    p.write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(DataError, match="unreadable phone map"):
+        read_pairs(p, "phone map", "'label phone'")

@@ -110,7 +110,7 @@ def test_read_marker_map(tmp_path):
         p.write_text(text)
         with pytest.raises(DataError, match=why):
             read_marker_map(p)
-    with pytest.raises(DataError, match="unreadable"):
+    with pytest.raises(DataError, match="absent.txt: file not found"):
         read_marker_map(tmp_path / "absent.txt")
 
 

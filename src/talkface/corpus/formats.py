@@ -272,3 +272,33 @@ def read_labels(path: str | Path, tier: str | None = None) -> list[Segment]:
     if path.suffix.lower() in (".lab", ".rec", ".mlf"):
         return read_htk_lab(path)
     raise DataError(path, "unknown label format (expected .TextGrid or .lab)")
+
+
+def read_pairs(path: str | Path, what: str, expected: str) -> list[tuple[int, str, str]]:
+    """A text file of two-column lines (``#`` starts a comment, blank lines skipped), e.g. a
+    phone map (``label phone``) or a marker map (``marker point``): ``-> [(line number, first,
+    second)]``.
+
+    Raises
+    ------
+    DataError
+        The file is missing or unreadable (``what`` names it, e.g. ``"phone map"``), or a line
+        does not have two columns (``expected`` says what it should hold).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(path, "file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(path, f"unreadable {what} ({exc})") from None
+    out: list[tuple[int, str, str]] = []
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise DataError(path, f"line {n}: expected {expected}, got {line!r}")
+        out.append((n, parts[0], parts[1]))
+    return out

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from talkface.corpus.formats import Segment
+from talkface.corpus.formats import Segment, read_pairs
 from talkface.errors import DataError, ParameterError
 
 PHONE_MAP_DIR = Path(__file__).resolve().parents[3] / "data" / "phones"
@@ -60,23 +60,8 @@ def is_silence(label: str) -> bool:
 
 def read_phone_map(path: str | Path) -> dict[str, str]:
     """A phone map file: one ``label phone`` pair per line (``#`` starts a comment)."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(path, f"unreadable phone map ({exc})") from None
-    out: dict[str, str] = {}
-    for n, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        parts = line.split()
-        if len(parts) != 2:
-            raise DataError(path, f"line {n}: expected 'label phone'")
-        out[unicodedata.normalize("NFC", parts[0])] = parts[1]
-    return out
+    return {unicodedata.normalize("NFC", label): phone
+            for _, label, phone in read_pairs(path, "phone map", "'label phone'")}
 
 
 @dataclass(frozen=True)

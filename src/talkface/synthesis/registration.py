@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from talkface.corpus.formats import read_pairs
 from talkface.errors import DataError, ParameterError
 from talkface.geometry import fit_similarity
 from talkface.synthesis.mesh import FaceMesh, FaceRig
@@ -91,23 +92,13 @@ def axes_matrix(axes: Sequence[str], source: str | Path | None = None) -> np.nda
 def read_marker_map(path: str | Path) -> dict[str, str | None]:
     """A marker map file: one ``marker point`` pair per line (``#`` comments); ``point`` is a
     face rig name or ``-`` (the marker is not on the face)."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(path, f"unreadable marker map ({exc})") from None
     out: dict[str, str | None] = {}
-    for n, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        parts = line.split()
-        if len(parts) != 2:
-            raise DataError(path, f"line {n}: expected 'marker point' (point '-' if the marker "
-                                  f"is not on the face), got {line!r}")
-        if parts[0] in out:
-            raise DataError(path, f"line {n}: marker {parts[0]!r} is mapped twice")
-        out[parts[0]] = None if parts[1] == NOT_ON_FACE else parts[1]
+    pairs = read_pairs(path, "marker map",
+                       "'marker point' (point '-' if the marker is not on the face)")
+    for n, marker, point in pairs:
+        if marker in out:
+            raise DataError(path, f"line {n}: marker {marker!r} is mapped twice")
+        out[marker] = None if point == NOT_ON_FACE else point
     if not out:
         raise DataError(path, "the marker map is empty")
     return out
