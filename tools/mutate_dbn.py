@@ -219,7 +219,7 @@ MUTANTS = [
        "gaps between segments accepted", TR + "test_fit_rejects_inconsistent_input"),
     _m("M50", "dbn/training.py", "    iv = np.clip(iv, ia - topo.max_async, ia + topo.max_async)",
        "    iv = np.clip(ia, ia - topo.max_async, ia + topo.max_async)",
-       "uniform split: visual chain copies the audio chain (equivalent when N_a = N_v)",
+       "uniform split: visual chain copies the audio chain (no effect on two equal chains; it collapses the I-HMM's one-chain visual model)",
        TR + "test_em_never_lowers_the_training_likelihood"),
     # --- recognition ----------------------------------------------------------------------
     _m("M51", "dbn/recognition.py", "        back_state[t, entered, 0] = -1\n", "",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from oracles import random_model
@@ -75,9 +77,16 @@ def test_visual_mean_path_follows_the_decoded_states(model, rng):
     dec = model.decode_audio_only(audio, phones)
     path = model.visual_mean_path(dec)
     assert path.shape == (audio.shape[0], model.dims[1])
-    for t in (0, audio.shape[0] // 2, audio.shape[0] - 1):
+    for t in range(audio.shape[0]):
         expect = model.visual_means(phones[dec.phone_index[t]])[dec.visual_state[t]]
         np.testing.assert_array_equal(path[t], expect)
+    # A result whose chains disagree everywhere: the path follows the visual chain.
+    T = audio.shape[0]
+    skewed = dataclasses.replace(dec, audio_state=np.zeros(T, dtype=np.int64),
+                                 visual_state=np.ones(T, dtype=np.int64))
+    ids = model.phone_ids(phones)
+    np.testing.assert_array_equal(model.visual_mean_path(skewed),
+                                  model.means_v[ids[dec.phone_index], 1])
 
 
 def test_causal_decoding_of_an_impossible_utterance_raises_not_minus_inf(model, rng):
