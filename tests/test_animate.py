@@ -156,13 +156,21 @@ def test_unknown_phone_labels_are_listed(tmp_path, model_dir, held_out, realdata
     assert not (tmp_path / "x.mp4").exists()
 
 
-def test_real_stereo_16k_recording_with_phone_map(tmp_path, model_dir, realdata_dir):
+def test_real_recordings_with_phone_map(tmp_path, model_dir, realdata_dir):
     (tmp_path / "map.txt").write_text(ARPABET_MAP)
-    r = run("animate", realdata_dir / "speech" / "bobby_16bit_16khz_2ch.wav", "--model",
+    # 48 kHz: resampled to the model's 44.1 kHz with a notice
+    r = run("animate", realdata_dir / "speech" / "bobby_32bit_48khz.wav", "--model",
             model_dir, "--labels", realdata_dir / "speech" / "bobby_phones.TextGrid",
             "--phone-map", tmp_path / "map.txt", "--markers", tmp_path / "b.c3d")
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "b.c3d").is_file()
+    assert "resampled from 48000 Hz" in r.stderr and (tmp_path / "b.c3d").is_file()
+    # 16 kHz stereo: the band above 8 kHz the 44.1 kHz model learnt is missing (the face
+    # would not follow the speech: r ~ 0 against the model-rate result), so it is refused
+    r = run("animate", realdata_dir / "speech" / "bobby_16bit_16khz_2ch.wav", "--model",
+            model_dir, "--labels", realdata_dir / "speech" / "bobby_phones.TextGrid",
+            "--phone-map", tmp_path / "map.txt", "--markers", tmp_path / "c.c3d")
+    assert r.returncode == 1 and "no band above 8 kHz" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "c.c3d").exists()
 
 
 def test_labels_longer_than_audio(tmp_path, model_dir, held_out):
@@ -243,12 +251,15 @@ def test_demo_figure_draws_the_synthesised_curves(tmp_path, model_dir):
 
 @pytest.mark.slow
 def test_markers_the_face_rig_does_not_know(tmp_path, model_dir, held_out):
+    from talkface.model import model_document_digest
+
     # another lab's marker set: one marker has a name the built-in face does not place
     audio, labels, _ = held_out
     other = tmp_path / "model"
     shutil.copytree(model_dir, other)
     doc = json.loads((other / "model.json").read_text())
     doc["labels"] = ["CHEEK_L" if lab == "CKL" else lab for lab in doc["labels"]]
+    doc["document_sha256"] = model_document_digest(doc)  # a model trained with these labels
     (other / "model.json").write_text(json.dumps(doc))
     r = run("animate", audio, "--model", other, "--labels", labels, "--glb", tmp_path / "a.glb",
             "--markers", tmp_path / "a.c3d")

@@ -10,7 +10,7 @@ import pytest
 from talkface.dbn import DBNConfig
 from talkface.errors import ModelFormatError, ParameterError
 from talkface.features.pipeline import UtteranceFeatures
-from talkface.model import TalkingFaceModel, synthesize, train_model
+from talkface.model import TalkingFaceModel, model_document_digest, synthesize, train_model
 
 M = 4  # markers
 
@@ -140,6 +140,10 @@ def test_save_load_roundtrip_and_tamper(trained, tmp_path):
     # a bigram that does not fit the model's phones
     doc["version"] = json.loads((tmp_path / "m" / "model.json").read_text())["version"]
     doc["phone_bigram"]["phones"] = doc["phone_bigram"]["phones"][:-1]
+    (tmp_path / "v" / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelFormatError, match="model.json was modified"):
+        TalkingFaceModel.load(tmp_path / "v")
+    doc["document_sha256"] = model_document_digest(doc)  # re-signed: the content check itself
     (tmp_path / "v" / "model.json").write_text(json.dumps(doc))
     with pytest.raises(ModelFormatError, match="phone_bigram"):
         TalkingFaceModel.load(tmp_path / "v")

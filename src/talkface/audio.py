@@ -6,12 +6,15 @@ problem in one line: missing, unreadable, truncated, empty, or with non-finite s
 Public API
 ----------
 load_audio            path -> (y (N,) float64, sr)
+audio_rate            path -> the sampling rate its header declares (no samples read)
+match_model_rate      (y, sr) -> (y, sr, notice): resampled to a model's training rate, or refused
 check_audio_quality   (N,) -> list of one-line warnings (silent, clipped)
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import struct
 from pathlib import Path
 
@@ -20,7 +23,7 @@ import soundfile as sf
 
 from talkface.errors import DataError, ParameterError
 
-__all__ = ["check_audio_quality", "load_audio"]
+__all__ = ["audio_rate", "check_audio_quality", "load_audio", "match_model_rate"]
 
 logger = logging.getLogger(__name__)
 
@@ -32,6 +35,13 @@ CLIP_LEVEL = 0.999
 CLIP_FRACTION = 1e-3
 #: ... and at least this many
 CLIP_MIN_SAMPLES = 3
+#: sampling rates accepted for speech (Hz): below 4 kHz there is no speech band left to analyse
+MIN_RATE = 4000
+MAX_RATE = 768_000
+#: a file whose decoded samples would need more memory than this (float64) is refused
+MAX_DECODED_BYTES = 2 << 30
+#: speech below this fraction of a model's training rate lacks part of the band it learnt
+MIN_RATE_FRACTION = 0.9
 
 
 def load_audio(path: str | Path, *, target_sr: int | None = None) -> tuple[np.ndarray, int]:
@@ -86,8 +96,12 @@ def _read(path: Path) -> tuple[np.ndarray, int]:
         raise DataError(path, "not a regular file")
     try:
         info = sf.info(str(path))
+    except (sf.LibsndfileError, RuntimeError, ValueError, TypeError, OSError) as exc:
+        raise DataError(path, f"unreadable audio file ({_one_line(exc)})") from None
+    _check_declared(path, info)
+    try:
         data, sr = sf.read(str(path), dtype="float64", always_2d=True)
-    except (sf.LibsndfileError, RuntimeError, ValueError, TypeError) as exc:
+    except (sf.LibsndfileError, RuntimeError, ValueError, TypeError, OSError) as exc:
         raise DataError(path, f"unreadable audio file ({_one_line(exc)})") from None
     if data.shape[0] < info.frames:
         raise DataError(path, f"truncated: {data.shape[0]} of {info.frames} declared samples")
@@ -97,6 +111,60 @@ def _read(path: Path) -> tuple[np.ndarray, int]:
     if data.shape[0] == 0:
         raise DataError(path, "audio file holds no samples")
     return data, int(sr)
+
+
+def _check_declared(path: Path, info) -> None:
+    """Refuse, before any sample is decoded, a rate or size that makes no sense for speech."""
+    sr, frames, channels = int(info.samplerate), int(info.frames), int(info.channels)
+    if not MIN_RATE <= sr <= MAX_RATE:
+        raise DataError(path, f"sampling rate {sr} Hz is not a speech recording's "
+                              f"({MIN_RATE}-{MAX_RATE} Hz); is the header damaged?")
+    need = frames * max(channels, 1) * 8
+    if need > MAX_DECODED_BYTES:
+        raise DataError(path, f"declares {frames} samples x {channels} channels "
+                              f"({need / 2**30:.1f} GB decoded); refused before reading "
+                              f"(talkface takes at most {MAX_DECODED_BYTES / 2**30:.0f} GB)")
+    if channels < 1:
+        raise DataError(path, "declares no audio channel")
+
+
+def audio_rate(path: str | Path) -> int:
+    """The sampling rate a WAV / FLAC header declares (Hz); no sample is read."""
+    path = Path(path)
+    try:
+        return int(sf.info(str(path)).samplerate)
+    except (sf.LibsndfileError, RuntimeError, ValueError, TypeError, OSError) as exc:
+        raise DataError(path, f"unreadable audio file ({_one_line(exc)})") from None
+
+
+def match_model_rate(y: np.ndarray, sr: int, model_rate: int | None,
+                     path: str | Path | None = None) -> tuple[np.ndarray, int, str | None]:
+    """Bring speech to the sampling rate a model was trained at.
+
+    The acoustic features (LPC over the whole band) depend on the sampling rate, so speech at
+    another rate drives the model with features it never saw. Speech at a higher rate is
+    resampled down (soxr, high quality) with a one-line notice. Speech below
+    ``MIN_RATE_FRACTION`` of the model's rate lacks the upper part of the band the model learnt
+    and is refused (a DataError): upsampling cannot restore it.
+
+    Returns
+    -------
+    y : ndarray of shape (N',), sr : int, notice : str or None
+    """
+    if model_rate is None or int(model_rate) == int(sr):
+        return y, int(sr), None
+    prefix = f"{path}: " if path is not None else ""
+    model_rate = int(model_rate)
+    if sr < MIN_RATE_FRACTION * model_rate:
+        raise DataError(path, f"speech at {sr} Hz has no band above {sr / 2000:g} kHz, but the "
+                              f"model was trained on {model_rate} Hz speech (band to "
+                              f"{model_rate / 2000:g} kHz); record at >= {model_rate} Hz or "
+                              "train a model on speech at this rate")
+    import soxr
+
+    out = soxr.resample(np.asarray(y, dtype=np.float64), int(sr), model_rate, quality="HQ")
+    return (np.ascontiguousarray(out, dtype=np.float64), model_rate,
+            f"{prefix}resampled from {sr} Hz to the model's training rate {model_rate} Hz")
 
 
 def _one_line(exc: BaseException) -> str:
@@ -129,8 +197,33 @@ def _wav_declared_frames(path: Path) -> int | None:
                 # 0 and 0xFFFFFFFF are what streaming writers leave when the length is unknown
                 if block_align in (None, 0) or size in (0, 0xFFFFFFFF):
                     return None
+                _check_after_data(path, fh, size, block_align)
                 return size // block_align
             fh.seek(size + (size & 1), 1)
+
+
+def _check_after_data(path: Path, fh, size: int, block_align: int) -> None:
+    """Refuse a data chunk that declares less than the audio behind it.
+
+    Chunks may follow the data chunk (LIST, id3, cue ...), each an ASCII id and a size that
+    fits the file. Anything else behind a short data chunk is more audio the header does not
+    count: libsndfile would silently read only the declared part (2 frames of a 2.4 s file).
+    """
+    start = fh.tell()
+    end = os.fstat(fh.fileno()).st_size
+    pos = start + size + (size & 1)
+    if pos >= end - 1:
+        return
+    while pos + 8 <= end:
+        fh.seek(pos)
+        head = fh.read(8)
+        cid, csize = head[:4], struct.unpack("<I", head[4:])[0]
+        if not all(32 <= b < 127 for b in cid) or pos + 8 + csize > end + 1:
+            trailing = end - start - size
+            raise DataError(path, f"WAV data chunk declares {size} bytes but {trailing} more "
+                                  f"bytes of audio follow it ({trailing // block_align} "
+                                  "samples); the header is damaged")
+        pos += 8 + csize + (csize & 1)
 
 
 def check_audio_quality(y: np.ndarray, sr: int, path: str | Path | None = None) -> list[str]:

@@ -11,7 +11,11 @@ anywhere is reported as corruption instead of silently giving other numbers.
 
 Public API
 ----------
-atomic_output   context manager: write to a temporary name in the target folder, rename on success
+atomic_output   context manager: write to a temporary name in the target folder, fsync, rename
+atomic_folder   the same for a folder output that replaces only a talkface folder of its kind
+check_output_file, check_outputs, check_output_folder
+                refuse, before the first write, an output that is an input, not a regular file,
+                of another kind, unwritable, or a folder talkface did not create
 save_artifact   write arrays + metadata under a kind and a format version
 load_artifact   read them back, checking kind, version, shapes and checksum
 """
@@ -19,20 +23,24 @@ load_artifact   read them back, checking kind, version, shapes and checksum
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
+import shutil
+import stat
+import struct
 import tempfile
 import zipfile
 import zlib
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from talkface import __version__
-from talkface.errors import ModelFormatError, ParameterError
+from talkface.errors import DataError, ModelFormatError, ParameterError
 
 HEADER_KEY = "__header__"
 
@@ -41,25 +49,263 @@ HEADER_KEY = "__header__"
 def atomic_output(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds.
 
-    Nothing half-written is ever left under the final name: on an exception the temporary file
-    is removed and the previous content of ``path`` (if any) is untouched.
+    Nothing half-written is ever left under the final name: the block writes the temporary
+    file, which is flushed to the disk (fsync) before it is renamed onto ``path`` (and the
+    folder is synced so the rename survives a crash). On an exception the temporary file is
+    removed and the previous content of ``path`` (if any) is untouched. Only regular files are
+    written: an existing ``path`` that is a folder, a device node, a FIFO or a socket is refused
+    before anything is written. Every OSError (no space, permission, name too long, read-only
+    disk) becomes a :class:`DataError` naming ``path``.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix,
-        dir=path.parent,
-    )
+    path = check_output_file(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{path.name[:40]}.", suffix=suffix if suffix is not None else path.suffix,
+            dir=path.parent,
+        )
+    except OSError as exc:
+        raise _write_error(path, exc) from None
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         yield tmp_path
-        if tmp_path.exists():  # mkstemp makes files private (0600); give them the usual mode
-            os.chmod(tmp_path, 0o666 & ~_umask())
+        if not tmp_path.is_file():
+            raise DataError(path, "the writer produced no file")
+        _fsync_file(tmp_path)
+        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes files private (0600)
+        check_output_file(path)  # it may have become something else while we wrote
         os.replace(tmp_path, path)
+        _fsync_dir(path.parent)
+    except OSError as exc:
+        raise _write_error(path, exc, tmp_path) from None
     finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
+        with contextlib.suppress(OSError):
+            if tmp_path.exists():
+                tmp_path.unlink()
+
+
+def _write_error(path: Path, exc: OSError, tmp: Path | None = None) -> DataError:
+    """An OSError while writing ``path`` as one line naming the file the user gave."""
+    culprit = exc.filename
+    if culprit is None or (tmp is not None and Path(culprit) == tmp):
+        culprit = path
+    why = {errno.ENOSPC: "no space left on the disk",
+           errno.EFBIG: "file too large (no space left or a file-size limit)",
+           errno.EDQUOT: "disk quota exceeded",
+           errno.EROFS: "read-only file system",
+           errno.EACCES: "permission denied",
+           errno.EPERM: "permission denied",
+           errno.ENAMETOOLONG: "file name too long",
+           errno.EISDIR: "is a folder, expected a file",
+           errno.ENOTDIR: "a parent of the path is not a folder",
+           errno.EEXIST: "exists"}.get(exc.errno or -1, exc.strerror or str(exc))
+    return DataError(culprit, f"cannot write: {why}; nothing was written")
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # some file systems cannot open folders; the rename is done anyway
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def check_output_file(
+    path: str | Path,
+    *,
+    inputs: Iterable[str | Path | None] = (),
+    suffixes: tuple[str, ...] | None = None,
+    what: str = "output",
+) -> Path:
+    """Refuse an output file talkface must not write, before anything is written.
+
+    Refused (:class:`DataError` naming the path): an existing path that is not a regular file
+    (a folder, a device node such as /dev/null, a FIFO), a path that resolves to one of
+    ``inputs`` (the same file under any name, hard or symbolic link), a suffix outside
+    ``suffixes`` (so a typo cannot overwrite a file of another kind), a parent that is a file,
+    a name longer than the file system allows, a read-only or unwritable folder. A symbolic
+    link to a regular file is followed: the file it points to is the target.
+
+    Returns
+    -------
+    Path
+        The path to write (the link target when ``path`` is a symbolic link).
+    """
+    path = Path(path)
+    if str(path) in ("", "."):
+        raise DataError(path, f"{what}: an empty file name")
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        st = None
+    except OSError as exc:
+        raise _write_error(path, exc) from None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        raise DataError(path, f"{what} is {kind}; talkface writes only regular files "
+                              "(give a file name)")
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise DataError(path, f"{what} must end with {' or '.join(suffixes)}")
+    for inp in inputs:
+        if inp is not None and same_file(path, inp):
+            raise DataError(path, f"{what} is the input {inp}; choose another output name")
+    _check_writable_parent(path, what)
+    return path
+
+
+def _check_writable_parent(path: Path, what: str) -> None:
+    parent = path.parent
+    while not parent.exists():  # mkdir will create the missing folders under the first one
+        if parent.is_symlink() or parent == parent.parent:
+            break
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise DataError(parent, f"{what}: a parent of {path} is a file, not a folder")
+    try:
+        name_max = os.pathconf(parent, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    if len(os.fsencode(path.name)) > name_max - 12:  # room for the temporary name's affixes
+        raise DataError(path, f"{what}: file name too long ({len(os.fsencode(path.name))} "
+                              f"bytes; this file system allows {name_max - 12} here)")
+    try:
+        if os.statvfs(parent).f_flag & os.ST_RDONLY:
+            raise DataError(path, f"cannot write: read-only file system ({parent})")
+    except OSError:
+        pass
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise DataError(path, f"cannot write: permission denied ({parent})")
+
+
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """True if ``a`` and ``b`` name the same file (or folder) on disk, under any name."""
+    a, b = Path(a), Path(b)
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_outputs(
+    outputs: Mapping[str, tuple[str | Path | None, tuple[str, ...] | None]],
+    inputs: Iterable[str | Path | None] = (),
+) -> None:
+    """Check every output of a command before its first write (see :func:`check_output_file`).
+
+    Parameters
+    ----------
+    outputs : mapping of option name to (path or None, accepted suffixes or None)
+        e.g. ``{"-o": ("talk.mp4", (".mp4",)), "--markers": (None, (".c3d",))}``
+    inputs : iterable of paths
+        Every file the command reads; no output may resolve to one of them.
+    """
+    inputs = [p for p in inputs if p is not None]
+    seen: dict[str, str] = {}
+    for option, (path, suffixes) in outputs.items():
+        if path is None:
+            continue
+        target = check_output_file(path, inputs=inputs, suffixes=suffixes, what=option)
+        key = os.path.realpath(target)
+        if key in seen:
+            raise DataError(path, f"{option} and {seen[key]} name the same file")
+        seen[key] = option
+
+
+def folder_is(path: Path, marker: str, kind: str) -> bool:
+    """True if folder ``path`` holds the JSON ``marker`` file of a talkface ``kind``."""
+    try:
+        doc = json.loads((path / marker).read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == kind
+
+
+def check_output_folder(path: str | Path, *, is_ours: Callable[[Path], bool], what: str,
+                        inputs: Iterable[str | Path | None] = (), allow_empty: bool = True,
+                        force_hint: str = "") -> Path:
+    """Refuse a folder output that talkface would destroy or mix with someone else's files.
+
+    Accepted: a path that does not exist; an empty folder (``allow_empty``); a folder that
+    ``is_ours`` recognises (a talkface artefact of the same kind, by its header). Refused with
+    one line: a file, a device node, any other folder (e.g. a corpus, or a folder holding the
+    user's notes), a folder that is, contains or lies inside one of ``inputs``.
+    """
+    path = Path(path)
+    if str(path) in ("", "."):
+        raise DataError(path, f"{what}: give a folder name")
+    for inp in inputs:
+        if inp is None:
+            continue
+        inp_real, out_real = os.path.realpath(inp), os.path.realpath(path)
+        if inp_real == out_real or inp_real.startswith(out_real.rstrip(os.sep) + os.sep):
+            raise DataError(path, f"{what} would replace the input {inp}; choose another folder")
+    if path.exists() or path.is_symlink():
+        if not path.is_dir():
+            raise DataError(path, f"{what} exists and is not a folder; give a folder name")
+        try:
+            empty = not any(path.iterdir())
+        except OSError as exc:
+            raise _write_error(path, exc) from None
+        if not ((allow_empty and empty) or is_ours(path)):
+            raise DataError(path, f"{what} exists and is not a talkface {what}; nothing was "
+                                  f"changed (choose a new folder{force_hint})")
+    _check_writable_parent(path / "x", what)
+    return path
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | Path, *, is_ours: Callable[[Path], bool],
+                  what: str) -> Iterator[Path]:
+    """Yield a temporary folder beside ``path``; swap it in place of ``path`` on success.
+
+    ``path`` is replaced only if it does not exist, is empty or ``is_ours`` (checked before
+    and again just before the swap, see :func:`check_output_folder`); the previous folder is
+    deleted only after the new one is in place. Files written inside go through
+    :func:`atomic_output` (flushed); the folders are synced after the rename.
+    """
+    path = check_output_folder(path, is_ours=is_ours, what=what)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name[:40]}.", dir=path.parent))
+    except OSError as exc:
+        raise _write_error(path, exc) from None
+    old: Path | None = None
+    try:
+        yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())
+        check_output_folder(path, is_ours=is_ours, what=what)
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name[:40]}.old.", dir=path.parent))
+            os.rmdir(old)
+            os.replace(path, old)
+        os.replace(tmp, path)
+        _fsync_dir(path)
+        _fsync_dir(path.parent)
+    except OSError as exc:
+        if old is not None and old.exists() and not path.exists():
+            os.replace(old, path)  # put the previous folder back
+        raise _write_error(path, exc) from None
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None and old.exists() and path.exists():
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def _umask() -> int:
@@ -128,6 +374,33 @@ def save_artifact(
     return path
 
 
+#: an artefact member declaring more than this many bytes is refused before it is read
+MAX_MEMBER_BYTES = 2 << 30
+
+
+def _check_member_sizes(z, path: Path) -> None:
+    """Refuse an npz member whose .npy header declares more data than the member holds.
+
+    numpy allocates the declared shape before reading a zip member; a damaged header could
+    ask for terabytes. Only the .npy headers are read here.
+    """
+    from numpy.lib import format as npy
+
+    for info in z.zip.infolist():
+        with z.zip.open(info) as fh:
+            version = npy.read_magic(fh)
+            if version == (1, 0):
+                shape, _, dtype = npy.read_array_header_1_0(fh)
+            else:
+                shape, _, dtype = npy.read_array_header_2_0(fh)
+        if dtype.hasobject:
+            raise ModelFormatError(path, f"member {info.filename!r} holds Python objects")
+        need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+        if need > MAX_MEMBER_BYTES or need > info.file_size:
+            raise ModelFormatError(path, f"member {info.filename!r} declares {need} bytes of "
+                                         f"data but holds {info.file_size}")
+
+
 def load_artifact(
     path: str | Path, *, kind: str, versions: tuple[int, ...] | int
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -154,6 +427,7 @@ def load_artifact(
             files = set(z.files)
             if HEADER_KEY not in files:
                 raise ModelFormatError(path, "not a talkface artefact (no header)")
+            _check_member_sizes(z, path)
             header = json.loads(bytes(z[HEADER_KEY]).decode("utf-8"))
             arrays = {n: z[n] for n in files - {HEADER_KEY}}
     except ModelFormatError:
@@ -161,8 +435,13 @@ def load_artifact(
     except FileNotFoundError:
         raise ModelFormatError(path, "file not found") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, UnicodeDecodeError,
-            zlib.error, KeyError) as exc:
-        raise ModelFormatError(path, f"unreadable or corrupted artefact ({exc})") from None
+            zlib.error, KeyError, RuntimeError, NotImplementedError, struct.error,
+            OverflowError, TypeError, IndexError) as exc:
+        # RuntimeError: a member flagged encrypted; NotImplementedError: another compression
+        raise ModelFormatError(path, f"unreadable or corrupted artefact "
+                                     f"({' '.join(str(exc).split())[:200]})") from None
+    if not isinstance(header, dict):
+        raise ModelFormatError(path, "not a talkface artefact (the header is not a table)")
     if header.get("format") != "talkface":
         raise ModelFormatError(path, "not a talkface artefact")
     if header.get("kind") != kind:

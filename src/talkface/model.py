@@ -8,6 +8,10 @@ regression) and ``plausibility.npz`` (the bound on synthesised faces fitted on t
 frames, :mod:`talkface.synthesis.plausibility`). ``model.json`` also carries the phone bigram
 counts of the training labels (``phone_bigram``), which the phone recogniser uses when speech
 comes without labels.
+``model.json`` is itself inside a checksum (``document_sha256``, over its whole content), so
+swapped marker labels or an edited neutral face are detected too; the neutral face must be
+finite and plausible. ``meta["audio_rate_hz"]`` is the sampling rate of the training speech
+(speech at another rate is resampled to it, or refused when it lacks part of the band).
 Loading checks every version and checksum: a changed byte in any file, or a component
 swapped in from another model, is a :class:`ModelFormatError`. Format version 2 added the
 plausibility bound; a version-1 model is refused with a message to retrain it (the bound is
@@ -23,9 +27,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import shutil
-import tempfile
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -48,9 +49,11 @@ from talkface.synthesis.plausibility import BoundReport, PlausibilityBound
 log = logging.getLogger(__name__)
 
 MODEL_FORMAT = "talkface-model"
-MODEL_VERSION = 2
+MODEL_VERSION = 3  # 2: plausibility.npz; 3: model.json carries the SHA-256 of its content
 METHODS = ("ihmm", "chmm", "phmm", "baseline", "baseline-aligned", "lsp-map")
 TRAJECTORIES = ("spline", "posterior", "mlpg")
+#: no coordinate of a neutral face lies this far (mm) from the head frame's origin
+MAX_NEUTRAL_MM = 2000.0
 
 
 @dataclass
@@ -74,11 +77,15 @@ class TalkingFaceModel:
 
     # -- persistence --------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
-        """Write the model folder atomically (a temporary folder renamed into place)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        try:
+        """Write the model folder atomically (a temporary folder swapped into place).
+
+        An existing ``path`` is replaced only if it is a talkface model folder (its
+        model.json says so) or empty; anything else (a corpus, a folder of notes, a file) is
+        refused with a :class:`DataError` and left untouched.
+        """
+        from talkface.io import atomic_folder, atomic_output
+
+        with atomic_folder(path, is_ours=is_model_folder, what="model folder") as tmp:
             self.dbn.save(tmp / "dbn.npz")
             self.transform.save(tmp / "optical.npz")
             self.baseline.save(tmp / "baseline.npz")
@@ -94,20 +101,10 @@ class TalkingFaceModel:
                 "front_end": self.front_end.to_dict(),
                 "sha256": {n: _sha256(tmp / n) for n in components},
             }
-            (tmp / "model.json").write_text(json.dumps(doc, indent=1), encoding="utf-8")
-            if path.exists():
-                old = path.with_name(f".{path.name}.old")
-                if old.exists():
-                    shutil.rmtree(old)
-                os.replace(path, old)
-                os.replace(tmp, path)
-                shutil.rmtree(old)
-            else:
-                os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp)
-        return path
+            doc["document_sha256"] = model_document_digest(doc)
+            with atomic_output(tmp / "model.json") as out:
+                out.write_text(json.dumps(doc, indent=1), encoding="utf-8")
+        return Path(path)
 
     @classmethod
     def load(cls, path: str | Path) -> TalkingFaceModel:
@@ -119,7 +116,9 @@ class TalkingFaceModel:
             doc = json.loads(doc_path.read_text(encoding="utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ModelFormatError(doc_path, f"unreadable ({exc})") from None
-        if doc.get("format") != MODEL_FORMAT:
+        except OSError as exc:
+            raise ModelFormatError(doc_path, f"unreadable ({exc.strerror})") from None
+        if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
             raise ModelFormatError(doc_path, "not a talkface model")
         if doc.get("version") == 1:
             raise ModelFormatError(doc_path, "model format version 1 has no plausibility bound "
@@ -129,7 +128,14 @@ class TalkingFaceModel:
             raise ModelFormatError(doc_path, f"model format version {doc.get('version')} is not "
                                              f"supported (this talkface reads {MODEL_VERSION}); "
                                              "retrain the model")
-        for name, digest in doc.get("sha256", {}).items():
+        if doc.get("document_sha256") != model_document_digest(doc):
+            raise ModelFormatError(doc_path, "checksum mismatch: model.json was modified or "
+                                             "corrupted (labels, neutral face, meta)")
+        digests = doc.get("sha256")
+        required = {"dbn.npz", "optical.npz", "baseline.npz", "plausibility.npz"}
+        if not isinstance(digests, dict) or set(digests) != required:
+            raise ModelFormatError(doc_path, f"sha256 must list {', '.join(sorted(required))}")
+        for name, digest in digests.items():
             if not (path / name).is_file():
                 raise ModelFormatError(path / name, "component missing")
             if _sha256(path / name) != digest:
@@ -141,22 +147,53 @@ class TalkingFaceModel:
         if "plausibility.npz" not in doc.get("sha256", {}):
             raise ModelFormatError(path / "plausibility.npz", "component missing")
         bound = PlausibilityBound.load(path / "plausibility.npz")
-        neutral = np.asarray(doc["neutral_mm"], dtype=np.float64)
-        labels = list(doc["labels"])
+        try:
+            neutral = np.asarray(doc["neutral_mm"], dtype=np.float64)
+            labels = list(doc["labels"])
+            visual_deltas = doc["visual_deltas"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelFormatError(doc_path, f"neutral_mm, labels, visual_deltas: {exc}") from None
+        meta = doc.get("meta", {})
+        if not isinstance(visual_deltas, bool) or not isinstance(meta, dict):
+            raise ModelFormatError(doc_path, "visual_deltas must be true/false and meta a table")
+        rate = meta.get("audio_rate_hz")
+        if rate is not None and (not isinstance(rate, int) or isinstance(rate, bool)
+                                 or not 1000 <= rate <= 768_000):
+            raise ModelFormatError(doc_path, f"meta.audio_rate_hz must be a sampling rate in "
+                                             f"Hz; got {rate!r}")
+        if (not all(isinstance(lab, str) and lab for lab in labels)
+                or len(set(labels)) != len(labels)):
+            raise ModelFormatError(doc_path, "labels must be distinct marker names")
         if (neutral.shape != (len(labels), 3) or transform.components_.shape[1] != 3 * len(labels)
                 or bound.dim != 3 * len(labels)):
             raise ModelFormatError(path, "marker labels, neutral face and transform disagree")
+        if not np.all(np.isfinite(neutral)) or np.abs(neutral).max() > MAX_NEUTRAL_MM:
+            raise ModelFormatError(doc_path, f"neutral_mm holds NaN, infinite or implausible "
+                                             f"values (beyond {MAX_NEUTRAL_MM:g} mm)")
         bigram = None
         if doc.get("phone_bigram") is not None:
             try:
                 bigram = PhoneBigram.from_dict(doc["phone_bigram"])
-            except (KeyError, TypeError, ValueError, ParameterError) as exc:
+            except (KeyError, TypeError, ValueError, AttributeError, ParameterError) as exc:
                 raise ModelFormatError(doc_path, f"phone_bigram: {exc}") from None
             if set(bigram.phones) != set(dbn.phones):
                 raise ModelFormatError(doc_path, "phone_bigram: not the DBN set's phones")
         front_end = FrontEnd.from_dict(doc.get("front_end"), doc_path)
-        return cls(dbn, transform, baseline, labels, neutral, bool(doc["visual_deltas"]),
-                   dict(doc.get("meta", {})), bigram, bound, front_end)
+        return cls(dbn, transform, baseline, labels, neutral, bool(visual_deltas),
+                   dict(meta), bigram, bound, front_end)
+
+
+def is_model_folder(path: Path) -> bool:
+    """True if ``path`` is a folder that talkface train wrote (model.json of this format)."""
+    from talkface.io import folder_is
+
+    return folder_is(Path(path), "model.json", MODEL_FORMAT)
+
+
+def model_document_digest(doc: dict) -> str:
+    """SHA-256 of model.json's content except the digest itself (labels, neutral face, ...)."""
+    body = {k: v for k, v in doc.items() if k != "document_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, allow_nan=True).encode()).hexdigest()
 
 
 def _sha256(p: Path) -> str:

@@ -269,14 +269,22 @@ def animate_file(
     the weights are in ``AnimateResult.weights``) or ``"rbf"`` (the paper's Eq. 3-5; the
     default with ``face_mesh``).
     """
-    from talkface.audio import check_audio_quality, load_audio
+    from talkface.audio import check_audio_quality, load_audio, match_model_rate
     from talkface.features.acoustic import acoustic_features, default_n_frames
+    from talkface.io import check_outputs
     from talkface.model import synthesize
 
     deform = choose_deform(deform, face_mesh)
     audio_path = Path(audio_path)
+    check_outputs({"video": (video, (".mp4",)), "markers_c3d": (markers_c3d, (".c3d",)),
+                   "markers_csv": (markers_csv, (".csv",)), "glb": (glb, (".glb",)),
+                   "arkit_csv": (arkit_csv, (".csv",))},
+                  inputs=[audio_path, labels_path, compare_c3d, face_mesh, face_rig,
+                          marker_map_source])
     y, sr = load_audio(audio_path)
     warnings = check_audio_quality(y, sr, audio_path)
+    y, sr, notice = match_model_rate(y, sr, model.meta.get("audio_rate_hz"), audio_path)
+    warnings += [notice] if notice else []
     T = default_n_frames(len(y), sr)
     ac = acoustic_features(y, sr, n_frames=T)
     segments, labels_from, map_used = phone_source(
@@ -297,15 +305,10 @@ def animate_file(
                         "docs/voices.md)")
     out = AnimateResult(res.markers, list(model.labels), segments, warnings,
                         labels_from=labels_from, phone_map_used=map_used)
-    if markers_c3d is not None:
-        from talkface.synthesis.export import write_markers_c3d
-
-        out.outputs.append(write_markers_c3d(markers_c3d, res.markers, model.labels))
-    if markers_csv is not None:
-        from talkface.synthesis.export import write_markers_csv
-
-        out.outputs.append(write_markers_csv(markers_csv, res.markers, model.labels))
+    # every input (the recording to compare, the mesh, the rig) is read before the first write
+    rec = recorded_markers(model, compare_c3d) if compare_c3d is not None else None
     if video is None and glb is None and arkit_csv is None:
+        _write_marker_files(out, res.markers, model.labels, markers_c3d, markers_csv)
         return out
     from talkface.synthesis.mesh import load_face_mesh, load_face_rig
 
@@ -315,9 +318,8 @@ def animate_file(
                       rig_source=face_rig)
     out.warnings.extend(face.warnings)
     keys0, keys = face.keypoints(res.markers)
-    rec_keys = None
-    if compare_c3d is not None:
-        rec_keys = face.keypoints(recorded_markers(model, compare_c3d))[1]
+    rec_keys = face.keypoints(rec)[1] if rec is not None else None
+    _write_marker_files(out, res.markers, model.labels, markers_c3d, markers_csv)
     out.deform = deform
     arkit = None  # (the blendshape face, its weights (T, 52)): posed, and the ARKit exports
     if deform == "blendshape" or arkit_csv is not None or glb is not None:
@@ -498,6 +500,18 @@ def drive_face(model, rig, mesh, *, marker_map: dict[str, str | None] | None = N
                                   axes=roles.get("axes"), source=map_source)
     neutral = np.asarray(model.neutral, dtype=np.float64)[index]
     return FaceDrive(index, points, registered.select(points), mesh, neutral, warnings)
+
+
+def _write_marker_files(out: AnimateResult, markers: np.ndarray, labels: list[str],
+                        markers_c3d: str | Path | None, markers_csv: str | Path | None) -> None:
+    if markers_c3d is not None:
+        from talkface.synthesis.export import write_markers_c3d
+
+        out.outputs.append(write_markers_c3d(markers_c3d, markers, labels))
+    if markers_csv is not None:
+        from talkface.synthesis.export import write_markers_csv
+
+        out.outputs.append(write_markers_csv(markers_csv, markers, labels))
 
 
 def recorded_markers(model, path: str | Path) -> np.ndarray:

@@ -49,7 +49,11 @@ def cmd_corpus_check(args: argparse.Namespace) -> int:
 
 def cmd_corpus_build(args: argparse.Namespace) -> int:
     from talkface.corpus.generator import build_corpus
+    from talkface.io import check_output_folder
 
+    # a corpus, or a build the generator started (its settings file; a rerun resumes it)
+    check_output_folder(args.out, is_ours=lambda p: (p / "corpus.toml").is_file()
+                        or (p / ".generator.json").is_file(), what="corpus folder")
     report = build_corpus(args.out, sentences=args.sentences, seed=args.seed, jobs=args.jobs,
                           timing_variation=not args.no_timing_variation,
                           visual_only=not args.no_visual_only, recording=not args.no_recording,
@@ -103,7 +107,9 @@ def cmd_features_corpus(args: argparse.Namespace) -> int:
 def cmd_features_extract(args: argparse.Namespace) -> int:
     from talkface.features.acoustic import AcousticConfig
     from talkface.features.pipeline import extract_audio_features
+    from talkface.io import check_outputs
 
+    check_outputs({"-o": (args.output, (".npz",))}, inputs=[args.audio])
     cfg = AcousticConfig(deltas=args.deltas, log_energy=args.log_energy)
     feats, sr = extract_audio_features(args.audio, args.output, cfg)
     shapes = ", ".join(f"{k} {v.shape}" for k, v in feats.items())
@@ -125,8 +131,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     from talkface.app.options import config_from_options
     from talkface.dbn import DBNConfig
     from talkface.features.normalise import FrontEnd
-    from talkface.model import train_from_corpus
+    from talkface.io import check_output_folder
+    from talkface.model import is_model_folder, train_from_corpus
 
+    # refused now, not after the training: -o must be new, empty or a model folder
+    check_output_folder(args.output, is_ours=is_model_folder, what="model folder",
+                        inputs=[args.corpus])
     config = config_from_options(DBNConfig, args, DBN_OPTIONS)
     run = train_from_corpus(
         args.corpus, config, exclude=[i for i in args.exclude.split(",") if i],
@@ -163,13 +173,6 @@ def cmd_animate(args: argparse.Namespace) -> int:
     from talkface.model import TalkingFaceModel
     from talkface.synthesis.registration import read_marker_map
 
-    model = TalkingFaceModel.load(args.model)
-    method, trajectory = args.method, args.trajectory
-    if method in ("ihmm", "chmm", "phmm"):
-        if method != model.dbn.kind:
-            raise UsageError(f"{args.model} holds a {model.dbn.kind} model; train a {method} "
-                             f"with: talkface train CORPUS --model {method} -o MODEL")
-        method = "dbn"
     outputs = [p for p in (args.output, args.markers, args.csv, args.glb, args.arkit)
                if p is not None]
     if not outputs:
@@ -177,6 +180,14 @@ def cmd_animate(args: argparse.Namespace) -> int:
                          "--arkit")
     if args.arkit_rate <= 0:
         raise UsageError(f"--arkit-rate must be > 0, got {args.arkit_rate:g}")
+    _check_animate_options(args)
+    model = TalkingFaceModel.load(args.model)
+    method, trajectory = args.method, args.trajectory
+    if method in ("ihmm", "chmm", "phmm"):
+        if method != model.dbn.kind:
+            raise UsageError(f"{args.model} holds a {model.dbn.kind} model; train a {method} "
+                             f"with: talkface train CORPUS --model {method} -o MODEL")
+        method = "dbn"
     res = animate_file(
         model, args.speech, labels_path=args.labels, video=args.output, markers_c3d=args.markers,
         markers_csv=args.csv, glb=args.glb, compare_c3d=args.compare, method=method,
@@ -212,6 +223,35 @@ def _transcript(args: argparse.Namespace) -> dict:
 
         return {"text": read_transcript(args.transcript), "text_source": args.transcript}
     return {"text": args.text} if args.text is not None else {}
+
+
+def _check_animate_options(args: argparse.Namespace) -> None:
+    """Every option and output of animate, checked before the model runs or anything is written."""
+    import math
+
+    from talkface.io import check_outputs
+
+    if args.compare is not None and args.output is None:
+        raise UsageError("--compare shows a recording beside the synthesis in the video: "
+                         "give -o OUT.mp4 too")
+    if not (math.isfinite(args.smooth) and args.smooth >= 0):
+        raise UsageError(f"--smooth must be a cut-off in Hz >= 0 (0 = off); got {args.smooth}")
+    if args.size < 16 or args.size > 4320:
+        raise UsageError(f"--size must be a video height in pixels (16-4320); got {args.size}")
+    for option, path in (("--labels", args.labels), ("--phone-map", args.phone_map),
+                         ("--compare", args.compare), ("--mesh", args.mesh),
+                         ("--rig", args.rig), ("--transcript", args.transcript),
+                         ("--marker-map", args.marker_map)):
+        if path is not None and not path.is_file():
+            raise TalkfaceError(f"{path}: {option} file not found")
+    model_files = ([args.model / n for n in ("model.json", "dbn.npz", "optical.npz",
+                                             "baseline.npz")] if args.model.is_dir() else [])
+    check_outputs({"-o": (args.output, (".mp4",)), "--markers": (args.markers, (".c3d",)),
+                   "--csv": (args.csv, (".csv",)), "--glb": (args.glb, (".glb",)),
+                   "--arkit": (args.arkit, (".csv",))},
+                  inputs=[args.speech, args.labels, args.phone_map, args.compare, args.mesh,
+                          args.rig, args.transcript, args.marker_map, *model_files,
+                          *(args.speech.with_suffix(x) for x in (".TextGrid", ".lab"))])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -305,6 +345,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         cfg = replace(cfg, kinds=tuple(args.kinds.split(",")))
     if args.iterations:
         cfg = replace(cfg, n_iter=tuple(args.iterations))
+    from talkface.io import check_output_folder
+
+    check_output_folder(args.output, is_ours=_is_experiment_folder, what="report folder",
+                        inputs=[args.corpus])
     doc, n_tasks = experiment_report(args.corpus, args.output, cfg, report_only=args.report_only,
                             n_jobs=args.jobs, scheduler=args.scheduler, progress=_progress(),
                             limit=args.utterances)
@@ -317,6 +361,25 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _is_experiment_folder(path: Path) -> bool:
+    """A folder talkface experiment wrote: its results.json, or only task files in tasks/."""
+    from talkface.io import folder_is
+
+    if (path / "results.json").is_file():
+        import json
+
+        try:
+            doc = json.loads((path / "results.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return False
+        return isinstance(doc, dict) and doc.get("schema") == "talkface-experiment-results"
+    tasks = path / "tasks"
+    others = [p for p in path.iterdir() if p.name != "tasks"]
+    return (folder_is(path, ".talkface-experiment.json", "talkface-experiment")
+            or (tasks.is_dir() and not others
+                and all(p.suffix == ".json" for p in tasks.iterdir())))
+
+
 # ----------------------------------------------------------------------------------------------
 # demo
 
@@ -324,9 +387,15 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     import time
 
-    from talkface.app.demo import run_demo
+    from talkface.app.demo import is_demo_folder, run_demo
     from talkface.corpus import builtin_corpus_dir, check_corpus
+    from talkface.io import check_output_folder
 
+    if args.sentences < 1:
+        raise UsageError(f"--sentences must be >= 1; got {args.sentences}")
+    if not args.force:
+        check_output_folder(args.output, is_ours=is_demo_folder, what="demo folder",
+                            force_hint=", an empty one, or add --force to write into it")
     t0 = time.perf_counter()
     report = check_corpus(builtin_corpus_dir())
     print(report.format_summary())
@@ -506,6 +575,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--model", type=Path, default=None, help="default: the shipped C-HMM")
     demo.add_argument("--deform", choices=["blendshape", "rbf"], default="blendshape",
                       help="the face: the ARKit-52 blendshape face (default) or the paper's RBF")
+    demo.add_argument("--force", action="store_true",
+                      help="write into an existing folder that is not a demo folder (files of "
+                      "the demo's names in it are replaced)")
     demo.set_defaults(func=cmd_demo)
     return ap
 
@@ -518,10 +590,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except UsageError as exc:
-        print(f"talkface: {exc}", file=sys.stderr)
+        print(f"talkface: {_one_line(exc)}", file=sys.stderr)
         return 2
-    except TalkfaceError as exc:
-        print(f"talkface: {exc}", file=sys.stderr)
+    except TalkfaceError as exc:  # one line, whatever a file name or label holds
+        print(f"talkface: {_one_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("talkface: interrupted", file=sys.stderr)
@@ -529,6 +601,25 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into head & co.
         sys.stderr.close()
         return 0
+    except OSError as exc:  # a file error no reader or writer turned into a DataError
+        where = exc.filename if exc.filename is not None else "talkface"
+        print(f"talkface: {where}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    except MemoryError:
+        print("talkface: out of memory (an input is far larger than it should be?)",
+              file=sys.stderr)
+        return 1
+    except Exception as exc:  # a bug: still one line, the traceback only with -v
+        if args.verbose:
+            raise
+        print(f"talkface: internal error: {type(exc).__name__}: {_one_line(exc)[:300]} (a bug; "
+              "run with -v for the traceback and report it)", file=sys.stderr)
+        return 1
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= 600 else text[:597] + "..."
 
 
 if __name__ == "__main__":

@@ -22,11 +22,22 @@ from pathlib import Path
 
 import numpy as np
 
-from talkface.errors import DataError
+from talkface.errors import DataError, ParameterError
 from talkface.evaluation.lips import lip_curves, plot_lip_curves
 from talkface.signal import FRAME_RATE
 
 log = logging.getLogger(__name__)
+
+
+#: the file that marks a folder as a demo output (so a rerun may write into it again)
+DEMO_MARKER = ".talkface-demo.json"
+
+
+def is_demo_folder(path: Path) -> bool:
+    """True if ``path`` is a folder talkface demo wrote (it holds the demo's marker file)."""
+    from talkface.io import folder_is
+
+    return folder_is(Path(path), DEMO_MARKER, "talkface-demo")
 
 
 def default_model_dir() -> Path:
@@ -92,15 +103,19 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
              corpus_dir: str | Path | None = None, size: int = 384,
              real_recording: str | Path | None = REAL_ENGLISH,
              deform: str = "blendshape") -> dict:
+    import json
+
     from talkface.app.animate import animate_file, recognize_loop
     from talkface.corpus import builtin_corpus_dir, load_corpus
     from talkface.evaluation.metrics import utterance_metrics
     from talkface.features.pipeline import corpus_features
+    from talkface.io import atomic_output
     from talkface.model import TalkingFaceModel, synthesize
     from talkface.synthesis.inversion import DEFAULT_SMOOTH_HZ
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if n_sentences < 1:
+        raise ParameterError(f"n_sentences must be >= 1; got {n_sentences}")
     model_dir = Path(model_dir) if model_dir else default_model_dir()
     if not (model_dir / "model.json").is_file():
         raise DataError(model_dir, "the default model is missing; make it with: talkface train "
@@ -112,6 +127,8 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
         raise DataError(model_dir, "the model records no held-out utterance of this corpus")
     held = held[:n_sentences]
     feats, _, _ = corpus_features(corpus, ids=[u.id for u in held])
+    with atomic_output(out / DEMO_MARKER) as tmp:  # creates the folder; marks it as ours
+        tmp.write_text(json.dumps({"format": "talkface-demo", "version": 1}), encoding="utf-8")
     roles = corpus.spec.roles
     lips = [model.labels.index(m) for m in roles.get("lips", []) if m in model.labels]
     rows, written, drawn = [], [], []
@@ -167,8 +184,6 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
                      f"{_cell(m, 'nm', '.3f')} | {_cell(m, 'ne', '.3f')} | "
                      f"{_cell(m, 'kl', '.3f')} |")
     table += [""] + [f"- {n}" for n in notes] if notes else []
-    from talkface.io import atomic_output
-
     with atomic_output(out / "metrics.md") as tmp:
         tmp.write_text("# talkface demo: held-out sentences and a real English recording\n\n"
                        + "\n".join(table) + "\n")

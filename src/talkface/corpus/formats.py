@@ -4,9 +4,12 @@
   returned as (T, M, 3) float64 in millimetres whatever the file's POINT:UNITS (m, cm, mm; one
   unit or one per marker), with NaN where the residual is negative (the C3D convention for a
   missing sample) or the coordinates are not finite.
-* Praat TextGrid (short and long text format) via praatio; the phone tier is chosen by name.
-* HTK label files: ``start end label`` per line in 100 ns units; HTS full-context names such
-  as ``x^x-sil+ao=th@x_x/...`` are reduced to their centre phone.
+* Praat TextGrid (short and long text format; UTF-8, UTF-16 or Latin-1) by a strict reader of
+  Praat's token stream (:func:`parse_textgrid`: every declared interval must be there, every
+  time finite and in order); written with praatio. The phone tier is chosen by name.
+* HTK label files: ``start end label`` per line in 100 ns units (integer milliseconds and
+  seconds with decimals are detected from the phone durations and logged); HTS full-context
+  names such as ``x^x-sil+ao=th@x_x/...`` are reduced to their centre phone.
 
 Every reader raises :class:`talkface.errors.DataError` naming the file and the problem.
 """
@@ -14,7 +17,9 @@ Every reader raises :class:`talkface.errors.DataError` naming the file and the p
 from __future__ import annotations
 
 import logging
+import os
 import re
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -76,6 +81,167 @@ def _param(c3d, group: str, name: str, default=None):
         return default
 
 
+C3D_BLOCK = 512
+_C3D_PROCESSORS = {84: "<", 85: "<", 86: ">"}  # Intel, DEC (little-endian words), MIPS
+#: a C3D header declaring more than this is refused before ezc3d allocates anything
+C3D_MAX_BYTES = 4 << 30
+
+
+@dataclass(frozen=True)
+class C3DLayout:
+    """What a C3D file's header and parameters declare, and how much of it the file holds."""
+
+    size: int           # bytes in the file
+    declared: int       # bytes the header and POINT:FRAMES declare (a lower bound)
+    n_frames: int       # frames declared
+    complete: int       # frames whose data lies entirely inside the file
+    byte_order: str
+
+    @property
+    def truncated(self) -> bool:
+        return self.size < self.declared
+
+
+def c3d_layout(path: str | Path) -> C3DLayout:
+    """Check a C3D file's structure without reading its data; a DataError when malformed.
+
+    Reads the 512-byte header and the parameter section: the parameter blocks must lie in the
+    file, every parameter record inside its section (a malformed one is refused here, before
+    the C3D library walks it), and a header declaring more than 4 GB is refused before
+    anything is allocated. ``frames x (points x 4 + analog) x word`` data bytes should follow
+    the data start block; a shorter file is truncated (a full disk, an interrupted copy).
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(C3D_BLOCK)
+            size = os.fstat(fh.fileno()).st_size
+            if len(head) < C3D_BLOCK:
+                raise DataError(path, f"not a C3D file (only {size} bytes; the header alone "
+                                      f"is {C3D_BLOCK})")
+            if head[1] != 0x50:
+                raise DataError(path, "not a C3D file (no C3D signature in byte 2)")
+            param_block = head[0]
+            if param_block < 2:
+                raise DataError(path, f"not a C3D file (parameter block {param_block})")
+            fh.seek((param_block - 1) * C3D_BLOCK)
+            phead = fh.read(4)
+    except OSError as exc:
+        raise DataError(path, f"unreadable ({exc.strerror})") from None
+    if len(phead) < 4:
+        raise DataError(path, f"truncated C3D file: {size} bytes, the parameter section "
+                              f"starts at {(param_block - 1) * C3D_BLOCK}")
+    order = _C3D_PROCESSORS.get(phead[3])
+    if order is None:
+        raise DataError(path, f"not a C3D file (unknown processor type {phead[3]})")
+    n_param_blocks = phead[2]
+    param_start = (param_block - 1) * C3D_BLOCK
+    param_end = param_start + n_param_blocks * C3D_BLOCK
+    if size < param_end:
+        raise DataError(path, f"truncated C3D file: {size} bytes, the parameter section alone "
+                              f"ends at {param_end}")
+    with open(path, "rb") as fh:
+        fh.seek(param_start)
+        section = fh.read(n_param_blocks * C3D_BLOCK)
+    params = _c3d_parameters(section, order, path)
+    words = struct.unpack(order + "256H", head)
+    n_points, n_analog, first, last = words[1], words[2], words[3], words[4]
+    data_block = words[8]
+    scale = _c3d_float(head[12:16], order, dec=phead[3] == 85)
+    word = 4 if scale < 0 else 2
+    n_frames = last - first + 1 if last >= first else 0
+    frames_param = params.get(("POINT", "FRAMES"))
+    if frames_param is not None and frames_param[0] == 2 and len(frames_param[2]) >= 2:
+        n_frames = struct.unpack(order + "H", frames_param[2][:2])[0]  # unsigned: > 32767 ok
+    elif frames_param is not None and frames_param[0] == 4 and len(frames_param[2]) >= 4:
+        value = _c3d_float(frames_param[2][:4], order, dec=phead[3] == 85)
+        n_frames = int(value) if np.isfinite(value) and 0 <= value < 1e9 else n_frames
+    frame_bytes = (4 * n_points + n_analog) * word
+    data_start = (max(data_block, 1) - 1) * C3D_BLOCK
+    declared = max(param_end, data_start + n_frames * frame_bytes if n_frames else 0)
+    if declared > C3D_MAX_BYTES:
+        raise DataError(path, f"C3D header declares {declared / 1e9:.1f} GB of data; refused")
+    complete = n_frames
+    if n_frames and data_block >= 2 and size < declared:
+        complete = max(0, (size - data_start) // frame_bytes) if frame_bytes else 0
+    return C3DLayout(size, declared, n_frames, int(complete), order)
+
+
+_C3D_TYPE_BYTES = {-1: 1, 1: 1, 2: 2, 4: 4}
+
+
+def _c3d_parameters(section: bytes, order: str, path: Path) -> dict:
+    """Walk a C3D parameter section: {(GROUP, NAME): (type, dims, data bytes)}.
+
+    Every record must lie inside the section and its data must fit its dimensions; a
+    malformed section is a DataError here, before the C3D library walks it.
+    """
+    groups: dict[int, str] = {}
+    raw: list[tuple[int, str, int, tuple[int, ...], bytes]] = []
+    pos = 4
+    n = len(section)
+    for _ in range(100_000):
+        if pos + 2 > n:
+            break
+        name_len = abs(struct.unpack("b", section[pos:pos + 1])[0])
+        gid = struct.unpack("b", section[pos + 1:pos + 2])[0]
+        if name_len == 0 or gid == 0:
+            break
+        name_end = pos + 2 + name_len
+        if name_end + 2 > n:
+            raise DataError(path, f"malformed C3D parameter section (record at byte {pos} "
+                                  "runs past it)")
+        name = section[pos + 2:name_end].decode("latin-1").strip().upper()
+        offset = struct.unpack(order + "h", section[name_end:name_end + 2])[0]
+        body = name_end + 2
+        if gid < 0:
+            if -gid in groups or name in groups.values():
+                raise DataError(path, f"malformed C3D parameter section (group {name!r} "
+                                      f"defined twice)")
+            groups[-gid] = name
+        else:
+            if body + 2 > n:
+                raise DataError(path, f"malformed C3D parameter {name!r}")
+            ptype = struct.unpack("b", section[body:body + 1])[0]
+            ndims = section[body + 1]
+            if ptype not in _C3D_TYPE_BYTES or ndims > 7 or body + 2 + ndims > n:
+                raise DataError(path, f"malformed C3D parameter {name!r} (type {ptype}, "
+                                      f"{ndims} dimensions)")
+            dims = tuple(section[body + 2:body + 2 + ndims])
+            count = int(np.prod(dims)) if dims else 1
+            data_start = body + 2 + ndims
+            data_end = data_start + count * _C3D_TYPE_BYTES[ptype]
+            if data_end > n:
+                raise DataError(path, f"malformed C3D parameter {name!r} (its data runs past "
+                                      "the parameter section)")
+            raw.append((gid, name, ptype, dims, section[data_start:data_end]))
+            body = data_end
+        # the description (a length byte and the text) ends the record, before the next one
+        if body >= n or body + 1 + section[body] > n:
+            raise DataError(path, f"malformed C3D parameter section (record {name!r} runs "
+                                  "past it)")
+        record_end = body + 1 + section[body]
+        nxt = name_end + offset
+        if offset != 0 and nxt < record_end:
+            raise DataError(path, f"malformed C3D parameter section (record {name!r} is "
+                                  f"longer than its offset to the next one)")
+        if offset == 0:
+            break
+        if nxt <= pos or nxt > n:
+            raise DataError(path, f"malformed C3D parameter section (record {name!r} points "
+                                  f"to byte {nxt})")
+        pos = nxt
+    return {(groups.get(gid, f"#{gid}"), name): (ptype, dims, data)
+            for gid, name, ptype, dims, data in raw}
+
+
+def _c3d_float(raw: bytes, order: str, dec: bool) -> float:
+    """A 4-byte C3D float (IEEE, or DEC F-float on DEC processors)."""
+    if dec:  # DEC F-float: the two 16-bit words in the other order, exponent bias 2 higher
+        return struct.unpack("<f", raw[2:4] + raw[0:2])[0] / 4.0
+    return struct.unpack(order + "f", raw)[0]
+
+
 def read_c3d(path: str | Path) -> MarkerData:
     """Read marker trajectories from a C3D file (see the module docstring for conventions)."""
     import ezc3d
@@ -83,13 +249,21 @@ def read_c3d(path: str | Path) -> MarkerData:
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "file not found")
+    layout = c3d_layout(path)  # a malformed parameter section never reaches ezc3d
     try:
         c = ezc3d.c3d(str(path))
     except Exception as exc:  # ezc3d raises plain RuntimeError/IOError on bad files
         why = str(exc).strip() or type(exc).__name__
         raise DataError(path, f"not a readable C3D file ({why})") from None
     pts = np.asarray(c["data"]["points"], dtype=float)
-    if pts.ndim != 3 or pts.shape[0] < 3:
+    if layout.truncated:
+        # ezc3d reads what there is; only the frames wholly inside the file are kept
+        log.warning("%s: truncated C3D file: %d of %d bytes, %d of the %d declared frames "
+                    "complete (only those are read)", path, layout.size, layout.declared,
+                    layout.complete, layout.n_frames)
+        if pts.ndim == 3:
+            pts = pts[:, :, :layout.complete]
+    if pts.ndim != 3 or pts.shape[0] < 3 or pts.shape[2] == 0:
         raise DataError(path, "C3D file holds no 3-D point data")
     n_markers = pts.shape[1]
     labels = [str(s).strip() for s in (_param(c, "POINT", "LABELS", []) or [])]
@@ -146,6 +320,15 @@ def write_c3d(path: str | Path, points: np.ndarray, labels: list[str], rate: flo
     path = Path(path)
     with atomic_output(path, suffix=".c3d") as tmp:
         c.write(str(tmp))
+        # ezc3d reports no write error: a full disk leaves a short file, caught here
+        try:
+            written = c3d_layout(tmp)
+        except DataError as exc:
+            raise DataError(path, f"cannot write: the C3D came out malformed ({exc.problem}); "
+                                  "no space left?") from None
+        if written.truncated or written.n_frames != T:
+            raise DataError(path, f"cannot write: the C3D came out incomplete ({written.size} "
+                                  f"of {written.declared} bytes); no space left?")
     return path
 
 
@@ -158,32 +341,89 @@ def centre_phone(label: str) -> str:
     return m.group(1) if m else label
 
 
+#: a plausible median phone duration (s); label times are read in the unit that gives one
+PHONE_MEDIAN_RANGE_S = (0.01, 2.0)
+#: label files larger than this are refused
+LAB_MAX_BYTES = 64 << 20
+
+
 def read_htk_lab(path: str | Path) -> list[Segment]:
-    """Read an HTK label file (``start end label``, 100 ns units) into segments in seconds."""
+    """Read an HTK label file (``start end label``) into segments in seconds.
+
+    HTK's unit is 100 ns. Files written by other tools also come in integer milliseconds or
+    in seconds with decimals; the unit is detected from the median phone duration (it must be
+    10 ms - 2 s in the unit chosen) and any unit other than 100 ns is logged. Times must be
+    finite, non-negative, each segment must end at or after its start and must not overlap
+    the one before.
+    """
     path = Path(path)
     try:
+        if path.stat().st_size > LAB_MAX_BYTES:
+            raise DataError(path, "far too large for a label file")
         text = path.read_text(encoding="utf-8", errors="strict")
     except FileNotFoundError:
         raise DataError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(path, f"unreadable label file ({exc})") from None
-    segs: list[Segment] = []
+    except UnicodeDecodeError as exc:
+        raise DataError(path, f"unreadable label file (not UTF-8: {exc.reason})") from None
+    except OSError as exc:
+        raise DataError(path, f"unreadable label file ({exc.strerror})") from None
+    rows: list[tuple[int, float, float, str]] = []
+    integers = True
     for n, line in enumerate(text.splitlines(), 1):
         fields = line.split()
-        if not fields or fields[0] == ".":  # HTK master-label-file terminator
+        if not fields or fields[0] == "." or fields[0].startswith("#"):
+            continue  # "." ends an HTK master label file; "#" starts a comment
+        if fields[0].startswith('"') or fields[0] == "#!MLF!#":
             continue
         if len(fields) < 3:
             raise DataError(path, f"line {n}: expected 'start end label', got {line.strip()!r}")
         try:
-            start, end = int(fields[0]) / HTK_UNITS_PER_S, int(fields[1]) / HTK_UNITS_PER_S
+            start, end = float(fields[0]), float(fields[1])
         except ValueError:
-            raise DataError(path, f"line {n}: times must be integers in 100 ns units") from None
+            raise DataError(path, f"line {n}: times must be numbers, got {fields[0]!r} "
+                                  f"{fields[1]!r}") from None
+        if not (np.isfinite(start) and np.isfinite(end)):
+            raise DataError(path, f"line {n}: time {fields[0]} {fields[1]} is not finite")
+        integers &= fields[0].lstrip("+-").isdigit() and fields[1].lstrip("+-").isdigit()
+        rows.append((n, start, end, fields[2]))
+    if not rows:
+        raise DataError(path, "no labels in file")
+    scale, unit = _lab_unit(path, rows, integers)
+    if unit != "100 ns":
+        log.warning("%s: label times read in %s (HTK labels are in 100 ns units)", path, unit)
+    segs: list[Segment] = []
+    for n, start, end, label in rows:
+        start, end = start * scale, end * scale
+        if start < 0:
+            raise DataError(path, f"line {n}: negative time {start:.4f} s")
         if end < start:
             raise DataError(path, f"line {n}: end {end:.4f} s before start {start:.4f} s")
-        segs.append(Segment(centre_phone(fields[2]), start, end))
-    if not segs:
-        raise DataError(path, "no labels in file")
+        if segs and start < segs[-1].end - 1e-6:
+            raise DataError(path, f"line {n}: starts at {start:.4f} s, before the previous "
+                                  f"label ends ({segs[-1].end:.4f} s)")
+        segs.append(Segment(centre_phone(label), start, end))
     return segs
+
+
+def _lab_unit(path: Path, rows, integers: bool) -> tuple[float, str]:
+    """(seconds per unit, unit name) for label times, from the median segment duration."""
+    durations = np.array([e - s for _, s, e, _ in rows])
+    positive = durations[durations > 0]
+    median = float(np.median(positive)) if positive.size else 0.0
+    candidates = ([(1.0 / HTK_UNITS_PER_S, "100 ns"), (1e-3, "milliseconds")] if integers
+                  else [(1.0, "seconds"), (1e-3, "milliseconds")])
+    lo, hi = PHONE_MEDIAN_RANGE_S
+    if median == 0.0:
+        return candidates[0]
+    for scale, unit in candidates:
+        if lo <= median * scale <= hi:
+            return scale, unit
+    if len(rows) == 1 and integers:  # one long segment (e.g. a whole-file silence)
+        return candidates[0]
+    raise DataError(path, f"label times fit no unit: the median segment lasts {median:g} "
+                          f"units, which is {median * candidates[0][0]:g} s in "
+                          f"{candidates[0][1]} and {median * candidates[1][0]:g} s in "
+                          f"{candidates[1][1]} (a phone lasts 10 ms - 2 s)")
 
 
 def write_htk_lab(path: str | Path, segments: list[Segment]) -> Path:
@@ -199,6 +439,169 @@ def write_htk_lab(path: str | Path, segments: list[Segment]) -> Path:
 PHONE_TIER_NAMES = ("phones", "phone", "phonemes", "phoneme", "segments", "segment")
 
 
+_TG_TOKEN = re.compile(
+    r'"(?:[^"]|"")*"'                       # a string; "" is an escaped quote
+    r'|\[[^\]\n]*\]'                        # an index of the long format: item [1], intervals [2]
+    r'|<exists>|<absent>'
+    r'|--undefined--'
+    r'|(?<![\w.])[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?(?![\w.])'
+    r'|(?<![\w.])[-+]?(?:nan|inf|infinity)(?![\w.])', re.IGNORECASE)
+#: TextGrid files larger than this are refused (a phone tier of hours is a few MB)
+TEXTGRID_MAX_BYTES = 256 << 20
+
+
+@dataclass(frozen=True)
+class _Tier:
+    kind: str                                    # "IntervalTier" or "TextTier"
+    name: str
+    xmin: float
+    xmax: float
+    entries: list[tuple[float, float, str]]      # (start, end, text); points have start == end
+
+
+class _Truncated(Exception):
+    """The token stream of a TextGrid ended early (turned into a DataError by the parser)."""
+
+
+def _decode_text(raw: bytes) -> str:
+    for bom, codec in ((b"\xef\xbb\xbf", "utf-8"), (b"\xfe\xff", "utf-16-be"),
+                       (b"\xff\xfe", "utf-16-le")):
+        if raw.startswith(bom):
+            return raw[len(bom):].decode(codec, errors="strict")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")  # older tools write Latin-1; every byte decodes
+
+
+def parse_textgrid(path: str | Path) -> tuple[float, float, list[_Tier]]:
+    """Parse a Praat TextGrid in the short or the long text format (UTF-8, UTF-16, Latin-1).
+
+    Praat reads both formats as one stream of numbers and quoted strings (the long format's
+    ``key =`` names and ``[k]`` indices are decoration), and so does this reader. Every count
+    the file declares must be met: a file cut short is refused, naming the tier and how many
+    of its intervals are there. Every time must be finite, intervals must not run backwards,
+    overlap or leave their tier's range.
+
+    Returns
+    -------
+    xmin, xmax : float
+    tiers : list of _Tier
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > TEXTGRID_MAX_BYTES:
+            raise DataError(path, f"{size / 2**20:.0f} MB is far too large for a TextGrid")
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(path, "file not found") from None
+    except OSError as exc:
+        raise DataError(path, f"unreadable ({exc.strerror})") from None
+    if raw.startswith(b"ooBinaryFile"):
+        raise DataError(path, "binary TextGrid: save it as a text file in Praat")
+    try:
+        text = _decode_text(raw)
+    except UnicodeDecodeError as exc:
+        raise DataError(path, f"not a readable TextGrid (bad text encoding: {exc.reason})"
+                        ) from None
+    tokens = [t for t in _TG_TOKEN.findall(text) if not t.startswith("[")]
+    pos = 0
+
+    def take(what: str, where: str) -> str:
+        nonlocal pos
+        if pos >= len(tokens):
+            raise _Truncated(where)
+        tok = tokens[pos]
+        pos += 1
+        if what == "string":
+            if not tok.startswith('"'):
+                raise DataError(path, f"malformed TextGrid: expected a quoted {where}, got "
+                                      f"{tok[:40]!r}")
+            return tok[1:-1].replace('""', '"')
+        if tok.startswith('"') or tok.startswith("<"):
+            raise DataError(path, f"malformed TextGrid: expected a number for {where}, got "
+                                  f"{tok[:40]!r}")
+        return tok
+
+    def number(where: str) -> float:
+        tok = take("number", where)
+        value = float("nan") if tok == "--undefined--" else float(tok)
+        if not np.isfinite(value):
+            raise DataError(path, f"{where}: time {tok[:40]!r} is not finite")
+        return value
+
+    def count(where: str) -> int:
+        tok = take("number", where)
+        try:
+            value = int(tok)
+        except ValueError:
+            raise DataError(path, f"malformed TextGrid: {where} must be a whole number, got "
+                                  f"{tok[:40]!r}") from None
+        if value < 0:
+            raise DataError(path, f"malformed TextGrid: {where} is negative ({value})")
+        return value
+
+    try:
+        if len(tokens) < 2 or not tokens[0].strip('"').startswith("ooTextFile"):
+            raise DataError(path, "not a TextGrid (no 'File type = \"ooTextFile\"' header)")
+        if tokens[1].strip('"') != "TextGrid":
+            raise DataError(path, f"not a TextGrid (object class {tokens[1][:40]!r})")
+        pos = 2
+        xmin, xmax = number("xmin"), number("xmax")
+        flag = tokens[pos] if pos < len(tokens) else ""
+        if flag in ("<exists>", "<absent>"):
+            pos += 1
+        n_tiers = 0 if flag == "<absent>" else count("the number of tiers")
+        tiers: list[_Tier] = []
+        for k in range(n_tiers):
+            where = f"tier {k + 1} of {n_tiers}"
+            kind = take("string", f"class of {where}")
+            if kind not in ("IntervalTier", "TextTier"):
+                raise DataError(path, f"malformed TextGrid: {where} has class {kind!r}")
+            name = take("string", f"name of {where}")
+            where = f"tier {name!r}"
+            t0, t1 = number(f"{where} xmin"), number(f"{where} xmax")
+            n = count(f"{where}: the number of entries")
+            entries: list[tuple[float, float, str]] = []
+            for i in range(n):
+                try:
+                    if kind == "IntervalTier":
+                        a = number(f"{where} interval {i + 1}")
+                        b = number(f"{where} interval {i + 1}")
+                    else:
+                        a = b = number(f"{where} point {i + 1}")
+                    label = take("string", f"{where} entry {i + 1} text")
+                except _Truncated:
+                    raise DataError(path, f"truncated TextGrid: {where} declares {n} entries, "
+                                          f"the file ends after {i}") from None
+                entries.append((a, b, label))
+            tiers.append(_Tier(kind, name, t0, t1, entries))
+    except _Truncated as exc:
+        raise DataError(path, f"truncated TextGrid: the file ends before {exc}") from None
+    if xmax < xmin:
+        raise DataError(path, f"TextGrid xmax {xmax:g} before xmin {xmin:g}")
+    for t in tiers:
+        _check_tier(path, t)
+    return xmin, xmax, tiers
+
+
+def _check_tier(path: Path, t: _Tier, tol: float = 1e-6) -> None:
+    prev_end = t.xmin
+    for i, (a, b, _) in enumerate(t.entries, 1):
+        if b < a - tol:
+            raise DataError(path, f"tier {t.name!r} interval {i}: end {b:g} s before start "
+                                  f"{a:g} s")
+        if a < prev_end - tol:
+            what = "overlaps the one before" if t.kind == "IntervalTier" else "out of order"
+            raise DataError(path, f"tier {t.name!r} entry {i} at {a:g} s {what} (ends "
+                                  f"{prev_end:g} s)")
+        if b > t.xmax + tol or a < t.xmin - tol:
+            raise DataError(path, f"tier {t.name!r} entry {i} ({a:g}-{b:g} s) lies outside the "
+                                  f"tier ({t.xmin:g}-{t.xmax:g} s)")
+        prev_end = b
+
+
 def read_textgrid(path: str | Path, tier: str | None = None,
                   empty_label: str = "sil") -> list[Segment]:
     """Read the phone tier of a Praat TextGrid (short or long format).
@@ -210,17 +613,18 @@ def read_textgrid(path: str | Path, tier: str | None = None,
         (phones, phone, phonemes, segments, ...), or the only interval tier.
     empty_label : str
         Label given to empty intervals (Praat leaves silence unlabelled).
-    """
-    from praatio import textgrid
 
+    Raises
+    ------
+    DataError
+        Not a text TextGrid, truncated (fewer intervals than declared), non-finite or
+        overlapping times, no phone tier (see :func:`parse_textgrid`).
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "file not found")
-    try:
-        tg = textgrid.openTextgrid(str(path), includeEmptyIntervals=True)
-    except Exception as exc:
-        raise DataError(path, f"not a readable TextGrid ({str(exc).strip()[:120]})") from None
-    interval_tiers = [n for n in tg.tierNames if tg.getTier(n).entryType.__name__ == "Interval"]
+    _, _, tiers = parse_textgrid(path)
+    interval_tiers = [t.name for t in tiers if t.kind == "IntervalTier"]
     if tier is None:
         named = [n for n in interval_tiers if n.strip().lower() in PHONE_TIER_NAMES]
         if named:
@@ -231,20 +635,23 @@ def read_textgrid(path: str | Path, tier: str | None = None,
             raise DataError(path, f"no phone tier found (interval tiers: "
                                   f"{', '.join(interval_tiers) or 'none'}); "
                                   "name one in corpus.toml")
-    elif tier not in tg.tierNames:
-        raise DataError(path, f"no tier named {tier!r} (tiers: {', '.join(tg.tierNames)})")
-    t = tg.getTier(tier)
+    elif tier not in [t.name for t in tiers]:
+        raise DataError(path, f"no tier named {tier!r} (tiers: "
+                              f"{', '.join(t.name for t in tiers)})")
+    t = next(t for t in tiers if t.name == tier)
+    if t.kind != "IntervalTier":
+        raise DataError(path, f"tier {tier!r} is a point tier; phones need an interval tier")
     segs: list[Segment] = []
-    cursor = float(t.minTimestamp)
+    cursor = t.xmin
     # Praat tiers cover their whole range; files written by other tools may leave unlabelled
     # stretches out, so gaps are filled with silence to keep the segmentation contiguous.
-    for e in t.entries:
-        if e.start > cursor + 1e-9:
-            segs.append(Segment(empty_label, cursor, float(e.start)))
-        segs.append(Segment(e.label.strip() or empty_label, float(e.start), float(e.end)))
-        cursor = float(e.end)
-    if segs and t.maxTimestamp > cursor + 1e-9:
-        segs.append(Segment(empty_label, cursor, float(t.maxTimestamp)))
+    for a, b, label in t.entries:
+        if a > cursor + 1e-9:
+            segs.append(Segment(empty_label, cursor, a))
+        segs.append(Segment(label.strip() or empty_label, a, b))
+        cursor = b
+    if segs and t.xmax > cursor + 1e-9:
+        segs.append(Segment(empty_label, cursor, t.xmax))
     if not segs:
         raise DataError(path, f"tier {tier!r} is empty")
     return segs

@@ -17,8 +17,10 @@ builtin_corpus_dir
 
 from __future__ import annotations
 
+import logging
 import os
 import tomllib
+import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,9 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from talkface.corpus.formats import MarkerData, Segment, read_c3d, read_labels
+from talkface.corpus.formats import MarkerData, Segment, c3d_layout, read_c3d, read_labels
 from talkface.corpus.roles import MarkerRoles
 from talkface.errors import DataError
+
+log = logging.getLogger(__name__)
 
 AUDIO_SUFFIXES = (".wav", ".flac")
 LABEL_SUFFIXES = (".TextGrid", ".lab")
@@ -77,21 +81,30 @@ class CorpusSpec:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> CorpusSpec:
+        """Parse and validate corpus.toml against :data:`CORPUS_SCHEMA`.
+
+        Wrong types (a string where a list belongs, ``silence = "sil"``), missing required
+        keys and an unsupported ``format_version`` are DataErrors naming the key; unknown
+        keys are logged as warnings (a typo would otherwise be silently ignored).
+        """
         path = Path(path)
         if not path.is_file():
             raise DataError(path, "corpus.toml not found (see docs/corpus.md for the format)")
         try:
             doc = tomllib.loads(path.read_text(encoding="utf-8"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise DataError(path, f"invalid TOML ({exc})") from None
+            raise DataError(path, f"invalid TOML ({_one_line(exc)})") from None
+        except OSError as exc:
+            raise DataError(path, f"unreadable ({exc.strerror})") from None
+        validate_corpus_toml(doc, path)
         root = path.parent
-        m = doc.get("markers", {})
+        m = doc["markers"]
         roles = {k: m[k] for k in ("head_reference", "nose_ridge", "head_size_pair", "eyebrows",
                                    "lips", "jaw", "cheeks", "lip_width_pair", "lip_height_pair",
                                    "face", "axes")
                  if k in m}
         _check_roles(path, m.get("labels"), roles)
-        neutral = doc.get("neutral", {})
+        neutral = doc["neutral"]
         nfile = root / neutral["file"] if "file" in neutral else None
         nframes = None
         if "utterance" in neutral:
@@ -118,6 +131,128 @@ class CorpusSpec:
         """Corpus label -> phone: phone_map first, then every silence label to silence[0]."""
         p = self.phone_map.get(label, label)
         return self.silence[0] if p in self.silence or p == "" else p
+
+
+CORPUS_FORMAT = "talkface-corpus"
+CORPUS_FORMAT_VERSIONS = (1,)
+
+# the schema of corpus.toml: key -> (type, required); a dict is a table of its own keys.
+# Types: "str", "number" (int or float), "int", "list[str]" (optionally with a length: (n, m)
+# min/max), "list[int]", "table" (free-form), "map[str,str]".
+_MARKERS_SCHEMA: dict[str, Any] = {
+    "units": ("str", False), "frame_rate_hz": ("number", False),
+    "labels": ("list[str]", False), "up_axis": ("str", False), "forward_axis": ("str", False),
+    "head_reference": (("list[str]", 3, None), True), "nose_ridge": ("str", False),
+    "head_size_pair": (("list[str]", 2, 2), False), "eyebrows": ("list[str]", False),
+    "lips": ("list[str]", False), "jaw": ("list[str]", False), "cheeks": ("list[str]", False),
+    "lip_width_pair": (("list[str]", 2, 2), False),
+    "lip_height_pair": (("list[str]", 2, 2), False),
+    "face": ("map[str,str]", False),           # marker -> built-in face point ("-": none)
+    "axes": (("list[str]", 3, 3), False),      # the talker directions of the lab's x, y, z
+}
+CORPUS_SCHEMA: dict[str, Any] = {
+    "format": ("str", False), "format_version": ("int", False), "name": ("str", False),
+    "speaker": ("str", False), "language": ("str", False), "description": ("str", False),
+    "markers": (_MARKERS_SCHEMA, True),
+    "neutral": ({"file": ("str", False), "utterance": ("str", False),
+                 "frames": (("list[int]", 2, 2), False)}, True),
+    "phones": ({"tier": ("str", False), "alphabet": ("str", False),
+                "silence": (("list[str]", 1, None), False), "inventory": ("list[str]", False),
+                "map": ("map[str,str]", False)}, False),
+    "truth": ({"folder": ("str", False), "markers": ("str", False), "audio": ("str", False)},
+              False),
+    "provenance": ("table", False),
+}
+_TYPE_WORDS = {"str": "a string", "number": "a number", "int": "a whole number",
+               "list[str]": "a list of strings", "list[int]": "a list of whole numbers",
+               "table": "a table", "map[str,str]": "a table of strings"}
+_UNITS = ("mm", "cm", "m")
+
+
+def _type_ok(value: Any, kind: str) -> bool:
+    if kind == "str":
+        return isinstance(value, str)
+    if kind == "number":
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if kind == "int":
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind == "list[str]":
+        return isinstance(value, list) and all(isinstance(v, str) for v in value)
+    if kind == "list[int]":
+        return isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool)
+                                               for v in value)
+    if kind == "table":
+        return isinstance(value, dict)
+    if kind == "map[str,str]":
+        return isinstance(value, dict) and all(isinstance(v, str) for v in value.values())
+    raise AssertionError(kind)  # pragma: no cover
+
+
+def _validate_table(doc: dict, schema: dict, path: Path, where: str) -> None:
+    for key, (kind, required) in schema.items():
+        name = f"{where}{key}" if not where else f"[{where.rstrip('.')}] {key}"
+        if key not in doc:
+            if required:
+                what = "table" if isinstance(kind, dict) else "key"
+                hint = (f"[{key}]" if isinstance(kind, dict) else name)
+                raise DataError(path, f"missing required {what} {hint} (see docs/corpus.md)")
+            continue
+        value = doc[key]
+        if isinstance(kind, dict):
+            if not isinstance(value, dict):
+                raise DataError(path, f"{name} must be a table ([{key}]), got "
+                                      f"{type(value).__name__} {_short(value)}")
+            _validate_table(value, kind, path, f"{where}{key}.")
+            continue
+        lo = hi = None
+        if isinstance(kind, tuple):
+            kind, lo, hi = kind
+        if not _type_ok(value, kind):
+            raise DataError(path, f"{name} must be {_TYPE_WORDS[kind]}, got "
+                                  f"{type(value).__name__} {_short(value)}")
+        if lo is not None and len(value) < lo or hi is not None and len(value) > hi:
+            size = f"exactly {lo}" if lo == hi else f"at least {lo}"
+            raise DataError(path, f"{name} must hold {size} entries, got {len(value)}")
+    for key in doc:
+        if key not in schema:
+            log.warning("%s: unknown key %s%s ignored (a typo? see docs/corpus.md)", path,
+                        f"[{where.rstrip('.')}] " if where else "", key)
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def validate_corpus_toml(doc: dict, path: str | Path) -> None:
+    """Check a parsed corpus.toml against :data:`CORPUS_SCHEMA` (see ``from_toml``)."""
+    path = Path(path)
+    fmt = doc.get("format", CORPUS_FORMAT)
+    if fmt != CORPUS_FORMAT:
+        raise DataError(path, f"format {fmt!r} is not {CORPUS_FORMAT!r}")
+    version = doc.get("format_version")
+    if version is None:
+        log.warning("%s: no format_version; read as version %d", path, CORPUS_FORMAT_VERSIONS[-1])
+    elif isinstance(version, int) and not isinstance(version, bool) and \
+            version not in CORPUS_FORMAT_VERSIONS:
+        raise DataError(path, f"format_version {version} is not supported (this talkface reads "
+                              f"{', '.join(map(str, CORPUS_FORMAT_VERSIONS))})")
+    _validate_table(doc, CORPUS_SCHEMA, path, "")
+    m = doc["markers"]
+    if "units" in m and m["units"] not in _UNITS:
+        raise DataError(path, f"[markers] units must be one of {', '.join(_UNITS)}; got "
+                              f"{m['units']!r}")
+    if "frame_rate_hz" in m and not (0 < m["frame_rate_hz"] < 1e5):
+        raise DataError(path, f"[markers] frame_rate_hz must be a rate in Hz; got "
+                              f"{m['frame_rate_hz']}")
+    fr = doc["neutral"].get("frames")
+    if fr is not None and not 0 <= fr[0] <= fr[1]:
+        raise DataError(path, f"[neutral] frames must be [first, last] with 0 <= first <= last;"
+                              f" got {fr}")
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
 
 
 def _check_roles(path: Path, labels: list[str] | None, roles: dict[str, Any]) -> None:
@@ -153,6 +288,83 @@ def _check_face_map(path: Path, labels: list[str] | None, roles: dict[str, Any])
                               "e.g. [\"anterior\", \"up\", \"right\"]")
 
 
+#: the distance between the head-size markers (or the span of the head reference) in mm
+HEAD_SIZE_RANGE_MM = (40.0, 400.0)
+#: a sample further than this many head sizes from the head's centre is not a face marker
+OUTLIER_HEAD_SIZES = 3.0
+_UNIT_GUESSES = (("metres", 1000.0), ("centimetres", 10.0), ("inches", 25.4),
+                 ("micrometres", 1e-3))
+
+
+def screen_markers(m: MarkerData, spec: CorpusSpec, path: str | Path
+                   ) -> tuple[MarkerData, int]:
+    """Check marker values against the physical size of a head; drop impossible samples.
+
+    The head size (distance of ``head_size_pair``, else the span of ``head_reference``; median
+    over frames) must be 40-400 mm: anything else means the file's units are not what it says
+    (metres labelled mm gives 0.13 mm) and is a DataError that names the likely unit. A sample
+    further than 3 head sizes from the head's centre in its frame (the median of the head
+    reference markers) cannot be on the face (a ghost marker, a 1e30 glitch); it is set
+    missing (NaN, gap-filled like any gap) and counted.
+
+    Returns
+    -------
+    MarkerData
+        With the impossible samples set to NaN.
+    int
+        How many samples were dropped.
+    """
+    size = _head_size(m, spec)
+    if size is None:
+        return m, 0
+    lo, hi = HEAD_SIZE_RANGE_MM
+    if not lo <= size <= hi:
+        guess = next((name for name, f in _UNIT_GUESSES if lo <= size * f <= hi), None)
+        hint = f"; the coordinates look like {guess} (check POINT:UNITS)" if guess else ""
+        raise DataError(path, f"head size {size:.4g} mm is not a head's ({lo:g}-{hi:g} mm)"
+                              f"{hint}")
+    ref = [m.labels.index(r) for r in spec.roles.get("head_reference", []) if r in m.labels]
+    if not ref:
+        return m, 0
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN frames: no centre
+        centre = np.nanmedian(m.points[:, ref], axis=1)  # (T, 3)
+    dist = np.linalg.norm(m.points - centre[:, None], axis=2)  # (T, M)
+    with np.errstate(invalid="ignore"):
+        bad = dist > OUTLIER_HEAD_SIZES * size
+    n_bad = int(bad.sum())
+    if not n_bad:
+        return m, 0
+    pts = m.points.copy()
+    pts[bad] = np.nan
+    return MarkerData(pts, m.labels, m.rate), n_bad
+
+
+def _head_size(m: MarkerData, spec: CorpusSpec) -> float | None:
+    pair = spec.roles.get("head_size_pair") or []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        if len(pair) == 2 and all(p in m.labels for p in pair):
+            a, b = m.select(list(pair)).transpose(1, 0, 2)
+            d = np.linalg.norm(a - b, axis=1)
+        else:
+            ref = [r for r in spec.roles.get("head_reference", []) if r in m.labels]
+            if len(ref) < 2:
+                return None
+            p = m.select(ref)  # (T, R, 3)
+            d = np.nanmax(np.linalg.norm(p[:, :, None] - p[:, None], axis=3), axis=(1, 2))
+        d = d[np.isfinite(d)]
+    return float(np.median(d)) if d.size else None
+
+
+def _screened(m: MarkerData, spec: CorpusSpec, path: Path) -> MarkerData:
+    m, n_bad = screen_markers(m, spec, path)
+    if n_bad:
+        log.warning("%s: %d marker samples lie further than %g head sizes from the head; "
+                    "treated as missing", path, n_bad, OUTLIER_HEAD_SIZES)
+    return m
+
+
 @dataclass(frozen=True)
 class Utterance:
     """Where one utterance's files are; reading is explicit (``markers()``, ``segments()``)."""
@@ -164,7 +376,8 @@ class Utterance:
     spec: CorpusSpec
 
     def markers(self) -> MarkerData:
-        return read_c3d(self.c3d)
+        """The markers in mm, screened against the head's size (see :func:`screen_markers`)."""
+        return _screened(read_c3d(self.c3d), self.spec, self.c3d)
 
     def segments(self) -> list[Segment]:
         """Phone segments in seconds with the corpus's phone map and silence applied."""
@@ -194,7 +407,8 @@ class Corpus:
     def neutral(self) -> MarkerData:
         """The neutral-face markers (T_n, M, 3)."""
         if self.spec.neutral_file is not None:
-            return read_c3d(self.spec.neutral_file)
+            return _screened(read_c3d(self.spec.neutral_file), self.spec,
+                             self.spec.neutral_file)
         uid, a, b = self.spec.neutral_frames  # type: ignore[misc]
         utt = {u.id: u for u in self.utterances}.get(uid)
         if utt is None:
@@ -288,7 +502,15 @@ def check_utterance(utt: Utterance, spec: CorpusSpec) -> tuple[list[str], dict[s
         problems.append(str(e))
         dur = None
     try:
-        m = utt.markers()
+        layout = c3d_layout(utt.c3d)
+        if layout.truncated:
+            problems.append(f"{utt.c3d}: truncated C3D file: {layout.size} of {layout.declared} "
+                            f"bytes, {layout.complete} of {layout.n_frames} frames complete")
+        m, n_bad = screen_markers(read_c3d(utt.c3d), spec, utt.c3d)
+        if n_bad:
+            problems.append(f"{utt.c3d}: {n_bad} marker samples lie further than "
+                            f"{OUTLIER_HEAD_SIZES:g} head sizes from the head (training treats "
+                            "them as missing)")
         stats.update(marker_rate=m.rate, n_frames=m.n_frames)
         if spec.frame_rate is not None and abs(m.rate - spec.frame_rate) > 1e-6:
             problems.append(f"{utt.c3d}: marker rate {m.rate:g} Hz, corpus.toml says "

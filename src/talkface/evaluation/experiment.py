@@ -230,9 +230,13 @@ def finished_tasks(out_dir: str | Path) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for p in sorted((Path(out_dir) / "tasks").glob("*.json")):
         try:
-            out[p.stem] = json.loads(p.read_text(encoding="utf-8"))
+            doc = json.loads(p.read_text(encoding="utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise DataError(p, f"not a task result ({exc})") from None
+        if not isinstance(doc, dict) or "key" not in doc or "seconds" not in doc:
+            raise DataError(p, "not a task result (no 'key' and 'seconds'); delete it and "
+                               "rerun the experiment to redo that task")
+        out[p.stem] = doc
     return out
 
 

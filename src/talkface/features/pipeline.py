@@ -161,11 +161,22 @@ def utterance_features(utt: Utterance, neutral: MarkerData, roles: MarkerRoles,
 
 
 def default_cache_dir() -> Path:
+    """$TALKFACE_CACHE, else $XDG_CACHE_HOME/talkface/features, else ~/.cache/talkface/features."""
     env = os.environ.get("TALKFACE_CACHE")
     if env:
         return Path(env)
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache")
     return Path(base) / "talkface" / "features"
+
+
+_ANNOUNCED: set[str] = set()
+
+
+def _announce_cache(cache: Path) -> None:
+    """Say once per process where the feature cache lives (it may grow to 100s of MB)."""
+    if str(cache) not in _ANNOUNCED:
+        _ANNOUNCED.add(str(cache))
+        log.warning("feature cache: %s (set TALKFACE_CACHE or --cache-dir to move it)", cache)
 
 
 def _save(path: Path, f: UtteranceFeatures, key: str) -> None:
@@ -201,7 +212,10 @@ def _job(args) -> tuple[str, UtteranceFeatures | str]:
     except DataError as exc:
         return utt.id, str(exc)
     if path is not None:
-        _save(path, f, key)
+        try:
+            _save(path, f, key)
+        except DataError as exc:  # the cache is an optimisation: a full disk must not stop us
+            log.warning("feature cache not written (%s)", exc)
     return utt.id, f
 
 
@@ -230,6 +244,8 @@ def corpus_features(
     roles = _roles_for(corpus)
     neutral = corpus.neutral()
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    if use_cache:
+        _announce_cache(cache)
     utts = [u for u in corpus.utterances if ids is None or u.id in set(ids)]
     neutral_path = corpus.spec.neutral_file
     extra = {"config": config.to_dict(), "roles": asdict(roles), "version": FEATURES_VERSION}

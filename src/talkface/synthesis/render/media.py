@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import re
+import signal
 import subprocess
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -62,7 +64,12 @@ def write_mp4(path: str | Path, frames: Iterable[np.ndarray], *, fps: float = DE
             import soundfile
 
             audio = Path(tmpdir) / "speech.wav"
-            soundfile.write(audio, np.asarray(audio_samples, dtype=np.float32), int(audio_rate))
+            try:
+                soundfile.write(audio, np.asarray(audio_samples, dtype=np.float32),
+                                int(audio_rate))
+            except (soundfile.LibsndfileError, OSError) as exc:  # full disk, size limit
+                raise DataError(path, f"cannot write: the speech track's temporary file in "
+                                      f"{tmpdir} failed ({exc}); no space left?") from None
         with atomic_output(path, suffix=".mp4") as tmp:
             cmd = [_ffmpeg(), "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
                    "-s", f"{w}x{h}", "-r", f"{fps:g}", "-i", "-"]
@@ -97,7 +104,13 @@ def _pipe_frames(cmd: list[str], first: np.ndarray, rest: Iterator[np.ndarray],
         if code != 0:
             err.seek(0)
             msg = err.read().decode(errors="replace").strip().splitlines()
-            raise TalkfaceError(f"ffmpeg failed ({code}): {msg[-1] if msg else 'no message'}")
+            last = msg[-1] if msg else "no message"
+            # a full disk or a file-size limit: an OSError, so the writer names the output
+            if code == -signal.SIGXFSZ or "File too large" in last:
+                raise OSError(errno.EFBIG, "File too large")
+            if "No space left" in last:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            raise TalkfaceError(f"ffmpeg failed ({code}): {last}")
 
 
 def _speech_duration(audio: str | Path | None, audio_samples: np.ndarray | None,
