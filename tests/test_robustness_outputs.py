@@ -254,3 +254,16 @@ def test_c3d_writer_detects_a_short_write(tmp_path, monkeypatch):
     with pytest.raises(DataError, match="incomplete"):
         write_c3d(tmp_path / "m.c3d", np.zeros((400, 20, 3)), [f"M{i}" for i in range(20)], 120)
     assert not list(tmp_path.iterdir())
+
+
+def test_feature_cache_is_announced_once_and_configurable(tmp_path):
+    c = mini_corpus(tmp_path / "c")
+    cache = tmp_path / "my-cache"
+    env = dict(os.environ, TALKFACE_CACHE=str(cache))
+    r = run("features", c, "--jobs", 1, env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.count(f"feature cache: {cache}") == 1
+    assert len(list(cache.glob("*.npz"))) == 2
+    r = run("features", c, "--jobs", 1, "--cache-dir", tmp_path / "other", env=env)
+    assert r.returncode == 0 and f"feature cache: {tmp_path / 'other'}" in r.stderr
+    assert len(list((tmp_path / "other").glob("*.npz"))) == 2
