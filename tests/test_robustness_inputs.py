@@ -153,6 +153,7 @@ def _toml(tmp_path, text):
 GOOD = """format_version = 1
 [markers]
 head_reference = ["A", "B", "C"]
+head_size_pair = ["A", "B"]
 [neutral]
 file = "n.c3d"
 """

@@ -142,11 +142,11 @@ CORPUS_FORMAT_VERSIONS = (1,)
 _MARKERS_SCHEMA: dict[str, Any] = {
     "units": ("str", False), "frame_rate_hz": ("number", False),
     "labels": ("list[str]", False), "up_axis": ("str", False), "forward_axis": ("str", False),
-    "head_reference": (("list[str]", 3, None), True), "nose_ridge": ("str", False),
-    "head_size_pair": (("list[str]", 2, 2), False), "eyebrows": ("list[str]", False),
+    "head_reference": ("list[str]", True), "nose_ridge": ("str", False),
+    "head_size_pair": ("list[str]", False), "eyebrows": ("list[str]", False),
     "lips": ("list[str]", False), "jaw": ("list[str]", False), "cheeks": ("list[str]", False),
-    "lip_width_pair": (("list[str]", 2, 2), False),
-    "lip_height_pair": (("list[str]", 2, 2), False),
+    "lip_width_pair": ("list[str]", False),   # role sizes: MarkerRoles, the one check
+    "lip_height_pair": ("list[str]", False),
     "face": ("map[str,str]", False),           # marker -> built-in face point ("-": none)
     "axes": (("list[str]", 3, 3), False),      # the talker directions of the lab's x, y, z
 }
