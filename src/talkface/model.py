@@ -385,6 +385,12 @@ def train_from_corpus(
     # it; a per-axis median of the take would depend on the lab's axes)
     neutral_face = neutral_frame(neutral.select(markers),
                                  MarkerRoles.from_mapping(roles, source=corpus.spec.root))
+    from collections import Counter
+
+    from talkface.audio import audio_rate
+
+    rates = Counter(audio_rate(u.audio) for u in corpus.utterances if u.id in feats)
+    model.meta["audio_rate_hz"] = rates.most_common(1)[0][0]  # speech is matched to it
     model.meta.update({"corpus": corpus.spec.name, "corpus_root": str(corpus.root),
                        "held_out": held, "marker_roles": roles,
                        "neutral_face_mm": neutral_face.round(6).tolist(),
