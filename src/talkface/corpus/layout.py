@@ -148,7 +148,7 @@ _MARKERS_SCHEMA: dict[str, Any] = {
     "lip_width_pair": ("list[str]", False),   # role sizes: MarkerRoles, the one check
     "lip_height_pair": ("list[str]", False),
     "face": ("map[str,str]", False),           # marker -> built-in face point ("-": none)
-    "axes": (("list[str]", 3, 3), False),      # the talker directions of the lab's x, y, z
+    "axes": ("list[str]", False),              # the talker directions of the lab x, y, z
 }
 CORPUS_SCHEMA: dict[str, Any] = {
     "format": ("str", False), "format_version": ("int", False), "name": ("str", False),
