@@ -165,12 +165,12 @@ def test_real_recordings_with_phone_map(tmp_path, model_dir, realdata_dir):
     assert r.returncode == 0, r.stderr
     assert "resampled from 48000 Hz" in r.stderr and (tmp_path / "b.c3d").is_file()
     # 16 kHz stereo: the band above 8 kHz the 44.1 kHz model learnt is missing (the face
-    # would not follow the speech: r ~ 0 against the model-rate result), so it is refused
+    # may not follow the speech: r ~ 0 against the model-rate result); said in one line
     r = run("animate", realdata_dir / "speech" / "bobby_16bit_16khz_2ch.wav", "--model",
             model_dir, "--labels", realdata_dir / "speech" / "bobby_phones.TextGrid",
             "--phone-map", tmp_path / "map.txt", "--markers", tmp_path / "c.c3d")
-    assert r.returncode == 1 and "no band above 8 kHz" in r.stderr and "Traceback" not in r.stderr
-    assert not (tmp_path / "c.c3d").exists()
+    assert r.returncode == 0 and "the band above 8 kHz the model learnt is missing" in r.stderr
+    assert (tmp_path / "c.c3d").is_file()
 
 
 def test_labels_longer_than_audio(tmp_path, model_dir, held_out):

@@ -266,6 +266,8 @@ def test_rate_matched_to_the_model():
     assert sr == 44100 and abs(len(out) - 44100) <= 1 and "resampled from 96000 Hz" in note
     with pytest.raises(DataError, match="no band above 4 kHz"):
         match_model_rate(y, 8000, 44100, "x.wav")
+    up, sr, note = match_model_rate(y[:16000], 16000, 44100, "x.wav")
+    assert sr == 44100 and abs(len(up) - 44100) <= 1 and "above 8 kHz" in note
     same, sr, note = match_model_rate(y, 44100, 44100)
     assert same is y and note is None
 

@@ -42,6 +42,8 @@ MAX_RATE = 768_000
 MAX_DECODED_BYTES = 2 << 30
 #: speech below this fraction of a model's training rate lacks part of the band it learnt
 MIN_RATE_FRACTION = 0.9
+#: such speech is refused below this rate (telephone band), else upsampled with a warning
+MIN_UPSAMPLED_RATE = 16000
 
 
 def load_audio(path: str | Path, *, target_sr: int | None = None) -> tuple[np.ndarray, int]:
@@ -145,7 +147,8 @@ def match_model_rate(y: np.ndarray, sr: int, model_rate: int | None,
     another rate drives the model with features it never saw. Speech at a higher rate is
     resampled down (soxr, high quality) with a one-line notice. Speech below
     ``MIN_RATE_FRACTION`` of the model's rate lacks the upper part of the band the model learnt
-    and is refused (a DataError): upsampling cannot restore it.
+    (upsampling cannot restore it): below 16 kHz it is refused (a DataError), at 16 kHz or more
+    it is upsampled with a warning that says so.
 
     Returns
     -------
@@ -155,7 +158,8 @@ def match_model_rate(y: np.ndarray, sr: int, model_rate: int | None,
         return y, int(sr), None
     prefix = f"{path}: " if path is not None else ""
     model_rate = int(model_rate)
-    if sr < MIN_RATE_FRACTION * model_rate:
+    missing = sr < MIN_RATE_FRACTION * model_rate
+    if missing and sr < MIN_UPSAMPLED_RATE:
         raise DataError(path, f"speech at {sr} Hz has no band above {sr / 2000:g} kHz, but the "
                               f"model was trained on {model_rate} Hz speech (band to "
                               f"{model_rate / 2000:g} kHz); record at >= {model_rate} Hz or "
@@ -163,8 +167,11 @@ def match_model_rate(y: np.ndarray, sr: int, model_rate: int | None,
     import soxr
 
     out = soxr.resample(np.asarray(y, dtype=np.float64), int(sr), model_rate, quality="HQ")
-    return (np.ascontiguousarray(out, dtype=np.float64), model_rate,
-            f"{prefix}resampled from {sr} Hz to the model's training rate {model_rate} Hz")
+    notice = f"{prefix}resampled from {sr} Hz to the model's training rate {model_rate} Hz"
+    if missing:
+        notice += (f"; the band above {sr / 2000:g} kHz the model learnt is missing, so the face "
+                   "may not follow the speech (train a model on speech at this rate)")
+    return np.ascontiguousarray(out, dtype=np.float64), model_rate, notice
 
 
 def _one_line(exc: BaseException) -> str:
