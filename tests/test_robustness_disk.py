@@ -89,6 +89,7 @@ def verbs(tmp: Path, c: Path, speech: Path, out: Path):
     ]
 
 
+@pytest.mark.slow
 def test_every_verb_on_a_full_disk(setting):
     tmp, c, speech = setting
     out = tmp / "full"
@@ -138,6 +139,7 @@ def read_only(tmp_path):
         ro.chmod(0o755)
 
 
+@pytest.mark.slow
 def test_every_verb_on_a_read_only_target(setting, read_only):
     tmp, c, speech = setting
     ro, why = read_only
