@@ -465,6 +465,15 @@ def test_malformed_c3d_parameters_that_crashed_ezc3d_are_refused(tmp_path):
     (tmp_path / "d.c3d").write_bytes(bytes(bad))
     with pytest.raises(DataError, match="malformed C3D parameter"):
         read_c3d(tmp_path / "d.c3d")
+    # a text parameter whose dimension count became 0 (EZC3D:VERSION, ROTATION:DESCRIPTIONS)
+    for pos, _gid, name_len in [r for r in recs if r[1] > 0]:
+        if struct.unpack("b", raw[pos + 4 + name_len:pos + 5 + name_len])[0] == -1:
+            break
+    bad = bytearray(raw)
+    bad[pos + 4 + name_len + 1] = 0
+    (tmp_path / "t.c3d").write_bytes(bytes(bad))
+    with pytest.raises(DataError, match="text without dimensions"):
+        read_c3d(tmp_path / "t.c3d")
 
 
 def test_npz_members_declaring_huge_arrays_or_encryption_are_refused(tmp_path):

@@ -208,6 +208,9 @@ def _c3d_parameters(section: bytes, order: str, path: Path) -> dict:
                 raise DataError(path, f"malformed C3D parameter {name!r} (type {ptype}, "
                                       f"{ndims} dimensions)")
             dims = tuple(section[body + 2:body + 2 + ndims])
+            if ptype == -1 and not dims:  # ezc3d crashes (segfault) on a text without a length
+                raise DataError(path, f"malformed C3D parameter {name!r} (text without "
+                                      "dimensions)")
             count = int(np.prod(dims)) if dims else 1
             data_start = body + 2 + ndims
             data_end = data_start + count * _C3D_TYPE_BYTES[ptype]
