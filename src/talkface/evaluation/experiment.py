@@ -233,9 +233,9 @@ def finished_tasks(out_dir: str | Path) -> dict[str, dict[str, Any]]:
             doc = json.loads(p.read_text(encoding="utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise DataError(p, f"not a task result ({exc})") from None
-        if not isinstance(doc, dict) or "key" not in doc or "seconds" not in doc:
-            raise DataError(p, "not a task result (no 'key' and 'seconds'); delete it and "
-                               "rerun the experiment to redo that task")
+        if not isinstance(doc, dict) or "key" not in doc:
+            raise DataError(p, "not a task result (no 'key'); delete it and rerun the "
+                               "experiment to redo that task")
         out[p.stem] = doc
     return out
 
