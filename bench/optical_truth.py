@@ -22,7 +22,6 @@ import json
 import sys
 import time
 import tomllib
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import ezc3d
@@ -97,8 +96,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{root}: no utterances", file=sys.stderr)
         return 1
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(a.jobs) as ex:
-        rows = list(ex.map(one, [(root, p) for p in paths], chunksize=4))
+    from talkface.parallel import open_pool
+
+    with open_pool(a.jobs) as pool:
+        rows = pool.map(one, [((root, p),) for p in paths])
     wall = time.perf_counter() - t0
     d = np.concatenate([r["dist"].ravel() for r in rows])
     g = np.concatenate([r["gaps"].ravel() for r in rows])

@@ -235,10 +235,10 @@ def test_parallel_and_plugged_executors_match_serial(corpus):
     parallel = fit_dbn(A, V, S, cfg, n_jobs=2)
     with ThreadPoolExecutor(2) as ex:  # anything with submit()/result(), e.g. a dask Client
         plugged = fit_dbn(A, V, S, cfg, executor=ex, progress=True)
+    # the E-step sums the same chunks in the same order on every pool: identical bits
     for other in (parallel, plugged):
         for name in serial._ARRAYS:
-            np.testing.assert_allclose(getattr(other, name), getattr(serial, name), rtol=1e-10,
-                                       atol=1e-12, equal_nan=True)
+            np.testing.assert_array_equal(getattr(other, name), getattr(serial, name))
 
 
 def test_fit_rejects_inconsistent_input(corpus):

@@ -144,7 +144,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         variance=args.variance, visual_deltas=args.visual_deltas,
         front_end=FrontEnd(cmvn="cmvn" in args.front_end, lsp_mean="lsp-mean" in args.front_end),
         perturb=args.perturb, perturb_seed=args.perturb_seed, n_jobs=args.jobs,
-        progress=_progress(), command=" ".join(["talkface", *sys.argv[1:]]))
+        scheduler=args.scheduler, progress=_progress(),
+        command=" ".join(["talkface", *sys.argv[1:]]))
     for msg in run.failures.values():
         print(msg, file=sys.stderr)
     model = run.model
@@ -479,6 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--exclude", default="", help="comma-separated utterance ids to hold out")
     tr.add_argument("--holdout", type=int, default=0, help="hold out the last N utterances")
     tr.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    tr.add_argument("--scheduler", default=None,
+                    help="run features and E-steps on the Dask cluster at this address "
+                    "(tcp://host:8786); overrides --jobs")
     tr.set_defaults(func=cmd_train)
 
     from talkface.synthesis.inversion import DEFAULT_SMOOTH_HZ

@@ -12,10 +12,10 @@ the model's ``meta["history"]``) and stops when it changes by less than ``config
 (relative) or after its iteration cap.  Phones are independent in stages 1 and 2, so their
 segments are processed together in one E-step whose statistics are per phone anyway.
 
-The E-step is a sum over utterances (or segments): it runs in chunks on an *executor*, anything
-with ``submit(fn, *args) -> future`` and ``future.result()`` (a
-:class:`concurrent.futures.ProcessPoolExecutor` by default when ``n_jobs > 1``; a
-``dask.distributed.Client`` also fits).
+The E-step is a sum over utterances (or segments): it runs in ``N_CHUNKS`` chunks on a
+:class:`talkface.parallel.Pool` (this process, ``n_jobs`` forked local processes, or a Dask
+cluster; any ``submit``/``result`` executor is wrapped) and the chunk statistics are added in
+chunk order, so the model has the same bits whichever pool trained it.
 
 I-HMMs (Eq. 6, 10) train an audio HMM on the audio stream and a visual HMM on the visual
 stream, each through the three stages as a one-chain model, and combine their transitions.
@@ -43,10 +43,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import multiprocessing as mp
 import warnings
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import Any
@@ -66,6 +64,7 @@ from talkface.dbn.models import (
 )
 from talkface.dbn.topology import Topology, build_sentence
 from talkface.errors import DataError, ParameterError
+from talkface.parallel import Pool, as_pool
 
 log = logging.getLogger(__name__)
 
@@ -287,55 +286,39 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
 # ---------------------------------------------------------------------------------------------
 
 
-class _Runner:
-    """Splits items into chunks and sums the chunk statistics (serially or on an executor)."""
+#: The E-step sum is always taken over this many chunks, in the same order, so every pool
+#: (serial, local processes, a Dask cluster) gives the same bits.
+N_CHUNKS = 8
 
-    def __init__(
-        self, executor: Any | None, n_chunks: int, progress: bool, shared: bool = False
-    ) -> None:
-        self.executor = executor
-        self.n_chunks = max(1, n_chunks)
+
+class _Runner:
+    """Splits items into chunks and sums the chunk statistics in chunk order, on a pool."""
+
+    def __init__(self, pool: Pool, progress: bool, shared: bool = False) -> None:
+        self.pool = pool
         self.progress = progress
         self.shared = shared  # workers hold the corpus: send references, not frames
 
     def __call__(self, params: _Params, items: list[tuple], mode: str, desc: str) -> _Stats:
         payload = params.payload()
-        if self.executor is None or len(items) < 2:
-            chunks = [items]
-        else:
-            # Balance by frames: items sorted by length are dealt round-robin.
-            order = sorted(range(len(items)), key=lambda i: -items[i][1].shape[0])
-            n = min(self.n_chunks, len(items))
-            chunks = [[items[i] for i in order[c::n]] for c in range(n)]
-        bar = None
-        if self.progress:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=len(items), desc=desc, leave=False, unit="utt")
+        # Balance by frames: items sorted by length are dealt round-robin.
+        order = sorted(range(len(items)), key=lambda i: -items[i][1].shape[0])
+        n = max(1, min(N_CHUNKS, len(items)))
+        chunks = [[items[i] for i in order[c::n]] for c in range(n)]
         P, n_arcs = params.arc_p.shape
         total = _Stats.zeros(P, params.n_audio, params.n_visual, params.means_a.shape[-1],
                              params.means_v.shape[-1], n_arcs)
-        try:
-            if self.executor is None or len(chunks) == 1:
-                for ch in chunks:
-                    total.add(estep_chunk(payload, ch, mode))
-                    if bar is not None:
-                        bar.update(len(ch))
-            else:
-                if self.shared:
-                    work = [[(it[0], *it[4], it[3]) for it in ch] for ch in chunks]
-                    fn = _estep_shared
-                else:
-                    work = [[it[:4] for it in ch] for ch in chunks]
-                    fn = estep_chunk
-                futures = [(self.executor.submit(fn, payload, w, mode), len(w)) for w in work]
-                for fut, n in futures:
-                    total.add(fut.result())
-                    if bar is not None:
-                        bar.update(n)
-        finally:
-            if bar is not None:
-                bar.close()
+        if self.pool.kind == "serial":
+            work, fn = chunks, estep_chunk
+        elif self.shared:
+            work = [[(it[0], *it[4], it[3]) for it in ch] for ch in chunks]
+            fn = _estep_shared
+        else:
+            work = [[it[:4] for it in ch] for ch in chunks]
+            fn = estep_chunk
+        for st in self.pool.map(fn, [(payload, w, mode) for w in work], desc=desc,
+                                progress=self.progress, unit="chunk"):
+            total.add(st)
         return total
 
 
@@ -734,8 +717,9 @@ def fit_dbn(
         absent from the segments are backed off to global statistics.
     n_jobs : int
         Worker processes for the E-step (1: in this process).
-    executor : object, optional
-        Anything with ``submit(fn, *args)`` returning futures with ``result()`` (e.g. a
+    executor : Pool or object, optional
+        A :class:`talkface.parallel.Pool` (e.g. ``open_pool(scheduler="tcp://...")``) or
+        anything with ``submit(fn, *args)`` returning futures with ``result()`` (e.g. a
         ``dask.distributed.Client``); overrides ``n_jobs``.
     progress : bool
         Show a tqdm progress bar per E-step.
@@ -796,21 +780,13 @@ def fit_dbn(
                        f"only {n} training token(s) (< {config.min_tokens})")
 
     global _FORK_CORPUS
-    own_executor = None
-    shared = False
     if executor is None and n_jobs > 1:
-        if "fork" in mp.get_all_start_methods():
-            # Workers are forked on first use and inherit the corpus: tasks then carry index
-            # references instead of pickled frames (the frames dominated the task cost).
-            _FORK_CORPUS = (A, V)
-            shared = True
-            own_executor = ProcessPoolExecutor(max_workers=n_jobs,
-                                               mp_context=mp.get_context("fork"))
-        else:  # pragma: no cover - platforms without fork
-            own_executor = ProcessPoolExecutor(max_workers=n_jobs)
-        executor = own_executor
-    runner = _Runner(executor, n_chunks=4 * n_jobs if own_executor else 8, progress=progress,
-                     shared=shared)
+        # Forked workers inherit the corpus: tasks then carry index references instead of
+        # pickled frames (the frames dominated the task cost).
+        _FORK_CORPUS = (A, V)
+    stack = contextlib.ExitStack()
+    pool = stack.enter_context(as_pool(executor, n_jobs))
+    runner = _Runner(pool, progress=progress, shared=executor is None and pool.shares_memory)
     history: dict[str, list[float]] = {}
     init = (gmean_a, gvar_a, gmean_v, gvar_v)
 
@@ -820,8 +796,7 @@ def fit_dbn(
     try:
         model = KIND_STRATEGIES[config.kind].fit(run, ctx, len(phones))
     finally:
-        if own_executor is not None:
-            own_executor.shutdown()
+        stack.close()
         _FORK_CORPUS = None
     model.meta = {"backoff": records, "tokens": tokens, "history": history,
                   "n_utterances": len(A), "n_frames": int(Xa.shape[0])}

@@ -24,7 +24,6 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ import numpy as np
 from talkface.errors import DataError, ParameterError
 from talkface.evaluation.lips import lip_curves
 from talkface.io import atomic_output
+from talkface.parallel import open_pool, progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -210,14 +210,6 @@ def _lip_tracks(markers: np.ndarray, labels: Sequence[str], roles: dict) -> list
     return None if curves is None else [np.round(c, 3).tolist() for c in curves]
 
 
-def _executor(n_jobs: int, scheduler: str | None):
-    if scheduler:
-        from dask.distributed import Client
-
-        return Client(scheduler)
-    return ProcessPoolExecutor(max_workers=n_jobs)
-
-
 def finished_tasks(out_dir: str | Path) -> dict[str, dict[str, Any]]:
     """The task results a run (also an interrupted one) has written to ``out_dir/tasks``:
     task key -> result, in key order.
@@ -280,9 +272,13 @@ def experiment_report(corpus_root: str | Path, out_dir: str | Path, cfg: Experim
 def run_experiment(corpus_root: str | Path, out_dir: str | Path, cfg: ExperimentConfig, *,
                    n_jobs: int = 1, scheduler: str | None = None, cache_dir: str | None = None,
                    progress: bool = False, limit: int | None = None) -> list[dict[str, Any]]:
-    """Run (or resume) every task; returns the task results in plan order."""
-    from tqdm import tqdm
+    """Run (or resume) every task; returns the task results in plan order.
 
+    Tasks run on ``n_jobs`` local processes, or on the Dask cluster at ``scheduler`` (whose
+    workers must see ``corpus_root`` and ``cache_dir`` at the same paths); each finished task
+    is written to ``tasks/<key>.json`` as soon as its result arrives.  A task's result does not
+    depend on where it ran.
+    """
     from talkface.corpus import load_corpus
     from talkface.features.pipeline import corpus_features
 
@@ -290,45 +286,27 @@ def run_experiment(corpus_root: str | Path, out_dir: str | Path, cfg: Experiment
     out = Path(out_dir)
     (out / "tasks").mkdir(parents=True, exist_ok=True)
     wanted = [u.id for u in corpus.utterances][:limit]
-    feats, failures, _ = corpus_features(corpus, ids=wanted, n_jobs=n_jobs, cache_dir=cache_dir,
-                                         progress=progress)
-    for msg in failures.values():
-        log.warning("%s", msg)
-    ids = [u.id for u in corpus.utterances if u.id in feats]
-    tasks = plan_tasks(ids, cfg)
-    finished = finished_tasks(out)
-    done: dict[str, dict] = {t.key: finished[t.key] for t in tasks if t.key in finished}
-    todo = [t for t in tasks if t.key not in done]
-    bar = tqdm(total=len(tasks), initial=len(done), desc="experiment", unit="task",
-               disable=not progress)
-    root = str(corpus.root)
-    if todo:
-        if n_jobs == 1 and not scheduler:
-            for t in todo:
-                _finish(out, done, run_task(t, feats, root, cfg, cache_dir))
-                bar.update(1)
-        else:
-            ex = _executor(n_jobs, scheduler)
-            try:
-                # workers load the cached features themselves (cheaper than shipping them)
-                futs = [ex.submit(run_task, t, None, root, cfg, cache_dir) for t in todo]
-                iterator = (as_completed(futs) if not scheduler else _dask_completed(futs))
-                for fut in iterator:
-                    _finish(out, done, fut.result())
-                    bar.update(1)
-            finally:
-                if scheduler:
-                    ex.close()
-                else:
-                    ex.shutdown()
-    bar.close()
+    with open_pool(n_jobs, scheduler) as pool:
+        feats, failures, _ = corpus_features(corpus, ids=wanted, pool=pool, cache_dir=cache_dir,
+                                             progress=progress)
+        for msg in failures.values():
+            log.warning("%s", msg)
+        ids = [u.id for u in corpus.utterances if u.id in feats]
+        tasks = plan_tasks(ids, cfg)
+        finished = finished_tasks(out)
+        done: dict[str, dict] = {t.key: finished[t.key] for t in tasks if t.key in finished}
+        todo = [t for t in tasks if t.key not in done]
+        bar = progress_bar(len(tasks), "experiment", enabled=progress, initial=len(done))
+        root = str(corpus.root)
+        # in this process the features are at hand; workers load them from the cache
+        # (cheaper than shipping them)
+        local = feats if pool.kind == "serial" else None
+        for _, res in pool.imap_unordered(run_task,
+                                          [(t, local, root, cfg, cache_dir) for t in todo]):
+            _finish(out, done, res)
+            bar.update(1)
+        bar.close()
     return [done[t.key] for t in tasks]
-
-
-def _dask_completed(futs):
-    from dask.distributed import as_completed as dask_as_completed
-
-    return dask_as_completed(futs)
 
 
 def _finish(out: Path, done: dict, res: dict) -> None:

@@ -16,12 +16,12 @@ default_cache_dir
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -34,6 +34,7 @@ from talkface.errors import DataError
 from talkface.features.acoustic import AcousticConfig, acoustic_features
 from talkface.features.optical import OpticalConfig, clean_markers, displacements
 from talkface.io import load_artifact, save_artifact
+from talkface.parallel import Pool, open_pool, progress_bar
 from talkface.signal import FRAME_RATE
 
 log = logging.getLogger(__name__)
@@ -225,11 +226,16 @@ def corpus_features(
     *,
     ids: Sequence[str] | None = None,
     n_jobs: int = 1,
+    pool: Pool | None = None,
     cache_dir: str | Path | None = None,
     use_cache: bool = True,
     progress: bool = False,
 ) -> tuple[dict[str, UtteranceFeatures], dict[str, str], int]:
     """Features of the corpus's utterances, from the cache where it holds them.
+
+    The utterances missing from the cache are computed on ``pool`` (a
+    :class:`talkface.parallel.Pool`, e.g. a Dask cluster whose workers see the same paths),
+    else on ``n_jobs`` local processes; the workers write the cache files.
 
     Returns
     -------
@@ -239,8 +245,6 @@ def corpus_features(
     n_cached : int
         How many came from the cache.
     """
-    from tqdm import tqdm
-
     roles = _roles_for(corpus)
     neutral = corpus.neutral()
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
@@ -263,16 +267,11 @@ def corpus_features(
             todo.append((u, neutral, roles, config, path, key))
     n_cached = len(out)
     failures: dict[str, str] = {}
-    bar = tqdm(total=len(utts), initial=n_cached, desc="features", unit="utt",
-               disable=not progress)
-    if n_jobs > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(min(n_jobs, len(todo))) as ex:
-            for uid, res in ex.map(_job, todo, chunksize=4):
-                _collect(uid, res, out, failures)
-                bar.update(1)
-    else:
-        for job in todo:
-            uid, res = _job(job)
+    bar = progress_bar(len(utts), "features", enabled=progress, initial=n_cached, unit="utt")
+    with contextlib.ExitStack() as stack:
+        if pool is None:
+            pool = stack.enter_context(open_pool(min(n_jobs, len(todo)) if len(todo) > 1 else 1))
+        for _, (uid, res) in pool.imap_unordered(_job, [(job,) for job in todo]):
             _collect(uid, res, out, failures)
             bar.update(1)
     bar.close()
