@@ -9,7 +9,11 @@ Reference, measured in the same run on the same utterances and the same number o
 the same pipeline with the acoustic features computed by plain library calls frame by frame
 (``acoustic_features_reference``: numpy autocorrelation, pysptk's levdur, lpc2lsp and lpc2c per
 frame); the optical part is the same code in both, so the ratio is the acoustic speed-up
-diluted by the shared work.
+diluted by the shared work.  Both sides run with one BLAS thread per process.
+
+Second line pair: the acoustic features alone (decoded audio in memory, one process), the
+batched path (framing, autocorrelation, Levinson-Durbin and the LSP root search over all
+frames of an utterance at once) against the same frame-by-frame reference.
 
 Run: ``.venv/bin/python bench/features.py [CORPUS] [--jobs 2] [--limit N]``.
 """
@@ -20,14 +24,19 @@ import argparse
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _reference_one(args):
-    utt, neutral, roles, config = args
+    from talkface.parallel import one_blas_thread
+
+    with one_blas_thread():  # as the talkface side
+        return _reference_features(*args)
+
+
+def _reference_features(utt, neutral, roles, config):
     from talkface.audio import load_audio
     from talkface.features.acoustic import acoustic_features_reference
     from talkface.features.optical import clean_markers, displacements
@@ -51,6 +60,8 @@ def main(argv=None) -> int:
     ap.add_argument("corpus", nargs="?", default=str(REPO / "data" / "vtl-de"))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--limit", type=int, default=None, help="only the first N utterances")
+    ap.add_argument("--acoustic", type=int, default=40,
+                    help="utterances for the acoustic-only comparison")
     args = ap.parse_args(argv)
 
     from talkface.corpus import load_corpus
@@ -71,10 +82,13 @@ def main(argv=None) -> int:
         return 1
     roles, neutral, cfg = _roles_for(corpus), corpus.neutral(), FeatureConfig()
     utts = [u for u in corpus.utterances if u.id in set(ids)]
+    from talkface.parallel import open_pool
+
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(args.jobs) as ex:
-        n = list(ex.map(_reference_one, [(u, neutral, roles, cfg) for u in utts], chunksize=4))
+    with open_pool(args.jobs) as pool:
+        n = pool.map(_reference_one, [((u, neutral, roles, cfg),) for u in utts])
     t_ref = time.perf_counter() - t0
+    t_ac, t_ac_ref, n_ac = _acoustic_only(utts[: args.acoustic])
     failed = sum(1 for k in n if k < 0)
     frames = sum(f.n_frames for f in feats.values())
     print(f"{len(feats)} utterances, {frames} frames ({frames / 120:.0f} s of speech), "
@@ -84,7 +98,31 @@ def main(argv=None) -> int:
           f"{failed} of {len(utts)} utterances (they count with the time spent until it did)")
     print(f"features seconds for the built-in corpus: {t_fast:.1f}")
     print(f"features speedup vs reference: {t_ref / t_fast:.1f}x")
+    print(f"acoustic features alone, {n_ac} utterances, one process: batched {t_ac:.2f} s, "
+          f"frame-by-frame reference {t_ac_ref:.2f} s")
+    print(f"acoustic features speedup vs reference: {t_ac_ref / t_ac:.1f}x")
     return 0
+
+
+def _acoustic_only(utts) -> tuple[float, float, int]:
+    """Seconds of the batched and the frame-by-frame acoustic features on decoded audio."""
+    from talkface.audio import load_audio
+    from talkface.features.acoustic import acoustic_features, acoustic_features_reference
+
+    signals = [load_audio(u.audio) for u in utts]
+    t0 = time.perf_counter()
+    for y, sr in signals:
+        acoustic_features(y, sr)
+    t_fast = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    n = 0
+    for y, sr in signals:
+        try:
+            acoustic_features_reference(y, sr)
+            n += 1
+        except RuntimeError:  # pysptk's lpc2lsp gave up on a frame; timed until it did
+            pass
+    return t_fast, time.perf_counter() - t0, len(signals)
 
 
 if __name__ == "__main__":

@@ -236,3 +236,60 @@ def scipy_row_optimum(codes, counts, floor=0.0):
         if best is None or res.fun < best.fun:
             best = res
     return best.fun, arcs(best.x)
+
+
+def acoustic_features_exact(y: np.ndarray, sr: int, config) -> dict[str, np.ndarray]:
+    """LPCC and LSP frame by frame from first principles (an oracle for the batched path).
+
+    Per frame, independently of talkface's framing code: the centre floor(k sr / rate + 1/2) in
+    integers, pre-emphasis and the symmetric window by hand, ``numpy.correlate``, scipy's
+    Toeplitz solver for the LPC refined with an extended-precision residual, the LSFs as the
+    angles of ``numpy.roots`` of P(z)/(1 + z^-1) and Q(z)/(1 - z^-1) polished by two Newton
+    steps, and the cepstral recursion in plain
+    Python.  (T, 17) [K, w_1..w_16] and (T, 15) c_1..c_15 for the default order 16.
+    """
+    import scipy.linalg
+    import scipy.signal
+
+    order, n_ceps = config.lpc_order, config.n_lpcc
+    length = 2 * int(round(config.window_s * sr / 2.0)) + 1
+    half = length // 2
+    window = scipy.signal.get_window(config.window, length, fftbins=False)
+    emph = np.array(y, dtype=np.float64)
+    emph[1:] = emph[1:] - config.preemphasis * np.asarray(y, dtype=np.float64)[:-1]
+    n_frames = len(y) * int(config.frame_rate) // sr + 1
+    floor = config.noise_floor**2 * float(np.sum(window**2))
+    lsp, lpcc = np.zeros((n_frames, order + 1)), np.zeros((n_frames, n_ceps))
+    for t in range(n_frames):
+        centre = (2 * t * sr + int(config.frame_rate)) // (2 * int(config.frame_rate))
+        x = np.zeros(length)
+        lo, hi = max(0, centre - half), min(len(y), centre + half + 1)
+        x[lo - (centre - half): hi - (centre - half)] = emph[lo:hi]
+        x *= window
+        r = np.correlate(x, x, mode="full")[length - 1: length + order].copy()
+        r[0] = r[0] * (1.0 + config.white_noise_correction) + floor
+        sol = scipy.linalg.solve_toeplitz(r[:-1], -r[1:])
+        # two steps of iterative refinement with the residual in extended precision, so the
+        # oracle's own error stays far below the tolerance even for sharp resonances
+        big = scipy.linalg.toeplitz(r[:-1]).astype(np.longdouble)
+        for _ in range(2):
+            res = (big @ sol.astype(np.longdouble) + r[1:].astype(np.longdouble))
+            sol = sol - scipy.linalg.solve_toeplitz(r[:-1], res.astype(np.float64))
+        a = np.concatenate([[1.0], sol])
+        lsp[t, 0] = np.sqrt(r @ a)
+        ext = np.concatenate([a, [0.0]])
+        angles = []
+        for poly, trivial in ((ext + ext[::-1], [1.0, 1.0]), (ext - ext[::-1], [1.0, -1.0])):
+            core = np.polydiv(poly, trivial)[0]
+            z = np.roots(core)
+            for _ in range(2):
+                z = z - np.polyval(core, z) / np.polyval(np.polyder(core), z)
+            angles += [w for w in np.angle(z) if w > 0]
+        lsp[t, 1:] = np.sort(angles)
+        c = [0.0] * (n_ceps + 1)
+        for n in range(1, n_ceps + 1):
+            an = a[n] if n <= order else 0.0
+            c[n] = -an - sum(k * c[k] * (a[n - k] if n - k <= order else 0.0)
+                             for k in range(1, n)) / n
+        lpcc[t] = c[1:]
+    return {"lsp": lsp, "lpcc": lpcc}

@@ -28,7 +28,7 @@ lines from concurrent workers do not mix); the cluster test counts recomputation
 
 Public API
 ----------
-Pool, open_pool, as_pool, progress_bar, JOURNAL_ENV
+Pool, open_pool, as_pool, progress_bar, one_blas_thread, JOURNAL_ENV
 """
 
 from __future__ import annotations
@@ -47,6 +47,21 @@ from talkface.errors import ParameterError
 JOURNAL_ENV = "TALKFACE_TASK_JOURNAL"
 
 _CALLS = itertools.count()
+
+
+def one_blas_thread() -> contextlib.AbstractContextManager[Any]:
+    """Limit BLAS to one thread in this block (threadpoolctl; a no-op without it).
+
+    talkface's matrix products are small (an utterance by a few dozen states or coordinates):
+    a multithreaded BLAS spends far longer synchronising its threads than computing (measured
+    on a loaded 2-core machine: 250 us instead of 4 us per E-step product; marker cleaning 6x
+    slower), and pool workers that each start a BLAS thread per core oversubscribe the cores.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - optional
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def progress_bar(total: int, desc: str, *, enabled: bool, initial: int = 0, unit: str = "task",

@@ -14,6 +14,8 @@ lowpass      (T, ...) -> (T, ...) zero-phase Butterworth low-pass along time
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import scipy.signal
 
@@ -61,7 +63,15 @@ def lowpass(
     x = np.asarray(x, dtype=np.float64)
     if x.shape[0] < 2:
         return x.copy()
-    sos = scipy.signal.butter(order, cutoff_hz, fs=frame_rate, output="sos")
+    sos = _butter_sos(int(order), float(cutoff_hz), float(frame_rate)).copy()
     padlen = min(max(3 * (2 * len(sos) + 1), int(np.ceil(3 * frame_rate / cutoff_hz))),
                  x.shape[0] - 1)
     return scipy.signal.sosfiltfilt(sos, x, axis=0, padlen=padlen)
+
+
+@functools.lru_cache(maxsize=64)
+def _butter_sos(order: int, cutoff_hz: float, frame_rate: float) -> np.ndarray:
+    # designing the filter costs more than running it on an utterance; a few designs recur
+    sos = scipy.signal.butter(order, cutoff_hz, fs=frame_rate, output="sos")
+    sos.flags.writeable = False  # shared between calls; callers get a copy (scipy writes)
+    return sos

@@ -83,7 +83,7 @@ def test_dask_gives_the_local_numbers_and_resumes(tmp_path):
     local = ex.run_experiment(c, tmp_path / "local", TINY, n_jobs=1,
                               cache_dir=str(tmp_path / "cache"))
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:
+                                  dashboard_address=":0", scheduler_port=0) as cluster:
         remote = ex.run_experiment(c, tmp_path / "dask", TINY, scheduler=cluster.scheduler_address,
                                    cache_dir=str(tmp_path / "cache"))
     assert [r["key"] for r in local] == [r["key"] for r in remote]

@@ -279,6 +279,49 @@ def test_fast_path_matches_the_frame_by_frame_reference(fixtures_dir):
     np.testing.assert_allclose(fast["log_energy"], ref["log_energy"], rtol=1e-12)
 
 
+def _speech(which: str, fixtures_dir) -> tuple[np.ndarray, int]:
+    if which == "builtin":  # synthetic talker, 44.1 kHz
+        from corpus_helpers import builtin_or_skip
+
+        y, sr = sf.read(builtin_or_skip() / "utt0007.flac")
+    elif which == "arctic-noisy":  # real talker, 16 kHz, white noise at 10 dB SNR
+        y, sr = sf.read(fixtures_dir / "arctic" / "arctic_a0007.wav")
+        noise = np.random.default_rng(7).normal(size=len(y))
+        y = y + noise * np.sqrt(np.mean(y**2) / 10.0)
+    else:  # real talker, resampled to 8 kHz
+        y, sr = sf.read(fixtures_dir / "arctic" / "arctic_a0009.wav")
+        y, sr = scipy.signal.resample_poly(y, 1, 2), sr // 2
+    return y, sr
+
+
+@pytest.mark.parametrize("which", ["builtin", "arctic-noisy", "arctic-8k"])
+def test_batched_path_matches_an_exact_frame_by_frame_oracle(which, fixtures_dir):
+    """Framing, autocorrelation, Levinson, LSP roots and cepstra over all frames at once give
+    the numbers of a first-principles frame-by-frame computation to 1e-10."""
+    from oracles import acoustic_features_exact
+
+    from talkface.features.acoustic import _prepare, autocorrelation, regularise_autocorrelation
+
+    y, sr = _speech(which, fixtures_dir)
+    cfg = AcousticConfig()
+    fast, exact = acoustic_features(y, sr, config=cfg), acoustic_features_exact(y, sr, cfg)
+    assert fast["lsp"].shape == exact["lsp"].shape
+    # Two correct float64 computations of one frame differ by up to about cond(R) * eps (the
+    # rounding of the autocorrelation alone moves the LPC that much): 1e-10 holds wherever
+    # cond(R) <= 1e6 (every frame of the real speech; most of the synthetic voice, whose
+    # sharpest frames reach 1.2e7), and cond(R) * eps elsewhere.
+    _, frames, window, _ = _prepare(y, sr, None, cfg)
+    r = regularise_autocorrelation(autocorrelation(frames, cfg.lpc_order), window, cfg)
+    cond = np.array([np.linalg.cond(scipy.linalg.toeplitz(row[:-1])) for row in r])
+    tol = np.maximum(1e-10, cond * np.finfo(float).eps)[:, None]
+    if which != "builtin":
+        assert np.all(cond <= 1e6)
+    assert np.mean(cond <= 1e6) > 0.8
+    assert np.all(np.abs(fast["lsp"][:, :1] / exact["lsp"][:, :1] - 1) <= tol)
+    assert np.all(np.abs(fast["lsp"][:, 1:] - exact["lsp"][:, 1:]) <= tol)
+    assert np.all(np.abs(fast["lpcc"] - exact["lpcc"]) <= tol)
+
+
 def test_analysis_rate_resamples_but_keeps_the_frame_times(fixtures_dir):
     y, sr = sf.read(fixtures_dir / "arctic" / "arctic_a0009.wav")
     import soxr

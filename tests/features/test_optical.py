@@ -390,3 +390,38 @@ def test_sample_corpus_matches_the_clean_truth():
     d, g = np.concatenate(dist), np.concatenate(gaps)
     assert np.sqrt(np.mean(d[~g] ** 2)) < 0.2  # the issue's acceptance
     assert np.sqrt(np.mean(d[g] ** 2)) < 1.0
+
+
+def test_gap_rank_choice_equals_one_least_squares_fit_per_rank(rng):
+    """The closed-form cross-validated rank (orthogonal scores) against lstsq rank by rank."""
+    from talkface.features.optical import gaps
+
+    def by_lstsq(x, y, max_rank, n_folds=5):
+        n = len(x)
+        top = max(1, min(max_rank, x.shape[1], (n * (n_folds - 1)) // n_folds - 2))
+        err = np.zeros(top)
+        for fold in np.array_split(np.arange(n), n_folds):
+            train = np.ones(n, dtype=bool)
+            train[fold] = False
+            mu = x[train].mean(axis=0)
+            vt = gaps._principal_axes(x[train] - mu)
+            ztr, zte = (x[train] - mu) @ vt[:top].T, (x[fold] - mu) @ vt[:top].T
+            for k in range(1, top + 1):
+                a = np.hstack([ztr[:, :k], np.ones((len(ztr), 1))])
+                coef = np.linalg.lstsq(a, y[train], rcond=None)[0]
+                pred = np.hstack([zte[:, :k], np.ones((len(zte), 1))]) @ coef
+                err[k - 1] += float(np.sum((pred - y[fold]) ** 2))
+        return int(np.argmin(err) + 1)
+
+    chosen = []
+    for trial in range(60):
+        n, d = int(rng.integers(12, 300)), int(rng.integers(3, 45))
+        latent = rng.normal(size=(n, 4))
+        x = latent @ rng.normal(size=(4, d)) + rng.normal(size=(n, d)) * rng.uniform(0.01, 1.0)
+        if trial % 10 == 0:
+            x[:, 0] = 3.0  # a coordinate without variance
+        y = 2.0 * latent[:, :3] + 0.1 * rng.normal(size=(n, 3))
+        k = gaps._choose_rank(x, y, 30)
+        assert k == by_lstsq(x, y, 30)
+        chosen.append(k)
+    assert len(set(chosen)) > 3  # the ranks really vary

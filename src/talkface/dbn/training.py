@@ -64,7 +64,7 @@ from talkface.dbn.models import (
 )
 from talkface.dbn.topology import Topology, build_sentence
 from talkface.errors import DataError, ParameterError
-from talkface.parallel import Pool, as_pool
+from talkface.parallel import Pool, as_pool, one_blas_thread
 
 log = logging.getLogger(__name__)
 
@@ -176,21 +176,6 @@ def _hard_counts(sen, sa, path: np.ndarray, n_flat: int):
     return counts, occ_a, occ_v
 
 
-def _one_blas_thread():
-    """Limit BLAS to one thread while the E-step runs.
-
-    Its matrix products are tiny (one utterance or segment by a few dozen chain states): a
-    multithreaded BLAS spends far longer synchronising its threads than computing (measured
-    here: 250 us instead of 4 us per product on a loaded 2-core machine, training 3x slower),
-    and worker processes would oversubscribe the cores.  Uses threadpoolctl when installed.
-    """
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - optional
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
-
-
 # The training corpus, set while a fit_dbn owns a fork-started worker pool: workers inherit
 # it, so E-step tasks carry (utterance, start, end) references instead of pickled frames.
 _FORK_CORPUS: tuple[list[np.ndarray], list[np.ndarray]] | None = None
@@ -212,7 +197,7 @@ def estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> _
     ``mode`` is ``"bw"`` (Baum-Welch), ``"viterbi"`` (hard alignment) or ``"uniform"`` (HInit's
     first pass: one-phone items split uniformly).  Top-level so that worker processes can run it.
     """
-    with _one_blas_thread():
+    with one_blas_thread():
         return _estep_chunk(payload, items, mode)
 
 

@@ -33,7 +33,7 @@ import numpy as np
 from talkface.errors import DataError, ParameterError
 from talkface.evaluation.lips import lip_curves
 from talkface.io import atomic_output
-from talkface.parallel import open_pool, progress_bar
+from talkface.parallel import one_blas_thread, open_pool, progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +148,19 @@ def _state_paths(dec, phones: Sequence[str]) -> list[list[tuple[int, int]]]:
 
 def run_task(task: Task, features_by_id: dict[str, Any] | None, corpus_root: str,
              cfg: ExperimentConfig, cache_dir: str | None = None) -> dict[str, Any]:
-    """Train on the task's training utterances, synthesise its test utterances, score them."""
+    """Train on the task's training utterances, synthesise its test utterances, score them.
+
+    Runs with one BLAS thread wherever it runs: a multithreaded BLAS sums products in an order
+    that depends on its thread count, and EM carries such last-bit differences into the
+    scores, so the task would give other numbers on a machine (or Dask worker) with another
+    thread count; tasks run side by side in processes anyway.
+    """
+    with one_blas_thread():
+        return _run_task(task, features_by_id, corpus_root, cfg, cache_dir)
+
+
+def _run_task(task: Task, features_by_id: dict[str, Any] | None, corpus_root: str,
+              cfg: ExperimentConfig, cache_dir: str | None) -> dict[str, Any]:
     from talkface.corpus import load_corpus
     from talkface.dbn import DBNConfig
     from talkface.evaluation.metrics import utterance_metrics

@@ -360,7 +360,9 @@ def _refine_root(d: np.ndarray, lo: float, hi: float, f_lo: float,
     c = lo
     for _ in range(100):
         c_new = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
-        if abs(c_new - c) <= 1e-16 or abs(hi - lo) <= 1e-16:
+        # converged: the step or the bracket is down to a few ulps of x (an absolute 1e-16
+        # is below one ulp near |x| = 1, where the iteration would then run its 100 steps)
+        if abs(c_new - c) <= 1e-16 or abs(hi - lo) <= 4.0 * np.finfo(np.float64).eps * abs(c_new):
             return c_new
         c = c_new
         f_c = _cheb_eval_x(d, c)
@@ -530,11 +532,21 @@ def lpc2lpcc(lpc: np.ndarray, n_ceps: int) -> np.ndarray:
     order = lpc.shape[1] - 1
     a = np.zeros((lpc.shape[0], max(order, n_ceps) + 1))
     a[:, 1 : order + 1] = lpc[:, 1:]
-    c = np.zeros((lpc.shape[0], n_ceps + 1))
-    for n in range(1, n_ceps + 1):
-        k = np.arange(1, n)
-        c[:, n] = -a[:, n] - (c[:, 1:n] * k * a[:, n - k]).sum(axis=1) / n
+    c = _lpcc_kernel(a, int(n_ceps))
     return c[0, 1:] if one else c[:, 1:]
+
+
+@numba.njit(cache=True, nogil=True)
+def _lpcc_kernel(a: np.ndarray, n_ceps: int) -> np.ndarray:  # pragma: no cover
+    # c_n = -a_n - (1/n) sum_{k=1}^{n-1} k c_k a_{n-k}, every frame in one pass
+    c = np.zeros((a.shape[0], n_ceps + 1))
+    for t in range(a.shape[0]):
+        for n in range(1, n_ceps + 1):
+            acc = 0.0
+            for k in range(1, n):
+                acc += c[t, k] * k * a[t, n - k]
+            c[t, n] = -a[t, n] - acc / n
+    return c
 
 
 def delta(x: np.ndarray, width: int = 2) -> np.ndarray:
@@ -586,8 +598,25 @@ def _prepare(
     length = window_length(sr, config.window_s)
     window = _analysis_window(config.window, length)
     raw = frame_signal(y, centres, length) if config.log_energy else np.zeros((0, length))
-    emphasised = frame_signal(_preemphasise(y, config.preemphasis), centres, length)
-    return raw, emphasised * window, window, centres
+    emphasised = _emphasised_frames(y, centres, length, float(config.preemphasis), window)
+    return raw, emphasised, window, centres
+
+
+@numba.njit(cache=True, nogil=True)
+def _emphasised_frames(y: np.ndarray, centres: np.ndarray, length: int, alpha: float,
+                       window: np.ndarray) -> np.ndarray:  # pragma: no cover
+    # frame_signal(_preemphasise(y, alpha), centres, length) * window in one pass over the
+    # output, without the padded copies of the signal (the same operations, the same bits)
+    n = y.shape[0]
+    half = length // 2
+    out = np.zeros((centres.shape[0], length))
+    for t in range(centres.shape[0]):
+        start = centres[t] - half
+        for i in range(max(0, -start), min(length, n - start)):
+            k = start + i
+            v = y[k] - alpha * y[k - 1] if k > 0 else y[0]
+            out[t, i] = v * window[i]
+    return out
 
 
 def _assemble(

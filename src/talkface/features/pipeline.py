@@ -34,7 +34,7 @@ from talkface.errors import DataError
 from talkface.features.acoustic import AcousticConfig, acoustic_features
 from talkface.features.optical import OpticalConfig, clean_markers, displacements
 from talkface.io import load_artifact, save_artifact
-from talkface.parallel import Pool, open_pool, progress_bar
+from talkface.parallel import Pool, one_blas_thread, open_pool, progress_bar
 from talkface.signal import FRAME_RATE
 
 log = logging.getLogger(__name__)
@@ -209,7 +209,8 @@ def _load(path: Path, key: str) -> UtteranceFeatures | None:
 def _job(args) -> tuple[str, UtteranceFeatures | str]:
     utt, neutral, roles, config, path, key = args
     try:
-        f = utterance_features(utt, neutral, roles, config)
+        with one_blas_thread():  # small products; threads would only contend (see parallel)
+            f = utterance_features(utt, neutral, roles, config)
     except DataError as exc:
         return utt.id, str(exc)
     if path is not None:

@@ -74,7 +74,14 @@ def _pcr_predict(fit: tuple[np.ndarray, np.ndarray, np.ndarray], x: np.ndarray) 
 
 
 def _choose_rank(x: np.ndarray, y: np.ndarray, max_rank: int, n_folds: int = 5) -> int:
-    """Rank with the least error predicting contiguous held-out blocks (gaps are contiguous)."""
+    """Rank with the least error predicting contiguous held-out blocks (gaps are contiguous).
+
+    The training scores z_j of the principal axes are centred and mutually orthogonal, so the
+    least-squares fit of y on [z_1 .. z_k, 1] is, for every k at once, the intercept mean(y)
+    and the coefficients b_j = (z_j . y) / (z_j . z_j): the rank-k prediction is a cumulative
+    sum over j (the fits of one ``lstsq`` per rank, at the cost of one product).  A direction
+    without variance gets b_j = 0, as ``lstsq`` gives it.
+    """
     n = len(x)
     top = max(1, min(max_rank, x.shape[1], (n * (n_folds - 1)) // n_folds - 2))
     err = np.zeros(top)
@@ -84,11 +91,12 @@ def _choose_rank(x: np.ndarray, y: np.ndarray, max_rank: int, n_folds: int = 5) 
         mu = x[train].mean(axis=0)
         vt = _principal_axes(x[train] - mu)
         ztr, zte = (x[train] - mu) @ vt[:top].T, (x[fold] - mu) @ vt[:top].T
-        for k in range(1, top + 1):
-            a = np.hstack([ztr[:, :k], np.ones((len(ztr), 1))])
-            coef = np.linalg.lstsq(a, y[train], rcond=None)[0]
-            pred = np.hstack([zte[:, :k], np.ones((len(zte), 1))]) @ coef
-            err[k - 1] += float(np.sum((pred - y[fold]) ** 2))
+        ybar = y[train].mean(axis=0)
+        norm = np.einsum("ij,ij->j", ztr, ztr)
+        tiny = (np.finfo(float).eps * max(len(ztr), top + 1)) ** 2 * max(norm.max(), len(ztr))
+        coef = ztr.T @ (y[train] - ybar) / np.where(norm > tiny, norm, np.inf)[:, None]
+        pred = ybar + np.cumsum(zte[:, :, None] * coef[None], axis=1)  # (n_fold, top, 3)
+        err += np.sum((pred - y[fold][:, None, :]) ** 2, axis=(0, 2))
     return int(np.argmin(err) + 1)
 
 
