@@ -8,7 +8,9 @@
   full (S, S) joint transition matrix (what one writes without exploiting the band and the
   tied emissions); both must give the same path.
   Printed as a real-time factor: seconds of computation per second of speech (lower = faster).
-* **deformation and rendering**: from ``bench/synthesis_face.py`` (same workload and peers).
+* **deformation and rendering**: from ``bench/synthesis_face.py`` (same workload and peers);
+  the headline deformation rate is the whole face model (``deform_face``) per second of one
+  core's CPU time, against the same function called frame by frame.
 * **blendshape solve** (one core): the 20 markers of that workload -> the 52 ARKit weights
   (``talkface.synthesis.blendshapes.solve_weights``, defaults), frames per second; the peer is
   ``scipy.optimize.lsq_linear`` (BVLS) frame by frame on the plain bounded problem (no
@@ -38,6 +40,29 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 REPO = Path(__file__).resolve().parents[1]
 SECONDS = 3.0
+
+
+def _deformation_cpu(mesh, rig, k0, k, repeats=5):
+    """Frames per CPU-second of deform_face on the whole workload and, the peer, called one
+    frame at a time (the same code without batching), best of ``repeats``.  CPU time of this
+    single-threaded process, so that other jobs on a shared machine do not count."""
+    from talkface.synthesis.mesh import deform_face, skin_distances
+
+    dist = skin_distances(mesh, rig)
+
+    def cpu(fn):
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.process_time()
+            fn()
+            best = min(best, time.process_time() - t0)
+        return best
+
+    batched = cpu(lambda: deform_face(mesh, rig, k0, k, distances=dist))
+    n = min(60, len(k))
+    single = cpu(lambda: [deform_face(mesh, rig, k0, k[t:t + 1], distances=dist)
+                          for t in range(n)])
+    return len(k) / batched, n / single
 
 
 def load_workload():
@@ -180,13 +205,19 @@ def main() -> int:
         k0, k, source = face.workload(mesh, rig)
         rates, traj = face.bench_deformation(mesh, rig, k0, k)
         bs = bench_blendshapes(mesh, rig, k0, k)
+        fps_face, fps_peer = _deformation_cpu(mesh, rig, k0, k)
         fps_gl, backend = face.bench_egl(mesh, traj)
         fps_mpl = face.bench_trisurf(mesh, traj)
     print(f"rendering: {fps_gl:.1f} frames/s ({backend}, 512x512), {fps_mpl:.1f} frames/s "
           f"matplotlib plot_trisurf ({fps_gl / fps_mpl:.1f}x); workload {source}")
     # the headline deformation is what talkface animate runs: deform_face, geodesic kernel
     print(f"synthesis real-time factor: {t_fast / SECONDS:.4f}")
-    print(f"deformation frames per second: {rates['face']:.0f}")
+    print(f"deformation of the whole {len(mesh.vertices)}-vertex face (geodesic skin + rigid jaw "
+          f"parts), one core's CPU time: {fps_face:.0f} frames/s batched, {fps_peer:.0f} "
+          f"frames/s called frame by frame ({fps_face / fps_peer:.1f}x); wall clock "
+          f"{rates['face']:.0f} frames/s at load average {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} cores")
+    print(f"deformation frames per second: {fps_face:.0f}")
     print(f"blendshape solve frames per second: {bs['fps']:.0f} (plain bounded problem "
           f"{bs['fps_plain']:.0f}; scipy lsq_linear per frame {bs['fps_peer']:.0f}, "
           f"{bs['fps_plain'] / bs['fps_peer']:.0f}x slower; max weight difference "

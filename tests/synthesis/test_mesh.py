@@ -212,3 +212,37 @@ def test_bad_rig_file(tmp_path):
     bad.write_text("{")
     with pytest.raises(DataError, match="unreadable"):
         load_face_rig(bad)
+
+
+def test_deform_face_in_place_equals_the_skin_deformed_alone_and_any_vertex_order(rng):
+    """The whole face written in place (skin a range) = deform() of the skin alone, and the
+    same face with its vertices shuffled (skin no longer a range) gives the same positions."""
+    from dataclasses import replace
+
+    from talkface.synthesis.deform import deform
+    from talkface.synthesis.mesh import skin_distances
+
+    mesh, rig = load_face_mesh(), load_face_rig()
+    k0 = rig.keypoints(mesh.vertices)
+    k = np.stack([jaw_drop(rig, k0, d) for d in (2.0, 5.0, 8.0)])
+    k += rng.normal(0.0, 0.3, k.shape)
+    dist = skin_distances(mesh, rig)
+    whole = deform_face(mesh, rig, k0, k, distances=dist)
+    skin = mesh.skin
+    alone = deform(mesh.vertices[skin], k0, k, kernel="geodesic", distances=dist)
+    np.testing.assert_array_equal(whole[:, skin], alone)
+    perm = rng.permutation(len(mesh.vertices))
+    inv = np.argsort(perm)
+    shuffled = replace(mesh, vertices=mesh.vertices[perm], faces=inv[mesh.faces],
+                       part=mesh.part[perm])
+    assert not np.all(np.diff(np.flatnonzero(shuffled.skin)) == 1)
+    # row of shuffled skin vertex i (new index) = the old skin row of vertex perm[i]
+    old_row = np.full(len(mesh.vertices), -1)
+    old_row[np.flatnonzero(skin)] = np.arange(skin.sum())
+    dist_s = type(dist)(dist.vertex_key[old_row[perm[np.flatnonzero(shuffled.skin)]]],
+                        dist.key_key)
+    again = deform_face(shuffled, rig, k0, k, distances=dist_s)
+    np.testing.assert_allclose(again[:, inv], whole, rtol=0, atol=1e-9)
+    with pytest.raises(ParameterError, match="out"):
+        deform(mesh.vertices[skin], k0, k, kernel="geodesic", distances=dist,
+               out=np.empty((3, 5, 3)))

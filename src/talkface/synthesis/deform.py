@@ -124,7 +124,7 @@ def rbf_sigma_squared(keys: np.ndarray, tau: float = DEFAULT_TAU, *,
     """
     tau = _check_tau(tau)
     keys = np.asarray(keys, dtype=np.float64)
-    d2 = ((keys[:, :, None, :] - keys[:, None, :, :]) ** 2).sum(-1)  # (T, M, M)
+    d2 = _pairwise_squared(keys)  # (T, M, M)
     m = keys.shape[1]
     if surface is not None:
         if keys_neutral is None:
@@ -145,6 +145,17 @@ def rbf_sigma_squared(keys: np.ndarray, tau: float = DEFAULT_TAU, *,
         raise ParameterError(
             f"keys: key points {i} and {j} coincide in frame {t}; Eq. 5 needs distinct points")
     return nearest / (-2.0 * np.log(tau))
+
+
+def _pairwise_squared(x: np.ndarray) -> np.ndarray:
+    """(T, M, 3) -> (T, M, M) squared distances, coordinate by coordinate (no (T, M, M, 3)
+    temporary; the same sum, in the same order, as ``((a - b) ** 2).sum(-1)``)."""
+    d2 = np.zeros(x.shape[:2] + (x.shape[1],))
+    for k in range(x.shape[-1]):
+        dk = x[:, :, None, k] - x[:, None, :, k]
+        dk *= dk
+        d2 += dk
+    return d2
 
 
 def _solve_damped(phi: np.ndarray, rhs: np.ndarray, regularization: float) -> np.ndarray:
@@ -313,6 +324,7 @@ def deform(
     kernel: Kernel = "paper",
     regularization: float | None = None,
     distances: SurfaceDistances | None = None,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Deform a neutral mesh so that it follows the key points (Eq. 3-5).
 
@@ -331,6 +343,9 @@ def deform(
     tau, kernel, regularization, distances
         See :func:`rbf_weights`; with the geodesic kernel, ``distances.vertex_key`` must
         have a row per vertex (``inf`` rows, e.g. parts not joined to the skin, stay put).
+    out : ndarray of shape (T, V, 3), float64, optional
+        Where to write the result (may be a view, e.g. the skin rows of a whole-face array),
+        saving the copy.
 
     Returns
     -------
@@ -349,7 +364,12 @@ def deform(
     w, s = rbf_weights(keys_neutral, keys, tau=tau, kernel=kernel,
                        regularization=regularization, distances=distances)
     keys_neutral = np.asarray(keys_neutral, dtype=np.float64)
-    out = np.empty((len(w),) + vertices.shape)
+    shape = (len(w),) + vertices.shape
+    if out is None:
+        out = np.empty(shape)
+    elif out.shape != shape or out.dtype != np.float64:
+        raise ParameterError(f"out: expected a float64 array of shape {shape}, got "
+                             f"{out.dtype} {out.shape}")
     if kernel == "paper":
         _apply_paper(vertices, keys_neutral, w, s, out)
         return out
@@ -393,10 +413,20 @@ def _apply_paper(p0: np.ndarray, c: np.ndarray, w: np.ndarray, s: np.ndarray,
 
 def _apply_radial(p0: np.ndarray, e: np.ndarray, w: np.ndarray, s: np.ndarray,
                   out: np.ndarray) -> None:
-    """Eq. 3 with Gaussians of a distance into ``out`` (T, V, 3); ``e`` is -d^2, (V, M)."""
-    wt = np.swapaxes(w, 1, 2)  # (T, M, 3)
+    """Eq. 3 with Gaussians of a distance into ``out`` (T, V, 3); ``e`` is -d^2, (V, M).
+
+    Per block of frames: the (b, V, M) kernel values exp(-d_jm^2 / (2 sigma_m^2(t))), then one
+    (V, M) x (M, 3) product per frame.  The kernel buffer is allocated once and reused (a
+    fresh megabyte per block cost more in page faults than the exponentials), and the product
+    is written straight into ``out``.
+    """
+    wt = np.ascontiguousarray(np.swapaxes(w, 1, 2))  # (T, M, 3)
+    g = np.empty((min(BLOCK_FRAMES, len(w)),) + e.shape)
     for start in range(0, len(w), BLOCK_FRAMES):
         stop = min(start + BLOCK_FRAMES, len(w))
-        g = e[None] * s[start:stop, None, :]
-        np.exp(g, out=g)
-        out[start:stop] = g @ wt[start:stop] + p0
+        gb = g[: stop - start]
+        np.multiply(e[None], s[start:stop, None, :], out=gb)
+        np.exp(gb, out=gb)
+        block = out[start:stop]
+        np.matmul(gb, wt[start:stop], out=block)
+        block += p0

@@ -347,16 +347,29 @@ def deform_face(
     skin = np.flatnonzero(mesh.skin)
     if kernel == "geodesic" and distances is None:
         distances = skin_distances(mesh, rig)
-    out = np.broadcast_to(mesh.vertices, (len(keys),) + mesh.vertices.shape).copy()
-    out[:, skin] = deform(mesh.vertices[skin], keys_neutral, keys,
-                          tau=DEFAULT_TAU if tau is None else tau, kernel=kernel,
-                          distances=distances)
+    out = np.empty((len(keys),) + mesh.vertices.shape)
+    tau = DEFAULT_TAU if tau is None else tau
+    if skin.size and skin[-1] - skin[0] + 1 == skin.size:
+        # the skin is a range of vertices (the built-in face): deform writes into it in place
+        # and the rest is copied by slices
+        lo, hi = int(skin[0]), int(skin[-1]) + 1
+        out[:, :lo] = mesh.vertices[:lo]
+        out[:, hi:] = mesh.vertices[hi:]
+        deform(mesh.vertices[lo:hi], keys_neutral, keys, tau=tau, kernel=kernel,
+               distances=distances, out=out[:, lo:hi])
+    else:
+        still = ~np.asarray(mesh.skin, dtype=bool)
+        out[:, still] = mesh.vertices[still]
+        out[:, skin] = deform(mesh.vertices[skin], keys_neutral, keys, tau=tau, kernel=kernel,
+                              distances=distances)
     jaw_parts = np.flatnonzero(np.isin(mesh.part, JAW_PARTS))
     jaw = [i for i, n in enumerate(rig.names) if n in rig.jaw]
     if jaw_parts.size and jaw:
         rot, shift = rigid_fits(np.asarray(keys_neutral)[jaw], keys[:, jaw])
-        out[:, jaw_parts] = (np.einsum("tde,ve->tvd", rot, mesh.vertices[jaw_parts])
-                             + shift[:, None, :])
+        # p' = R p + t for every jaw vertex: one (V_jaw, 3) x (3, 3) product per frame
+        moved = np.matmul(mesh.vertices[jaw_parts][None], np.swapaxes(rot, 1, 2))
+        moved += shift[:, None, :]
+        out[:, jaw_parts] = moved
     return out
 
 
