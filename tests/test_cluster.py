@@ -29,7 +29,8 @@ distributed = pytest.importorskip("dask.distributed")
 
 REPO = Path(__file__).resolve().parents[1]
 DASK = Path(sys.executable).with_name("dask")
-TIMEOUT = 240  # seconds for any one command; the whole test takes well under a minute alone
+TIMEOUT = 900  # seconds for any one command (a bound for a hung run, not a timing): the whole
+# test takes about 40 s alone and over 10 min on a 2-core machine at load average 30
 
 
 def _env(tmp: Path) -> dict[str, str]:
