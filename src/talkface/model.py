@@ -41,6 +41,7 @@ from talkface.dbn.recognition import PhoneBigram
 from talkface.errors import DataError, ModelFormatError, ParameterError
 from talkface.features.normalise import FrontEnd
 from talkface.features.optical import OpticalTransform
+from talkface.parallel import open_pool
 from talkface.signal import lowpass
 from talkface.synthesis import inversion
 from talkface.synthesis.baseline import PhoneRegression
@@ -331,6 +332,7 @@ def train_from_corpus(
     perturb: int = 0,
     perturb_seed: int = 0,
     n_jobs: int = 1,
+    scheduler: str | None = None,
     progress: bool = False,
     command: str | None = None,
 ) -> CorpusTraining:
@@ -344,7 +346,9 @@ def train_from_corpus(
     ``voice_perturbation`` and ``command``.  ``perturb`` adds that many voice-perturbed copies
     of each training utterance (:func:`talkface.features.perturb.perturbed_features`, seeded by
     ``perturb_seed``), interleaved so that W_lms's first minutes mix voices; ``front_end`` as
-    in :func:`train_model`.
+    in :func:`train_model`.  The features and the E-steps run on ``n_jobs`` local processes, or
+    on the Dask cluster at ``scheduler`` (:func:`talkface.parallel.open_pool`); the model has
+    the same bits either way.
 
     Raises
     ------
@@ -361,22 +365,29 @@ def train_from_corpus(
 
     corpus = load_corpus(corpus_root)
     train_ids, held = holdout_split([u.id for u in corpus.utterances], exclude, holdout)
-    feats, failures, _ = corpus_features(corpus, ids=train_ids, n_jobs=n_jobs, progress=progress)
-    if not feats:
-        raise DataError(corpus.root, "no usable training utterance")
-    t0 = time.perf_counter()
-    train = list(feats.values())
-    if perturb:  # voice-perturbed copies, interleaved so W_lms's first minutes mix voices
-        from talkface.features.perturb import perturbed_features
+    # a cluster serves both stages; local pools are opened by each stage itself
+    pool = open_pool(scheduler=scheduler) if scheduler else None
+    try:
+        feats, failures, _ = corpus_features(corpus, ids=train_ids, n_jobs=n_jobs, pool=pool,
+                                             progress=progress)
+        if not feats:
+            raise DataError(corpus.root, "no usable training utterance")
+        t0 = time.perf_counter()
+        train = list(feats.values())
+        if perturb:  # voice-perturbed copies, interleaved so W_lms's first minutes mix voices
+            from talkface.features.perturb import perturbed_features
 
-        extra = perturbed_features(train, perturb, perturb_seed, n_jobs=n_jobs,
-                                   audio={u.id: u.audio for u in corpus.utterances})
-        train = [g for i, f in enumerate(train)
-                 for g in (f, *extra[i * perturb:(i + 1) * perturb])]
-    model = train_model(train, config, lms_seconds=lms_seconds, front_end=front_end,
-                        n_components=None if variance else n_components, variance=variance,
-                        visual_deltas=visual_deltas, phone_set=corpus.spec.inventory,
-                        n_jobs=n_jobs, progress=progress)
+            extra = perturbed_features(train, perturb, perturb_seed, n_jobs=n_jobs,
+                                       audio={u.id: u.audio for u in corpus.utterances})
+            train = [g for i, f in enumerate(train)
+                     for g in (f, *extra[i * perturb:(i + 1) * perturb])]
+        model = train_model(train, config, lms_seconds=lms_seconds, front_end=front_end,
+                            n_components=None if variance else n_components, variance=variance,
+                            visual_deltas=visual_deltas, phone_set=corpus.spec.inventory,
+                            n_jobs=n_jobs, executor=pool, progress=progress)
+    finally:
+        if pool is not None:
+            pool.close()
     neutral = corpus.neutral()
     # corpus.toml may leave the labels to the C3D files
     markers = corpus.spec.markers if corpus.spec.markers is not None else list(neutral.labels)
