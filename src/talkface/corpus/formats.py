@@ -286,8 +286,13 @@ def read_c3d(path: str | Path) -> MarkerData:
     xyz = np.transpose(pts[:3], (2, 1, 0)).copy()  # (T, M, 3)
     res = c["data"].get("meta_points", {}).get("residuals")
     if res is not None and np.size(res):
-        missing = np.asarray(res)[0].T < 0  # (T, M)
-        xyz[missing] = np.nan
+        missing = np.asarray(res)[0].T < 0  # (T, M); a truncated file: its whole frames only
+        if missing.shape[1] == xyz.shape[1]:
+            n = min(len(missing), len(xyz))
+            xyz[:n][missing[:n]] = np.nan
+        else:
+            raise DataError(path, f"C3D residuals cover {missing.shape[1]} markers, the points "
+                                  f"{xyz.shape[1]}")
     xyz[~np.isfinite(xyz)] = np.nan
     units = [str(u).strip().lower() for u in (_param(c, "POINT", "UNITS", ["mm"]) or ["mm"])]
     scale = np.ones(n_markers)
