@@ -291,9 +291,21 @@ def loglinear_row_probs(codes: np.ndarray, pa: float, pv: float) -> np.ndarray:
     return raw / raw.sum()
 
 
-def _row_loglik(counts: np.ndarray, q: np.ndarray) -> float:
+def _log_arcs(codes: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``log a(d | j)`` of one row in its natural parameters ``theta = logit(p_a, p_v)``.
+
+    ``a_k = exp(d_k . theta) / sum_l exp(d_l . theta)`` evaluated in the log domain, so it is
+    finite for every finite ``theta``: an optimiser's trial step far out (an arc probability
+    below 1e-308) must not turn into ``log 0``.
+    """
+    z = (codes >> 1) * theta[0] + (codes & 1) * theta[1]
+    top = z.max()
+    return z - (top + np.log(np.exp(z - top).sum()))
+
+
+def _row_loglik(counts: np.ndarray, log_q: np.ndarray) -> float:
     used = counts > 0
-    return float((counts[used] * np.log(q[used])).sum())
+    return float((counts[used] * log_q[used]).sum())
 
 
 def _newton_row(codes: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
@@ -311,10 +323,8 @@ def _newton_row(codes: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
     theta = np.zeros(2)
 
     def value(th: np.ndarray) -> tuple[float, np.ndarray]:
-        z = D @ th
-        q = np.exp(z - z.max())
-        q /= q.sum()
-        return _row_loglik(counts, q), q
+        log_q = _log_arcs(codes, th)
+        return _row_loglik(counts, log_q), np.exp(log_q)
 
     cur, q = value(theta)
     for _ in range(100):
@@ -352,8 +362,8 @@ def _floored_factored_row(
 
     lf = np.log(floor)
 
-    def arcs(th: np.ndarray) -> np.ndarray:
-        return loglinear_row_probs(codes, float(_sigmoid(th[0])), float(_sigmoid(th[1])))
+    def log_arcs(th: np.ndarray) -> np.ndarray:
+        return _log_arcs(codes, th)
 
     # The objective per unit count: SLSQP's tolerances and line search are absolute, so raw
     # counts of 1e6 and more (or 1e-12) stopped it at its start, the uniform row, far from the
@@ -361,15 +371,15 @@ def _floored_factored_row(
     weights = counts / counts.sum()
 
     def neg(th: np.ndarray) -> float:
-        return -_row_loglik(weights, arcs(th))
+        return -_row_loglik(weights, log_arcs(th))
 
-    cons = [{"type": "ineq", "fun": lambda th: np.log(arcs(th)) - lf}]
+    cons = [{"type": "ineq", "fun": lambda th: log_arcs(th) - lf}]
     x0 = np.log(np.clip(start, 1e-3, 1 - 1e-3)) - np.log1p(-np.clip(start, 1e-3, 1 - 1e-3))
-    if np.any(np.log(arcs(x0)) < lf):
+    if np.any(log_arcs(x0) < lf):
         x0 = np.zeros(2)  # p_a = p_v = 1/2: every arc >= 1/4 > floor
     res = minimize(neg, x0, method="SLSQP", constraints=cons,
                    options={"ftol": 1e-15, "maxiter": 500})
-    th = res.x if np.all(np.log(arcs(res.x)) >= lf - 1e-9) else x0
+    th = res.x if np.all(log_arcs(res.x) >= lf - 1e-9) else x0
     return float(_sigmoid(th[0])), float(_sigmoid(th[1]))
 
 
