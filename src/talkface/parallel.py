@@ -159,11 +159,13 @@ class Pool:
                         bar: Any) -> Iterator[tuple[int, Any]]:
         from dask.distributed import as_completed
 
+        client = self.executor
+        assert client is not None  # a "dask" pool always holds its client
         index: dict[str, int] = {}
         futures = []
         for i, args in enumerate(tasks):
             label = f"{call}:{i}"
-            fut = self.executor.submit(_Journaled(fn, label), *args, key=label,
+            fut = client.submit(_Journaled(fn, label), *args, key=label,
                                        pure=False)
             index[fut.key] = i
             futures.append(fut)
