@@ -27,6 +27,14 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then
   fi
 fi
 
+# The voice tests speak English with espeak-ng (a second synthetic voice, unlike the built-in
+# one); they skip without it. Install it when we can.
+if ! command -v espeak-ng >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+  echo "setup: installing espeak-ng for the voice tests (apt-get)" >&2
+  (apt-get update -qq && apt-get install -y -qq espeak-ng) >/dev/null 2>&1 \
+    || echo "setup: espeak-ng not installed; its voice test will skip" >&2
+fi
+
 if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv with $PY" >&2
   "$PY" -m venv .venv
