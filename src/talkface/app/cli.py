@@ -606,8 +606,13 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.close()
         return 0
     except OSError as exc:  # a file error no reader or writer turned into a DataError
-        where = exc.filename if exc.filename is not None else "talkface"
-        print(f"talkface: {where}: {exc.strerror or exc}", file=sys.stderr)
+        import errno
+
+        where = f"{exc.filename}: " if exc.filename is not None else ""
+        full = exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS)
+        # e.g. a library's own cache (numba) on a full disk
+        print(f"talkface: {where}{'cannot write: ' if full else ''}{exc.strerror or exc}"
+              f"{' (no space left or a file-size limit?)' if full else ''}", file=sys.stderr)
         return 1
     except MemoryError:
         print("talkface: out of memory (an input is far larger than it should be?)",
