@@ -58,7 +58,7 @@ MUTANTS = [
     # --- emissions ------------------------------------------------------------------------
     _m("M01", "dbn/emissions.py", "X.shape[1] * _LOG_2PI + np.log(variances)",
        "X.shape[1] * _LOG_2PI + 0.5 * np.log(variances)", "Gaussian log-normaliser wrong",
-       "emissions"),
+       "emissions", "hmmlearn::test_sentence_model_matches_dense_hmmlearn"),
     _m("M02", "dbn/emissions.py", "    var = np.maximum(var, floor[None, :])\n", "",
        "variance floor dropped", "emissions"),
     # --- topology -------------------------------------------------------------------------
@@ -234,6 +234,27 @@ MUTANTS = [
     _m("M55", "dbn/recognition.py", "        back_phone[t] = enter.argmax(axis=0)",
        "        back_phone[t] = enter.argmin(axis=0)", "recogniser back-tracks to the worst phone",
        "recognition"),
+    # --- added for the tests that had no kill (docs/mutation.md) ---------------------------
+    _m("M56", "dbn/training.py",
+       "                       \"(C-HMM) estimate\", detail={\"visits\": float(total[p, k])})",
+       "                       f\"(C-HMM) estimate ({float(total[p, k]):.3f} visits)\", detail={})",
+       "tied-row record keyed by its visits (one record per EM iteration)", "backoff_records"),
+    _m("M57", "dbn/models.py", "    weights = counts / counts.sum()", "    weights = counts",
+       "floored four-arc rows solved on raw counts (SLSQP stops at its start)", "mstep_extremes"),
+    _m("M58", "dbn/recognition.py",
+       "    start, nxt, end = lm_weight * start, lm_weight * nxt + insertion_penalty, lm_weight * end",
+       "    start, nxt, end = start, nxt + insertion_penalty, end",
+       "recogniser ignores the language-model weight",
+       "recognition::test_recogniser_finds_the_best_sequence_and_segmentation"),
+    _m("M59", "dbn/models.py", "            visual_state=st[local, 1], log_prob=lp, phones=tuple(phones),",
+       "            visual_state=st[local, 0], log_prob=lp, phones=tuple(phones),",
+       "decoded visual state is the audio state", TR + "test_recovers_a_chmm_with_a_visual_lead"),
+    _m("M60", "dbn/models.py", "    return z - (top + np.log(np.exp(z - top).sum()))",
+       "    q = np.exp(z - top)\n    return np.log(q / q.sum())",
+       "row log-probabilities taken in the probability domain", "row_logdomain"),
+    _m("M61", "dbn/models.py", "    z = (codes >> 1) * theta[0] + (codes & 1) * theta[1]",
+       "    z = (codes & 1) * theta[0] + (codes >> 1) * theta[1]",
+       "row natural parameters swapped between the chains", "row_logdomain"),
 ]
 
 
