@@ -216,5 +216,7 @@ def test_cluster_survives_a_killed_worker(tmp_path, cluster):
         doc = json.loads((tmp_path / side / "model.json").read_text())
         for key in ("train_seconds", "command"):
             doc["meta"].pop(key)
+        # the document's own checksum covers the two fields above, which differ by design
+        doc.pop("document_sha256")
         docs.append(doc)
     assert docs[0] == docs[1]
