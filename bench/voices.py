@@ -22,7 +22,7 @@ outside the bound over everything. The last two lines are
                                                           spline, as `talkface animate` runs)
     implausible frames: N of M
 
-Run: ``.venv/bin/python bench/voices.py [--model DIR] [--sentences N]``.
+Run: ``.venv/bin/python bench/voices.py [--model DIR] [--sentences N] [--adapt fmllr]``.
 """
 
 from __future__ import annotations
@@ -93,6 +93,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default=str(REPO / "data" / "models" / "chmm-3x3-a1"))
     ap.add_argument("--sentences", type=int, default=8, help="held-out sentences used")
+    ap.add_argument("--adapt", default="none", choices=["none", "fmllr"],
+                    help="animate's --adapt (test-time fMLLR of the audio chain)")
     args = ap.parse_args()
     logging.getLogger("talkface").setLevel(logging.ERROR)
 
@@ -105,7 +107,8 @@ def main() -> None:
     perturbed = model.meta.get("voice_perturbation")
     print(f"model {args.model} (front end: {model.front_end.name}; voice-perturbed copies: "
           f"{perturbed['copies'] if perturbed else 0}); {len(held)} held-out "
-          f"sentences; animate's path with the true labels, post-filter {DEFAULT_SMOOTH_HZ} Hz")
+          f"sentences; animate's path with the true labels, post-filter {DEFAULT_SMOOTH_HZ} Hz;"
+          f" adaptation: {args.adapt}")
 
     n_bad, n_all = 0, 0
 
@@ -114,7 +117,7 @@ def main() -> None:
         out = {}
         for traj in ("spline", "posterior"):
             res = animate_file(model, path, labels_path=labels, recognize=labels is None,
-                               trajectory=traj, smooth_hz=DEFAULT_SMOOTH_HZ)
+                               trajectory=traj, smooth_hz=DEFAULT_SMOOTH_HZ, adapt=args.adapt)
             vdisp = (res.markers - model.neutral[None]).reshape(len(res.markers), -1)
             bad = int(bound.violations(vdisp).sum())
             n_bad += bad

@@ -37,6 +37,7 @@ import numpy as np
 
 from talkface import __version__
 from talkface.dbn import BackoffWarning, DBNConfig, PhoneDBNSet, fit_dbn
+from talkface.dbn.adaptation import ADAPT_METHODS, adapt_features
 from talkface.dbn.recognition import PhoneBigram
 from talkface.errors import DataError, ModelFormatError, ParameterError
 from talkface.features.normalise import FrontEnd
@@ -434,6 +435,9 @@ class SynthesisResult:
     vrpc: np.ndarray | None
     decode: Any = None
     bound: BoundReport | None = None
+    #: what the test-time fMLLR did (:class:`talkface.dbn.adaptation.AdaptationResult`), or
+    #: None without ``adapt="fmllr"``
+    adaptation: Any = None
 
 
 def synthesize(
@@ -449,6 +453,7 @@ def synthesize(
     spline: str = "natural",
     smooth_hz: float | None = None,
     bound: bool = True,
+    adapt: str = "none",
 ) -> SynthesisResult:
     """Speech features to marker trajectories.
 
@@ -474,13 +479,26 @@ def synthesize(
         the DBN's V_rpc trajectory is held inside the training radius before Eq. 2, and the
         final displacements (after smoothing) inside the space of training faces, whatever
         the audio. False gives the unbounded output (for studying the bound itself).
+    adapt : {"none", "fmllr"}
+        ``"fmllr"``: test-time unsupervised constrained MLLR of the audio chain
+        (:func:`talkface.dbn.adaptation.adapt_features`): the LPCC (T, 15), after the front
+        end, go through the affine transform ``A x + b`` that makes them most likely under the
+        audio chain's Gaussians given the first decode against ``phones``, a few passes, and
+        everything that reads the audio chain (the decoders, the posteriors, the forced
+        alignment of ``baseline-aligned``) reads the transformed LPCC. The LSPs of Eq. 2 and
+        of the baseline are not transformed (the transform lives in the cepstral space; W_lms
+        is a regression with no density to adapt against). ``lsp-map`` and ``baseline`` with
+        ``segments`` do not read the audio chain and are unaffected. See docs/voices.md.
     """
+    if adapt not in ADAPT_METHODS:
+        raise ParameterError(f"adapt must be one of {', '.join(ADAPT_METHODS)}; got {adapt!r}")
     plaus = model.plausibility if bound else None
     if bound and plaus is None:
         raise ParameterError("this model has no plausibility bound; train it with train_model "
                              "or pass bound=False")
     res = _synthesize(model, lpcc, lsp, phones, method=method, trajectory=trajectory,
-                      segments=segments, decoder=decoder, spline=spline, plaus=plaus)
+                      segments=segments, decoder=decoder, spline=spline, plaus=plaus,
+                      adapt=adapt)
     if smooth_hz is None and plaus is None:
         return res
     vdisp = res.vdisp if smooth_hz is None else lowpass(res.vdisp, smooth_hz)
@@ -493,15 +511,31 @@ def synthesize(
                      report.rate_limited, report.max_distance)
     M = len(model.labels)
     return SynthesisResult(vdisp, model.neutral[None] + vdisp.reshape(len(vdisp), M, 3),
-                           res.vrpc, res.decode, report)
+                           res.vrpc, res.decode, report, res.adaptation)
 
 
 def _synthesize(model, lpcc, lsp, phones, *, method, trajectory, segments, decoder,
-                spline, plaus=None) -> SynthesisResult:
+                spline, plaus=None, adapt="none") -> SynthesisResult:
     T = len(lpcc)
     lpcc, lsp = model.front_end.lpcc(lpcc), model.front_end.lsp(lsp)
     if len(lsp) != T:
         raise ParameterError(f"lpcc has {T} frames, lsp {len(lsp)}")
+    adaptation = None
+    reads_audio_chain = method == "dbn" or method == "baseline-aligned" or (
+        method == "baseline" and segments is None)
+    if adapt == "fmllr" and reads_audio_chain and phones is not None:
+        adaptation = adapt_features(model.dbn, lpcc, list(phones))
+        lpcc = adaptation.features
+    res = _synthesize_normalised(model, lpcc, lsp, phones, method=method,
+                                 trajectory=trajectory, segments=segments, decoder=decoder,
+                                 spline=spline, plaus=plaus)
+    res.adaptation = adaptation
+    return res
+
+
+def _synthesize_normalised(model, lpcc, lsp, phones, *, method, trajectory, segments,
+                           decoder, spline, plaus=None) -> SynthesisResult:
+    T = len(lpcc)
     if method == "lsp-map":
         vrpc = np.zeros((T, model.transform.n_components))
         return _result(model, lsp, vrpc, None, plaus)

@@ -149,14 +149,25 @@ def choose_deform(deform: str | None, face_mesh) -> str:
     return deform
 
 
-def recognize_loop(model, lpcc: np.ndarray) -> list[tuple[str, int, int]]:
-    """Phone segments of an utterance from its audio alone (the model's phone loop)."""
+def recognize_loop(model, lpcc: np.ndarray, adapt: str = "none") -> list[tuple[str, int, int]]:
+    """Phone segments of an utterance from its audio alone (the model's phone loop).
+
+    ``adapt="fmllr"``: the phones recognised first give the fMLLR transform of the LPCC
+    (:func:`talkface.dbn.adaptation.adapt_features`), and the phones are recognised again from
+    the transformed LPCC.
+    """
     from talkface.dbn.recognition import recognize_phones
 
     if model.bigram is None:
         log.warning("the model has no phone bigram (trained before talkface 0.2?): recognising "
                     "with a uniform phone loop")
-    segments, _ = recognize_phones(model.dbn, model.front_end.lpcc(lpcc), model.bigram)
+    features = model.front_end.lpcc(lpcc)
+    segments, _ = recognize_phones(model.dbn, features, model.bigram)
+    if adapt == "fmllr":
+        from talkface.dbn.adaptation import adapt_features
+
+        adapted = adapt_features(model.dbn, features, [p for p, _, _ in segments])
+        segments, _ = recognize_phones(model.dbn, adapted.features, model.bigram)
     return segments
 
 
@@ -164,7 +175,7 @@ def phone_source(model, y: np.ndarray, sr: int, lpcc: np.ndarray, *, audio_path:
                  labels_path: str | Path | None = None, text: str | None = None,
                  text_source: str | Path = "--text", recognize: bool = False,
                  phones: str = "auto", language: str = "en",
-                 phone_map: dict[str, str] | None = None
+                 phone_map: dict[str, str] | None = None, adapt: str = "none"
                  ) -> tuple[list[tuple[str, int, int]], str, str]:
     """The utterance's phone segments in the model's phone set, and where they came from.
 
@@ -176,7 +187,7 @@ def phone_source(model, y: np.ndarray, sr: int, lpcc: np.ndarray, *, audio_path:
     speech is English (``language``) and the model's phones cover the ARPAbet map's, else the
     loop. Labels in ARPAbet or IPA are mapped with the shipped maps. Returns ``(segments
     (phone, start, end_exclusive) in 120 Hz frames, "path" | "aligned" | "pocketsphinx" |
-    "recognised", shipped map used)``.
+    "recognised", shipped map used)``. ``adapt`` is passed to :func:`recognize_loop`.
     """
     from talkface.features.phones import PhoneMap, align_english, recognize_english
 
@@ -205,7 +216,7 @@ def phone_source(model, y: np.ndarray, sr: int, lpcc: np.ndarray, *, audio_path:
         segs = recognize_english(y, sr)
         how = "pocketsphinx"
     else:
-        return recognize_loop(model, lpcc), "recognised", ""
+        return recognize_loop(model, lpcc, adapt), "recognised", ""
     mapped, used = map_segments(segs, model.phones, user_map=phone_map,
                                 maps=[PhoneMap.arpabet()], source=text_source
                                 if text is not None else audio_path)
@@ -248,6 +259,7 @@ def animate_file(
     arkit_csv: str | Path | None = None,
     arkit_rate: float = 60.0,
     deform: str | None = None,
+    adapt: str = "none",
 ) -> AnimateResult:
     """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
 
@@ -267,7 +279,9 @@ def animate_file(
     ARKit-52 rig posed by weights solved from the markers, :mod:`talkface.synthesis.blendshapes`,
     and held back where the pose would break, :func:`talkface.synthesis.facecheck.hold_unbroken`;
     the weights are in ``AnimateResult.weights``) or ``"rbf"`` (the paper's Eq. 3-5; the
-    default with ``face_mesh``).
+    default with ``face_mesh``). ``adapt="fmllr"`` adapts the audio chain to the speaker on
+    the input itself (``talkface.model.synthesize``; with the phone loop, the phones are
+    recognised again from the adapted LPCC, :func:`recognize_loop`).
     """
     from talkface.audio import check_audio_quality, load_audio, match_model_rate
     from talkface.features.acoustic import acoustic_features, default_n_frames
@@ -290,14 +304,15 @@ def animate_file(
     segments, labels_from, map_used = phone_source(
         model, y, sr, ac["lpcc"], audio_path=audio_path, labels_path=labels_path, text=text,
         text_source=text_source, recognize=recognize, phones=phones, language=language,
-        phone_map=phone_map)
+        phone_map=phone_map, adapt=adapt)
     phone_seq = [p for p, _, _ in segments]
     kw: dict = {"method": method}
     if method == "dbn":
         kw["trajectory"] = trajectory
     elif method == "baseline":
         kw["segments"] = segments
-    res = synthesize(model, ac["lpcc"], ac["lsp"], phone_seq, smooth_hz=smooth_hz, **kw)
+    res = synthesize(model, ac["lpcc"], ac["lsp"], phone_seq, smooth_hz=smooth_hz,
+                     adapt=adapt, **kw)
     if res.bound is not None and res.bound.touched:
         warnings.append(f"{audio_path}: the face left the range of the training faces in "
                         f"{res.bound.touched} of {res.bound.n_frames} frames and was held "

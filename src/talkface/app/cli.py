@@ -195,6 +195,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
         trajectory=trajectory, size=args.size, recognize=args.recognize,
         smooth_hz=args.smooth if args.smooth > 0 else None, face_mesh=args.mesh,
         face_rig=args.rig, deform=args.deform, phones=args.phones, language=args.language,
+        adapt=args.adapt,
         **_transcript(args),
         phone_map=read_phone_map(args.phone_map) if args.phone_map else None,
         marker_map=read_marker_map(args.marker_map) if args.marker_map else None,
@@ -522,6 +523,10 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--smooth", type=float, default=DEFAULT_SMOOTH_HZ, metavar="HZ",
                     help="low-pass the synthesised motion at HZ (zero phase; default "
                     f"{DEFAULT_SMOOTH_HZ:g}; 0 = off, the paper's raw output)")
+    an.add_argument("--adapt", default="none", choices=["none", "fmllr"],
+                    help="fmllr: adapt the audio chain to the speaker on the input itself "
+                    "(unsupervised constrained MLLR, decode -> estimate -> decode; "
+                    "docs/voices.md; default none)")
     an.add_argument("--size", type=int, default=512, help="video height in pixels")
     an.add_argument("--mesh", type=Path, help="a face mesh file (default: the built-in face)")
     an.add_argument("--rig", type=Path, help="marker correspondences on the mesh, a "
