@@ -281,15 +281,15 @@ def _update_row(stats: FmllrStats, W: np.ndarray, i: int, mode: str) -> np.ndarr
         eps1 = float(p @ Gi_p)
         eps2 = float(p @ Gi_h)
         disc = np.sqrt(eps2 * eps2 + 4.0 * eps1 * stats.beta)
-        best, best_f = None, -np.inf
+        candidates, values = [], []
         for alpha in ((-eps2 + disc) / (2.0 * eps1), (-eps2 - disc) / (2.0 * eps1)):
             u = alpha * Gi_p + Gi_h
             pw = float(p @ u)  # = beta / alpha
             f = (stats.beta * np.log(abs(pw)) if pw != 0 else -np.inf) + h @ u \
                 - 0.5 * u @ G_ee @ u
-            if f > best_f:
-                best, best_f = u, f
-        u = best
+            candidates.append(u)
+            values.append(f if np.isfinite(f) else -np.inf)
+        u = candidates[int(np.argmax(values))]
     w = w_fix.copy()
     w[free] += u
     return w
