@@ -95,8 +95,23 @@ def main() -> None:
     ap.add_argument("--sentences", type=int, default=8, help="held-out sentences used")
     ap.add_argument("--adapt", default="none", choices=["none", "fmllr"],
                     help="animate's --adapt (test-time fMLLR of the audio chain)")
+    ap.add_argument("--fmllr-prior", type=float, default=None, metavar="FRAMES",
+                    help="ablation: the fMLLR prior's weight (default: DEFAULT_CONFIG's)")
+    ap.add_argument("--fmllr-largest", choices=("full", "diag", "bias"), default="full",
+                    help="ablation: the richest transform family fMLLR may estimate")
     args = ap.parse_args()
     logging.getLogger("talkface").setLevel(logging.ERROR)
+    if args.fmllr_prior is not None or args.fmllr_largest != "full":
+        import dataclasses
+
+        from talkface.dbn import adaptation
+
+        cfg = adaptation.DEFAULT_CONFIG
+        cap = {"full": {}, "diag": {"min_frames_full": float("inf")},
+               "bias": {"min_frames_full": float("inf"), "min_frames_diag": float("inf")}}
+        adaptation.DEFAULT_CONFIG = dataclasses.replace(
+            cfg, **cap[args.fmllr_largest],
+            **({} if args.fmllr_prior is None else {"prior_frames": args.fmllr_prior}))
 
     model = TalkingFaceModel.load(args.model)
     bound = model.plausibility
@@ -108,7 +123,9 @@ def main() -> None:
     print(f"model {args.model} (front end: {model.front_end.name}; voice-perturbed copies: "
           f"{perturbed['copies'] if perturbed else 0}); {len(held)} held-out "
           f"sentences; animate's path with the true labels, post-filter {DEFAULT_SMOOTH_HZ} Hz;"
-          f" adaptation: {args.adapt}")
+          f" adaptation: {args.adapt}"
+          + (f" (prior {args.fmllr_prior} frames, largest {args.fmllr_largest})"
+             if args.adapt == "fmllr" else ""))
 
     n_bad, n_all = 0, 0
 

@@ -511,7 +511,7 @@ def synthesize(
                      report.rate_limited, report.max_distance)
     M = len(model.labels)
     return SynthesisResult(vdisp, model.neutral[None] + vdisp.reshape(len(vdisp), M, 3),
-                           res.vrpc, res.decode, report, res.adaptation)
+                           res.vrpc, res.decode, report, adaptation=res.adaptation)
 
 
 def _synthesize(model, lpcc, lsp, phones, *, method, trajectory, segments, decoder,

@@ -62,7 +62,7 @@ auxiliary         Q(W) of a set of statistics
 row_objective     f(w) of one row (the others fixed), for checks
 estimate_fmllr    row-by-row maximisation of Q over a transform family (full, diag, bias)
 apply_transform   (T, D) -> (T, D): A x + b
-FmllrConfig, AdaptationResult, adapt_features (decode -> estimate -> decode, a few passes)
+FmllrConfig, DEFAULT_CONFIG, AdaptationResult, adapt_features (decode -> estimate -> decode)
 MODES, ADAPT_METHODS
 """
 
@@ -394,6 +394,10 @@ class FmllrConfig:
         return "none"
 
 
+#: The settings :func:`adapt_features` uses when given none (``synthesize``, ``animate``).
+DEFAULT_CONFIG = FmllrConfig()
+
+
 @dataclass
 class AdaptationResult:
     """What :func:`adapt_features` did.
@@ -461,7 +465,7 @@ def adapt_features(dbn, X: np.ndarray, phones: Sequence[str],
     (:meth:`FmllrConfig.mode_for`).  The identity is returned, with ``reason``, when the
     utterance is too short or the model gives it probability zero.
     """
-    config = FmllrConfig() if config is None else config
+    config = DEFAULT_CONFIG if config is None else config
     X = np.asarray(X, dtype=np.float64)
     T, D = X.shape
     Wid = identity_transform(D)
