@@ -81,7 +81,7 @@ def _write(path: Path, y: np.ndarray, sr: int) -> Path:
 
 
 def main() -> None:
-    from talkface.app.animate import animate_file
+    from talkface.app.animate import DEFAULT_ADAPT, animate_file
     from talkface.audio import load_audio
     from talkface.corpus import load_corpus
     from talkface.evaluation.metrics import pearson_r
@@ -93,8 +93,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default=str(REPO / "data" / "models" / "chmm-3x3-a1"))
     ap.add_argument("--sentences", type=int, default=8, help="held-out sentences used")
-    ap.add_argument("--adapt", default="none", choices=["none", "fmllr"],
-                    help="animate's --adapt (test-time fMLLR of the audio chain)")
+    ap.add_argument("--adapt", default=DEFAULT_ADAPT, choices=["none", "fmllr"],
+                    help="animate's --adapt (test-time fMLLR of the audio chain; default "
+                    f"animate's, {DEFAULT_ADAPT})")
+    ap.add_argument("--json", type=Path, default=None, metavar="FILE",
+                    help="also write every sentence's r per condition and trajectory (for "
+                    "paired comparisons between runs)")
     ap.add_argument("--fmllr-prior", type=float, default=None, metavar="FRAMES",
                     help="ablation: the fMLLR prior's weight (default: DEFAULT_CONFIG's)")
     ap.add_argument("--fmllr-largest", choices=("full", "diag", "bias"), default="full",
@@ -144,6 +148,7 @@ def main() -> None:
         return out
 
     rows = []
+    per_sentence: dict[str, dict[str, list[float]]] = {}
     with tempfile.TemporaryDirectory(prefix="talkface-voices-") as tmp:
         for ci, (name, fn) in enumerate(conditions().items()):
             r_sp, r_po, touched, bad_c, frames = [], [], 0, 0, 0
@@ -162,6 +167,8 @@ def main() -> None:
                 bad_c += got["spline"][1] + got["posterior"][1]
                 frames += len(got["spline"][0])
             rows.append((name, float(np.mean(r_sp)), float(np.mean(r_po)), touched, bad_c))
+            per_sentence[name] = {"spline": [float(v) for v in r_sp],
+                                  "posterior": [float(v) for v in r_po]}
             print(f"{name:34s} r spline {rows[-1][1]:.3f}  posterior {rows[-1][2]:.3f}  "
                   f"sentences the bound acted on {touched}/{len(held)}  outside {bad_c}",
                   flush=True)
@@ -190,6 +197,12 @@ def main() -> None:
           f"{worst[0]} (r {worst[1]:.3f})")
     print(f"voice robustness (re-voiced r / original r): {ratio:.3f}")
     print(f"implausible frames: {n_bad} of {n_all}")
+    if args.json is not None:
+        import json
+
+        args.json.write_text(json.dumps({"sentences": held, "adapt": args.adapt,
+                                         "r": per_sentence, "robustness": ratio,
+                                         "implausible": [n_bad, n_all]}, indent=1))
 
 
 if __name__ == "__main__":

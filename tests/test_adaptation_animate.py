@@ -98,3 +98,16 @@ def test_cli_adapt_option(model, tmp_path):
     r = run("--csv", str(tmp_path / "n.csv"), "--adapt", "mllr")
     assert r.returncode == 2 and "--adapt" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "n.csv").exists()
+
+
+def test_animate_defaults_agree():
+    """The CLI's --adapt default is animate_file's (the CLI spells it out to start fast)."""
+    import inspect
+
+    from talkface.app import animate
+    from talkface.app.cli import build_parser
+
+    args = build_parser().parse_args(["animate", "x.wav", "--model", "m", "--csv", "x.csv"])
+    assert args.adapt == animate.DEFAULT_ADAPT
+    assert inspect.signature(animate.animate_file).parameters["adapt"].default == \
+        animate.DEFAULT_ADAPT

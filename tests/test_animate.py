@@ -291,7 +291,7 @@ def test_phone_source_order_and_other_phone_sets(tmp_path, monkeypatch):
     y, sr = np.zeros(16000), 16000
     lpcc = np.zeros((120, 15))
     loop = [("aa", 0, 120)]
-    monkeypatch.setattr(animate, "recognize_loop", lambda model, lpcc: loop)
+    monkeypatch.setattr(animate, "recognize_loop", lambda model, lpcc, adapt="none": loop)
     other = SimpleNamespace(phones=["aa", "b", "sil"])  # not German SAMPA: no shipped map fits
     kw = dict(audio_path=tmp_path / "x.wav")
     # auto: English speech, but pocketsphinx's phones cannot be put onto this set -> the loop

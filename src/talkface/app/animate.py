@@ -11,7 +11,7 @@ optionally markers as C3D / CSV and the mesh animation as glTF (.glb).
 Public API
 ----------
 phones_from_labels, phone_source, animate_file, AnimateResult, DeformedFace, BlendshapeFrames,
-choose_deform, PHONE_SOURCES
+choose_deform, PHONE_SOURCES, DEFAULT_ADAPT
 """
 
 from __future__ import annotations
@@ -32,6 +32,9 @@ log = logging.getLogger(__name__)
 LABEL_TOLERANCE_S = 0.010
 #: Where speech without labels gets its phones (``--phones``); see :func:`phone_source`.
 PHONE_SOURCES = ("auto", "pocketsphinx", "loop")
+#: ``--adapt``: test-time fMLLR of the audio chain by default (selected by bench/voices.py:
+#: robustness 0.901 -> 0.937; docs/voices.md)
+DEFAULT_ADAPT = "fmllr"
 
 
 @dataclass
@@ -259,7 +262,7 @@ def animate_file(
     arkit_csv: str | Path | None = None,
     arkit_rate: float = 60.0,
     deform: str | None = None,
-    adapt: str = "none",
+    adapt: str = DEFAULT_ADAPT,
 ) -> AnimateResult:
     """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
 
@@ -279,9 +282,10 @@ def animate_file(
     ARKit-52 rig posed by weights solved from the markers, :mod:`talkface.synthesis.blendshapes`,
     and held back where the pose would break, :func:`talkface.synthesis.facecheck.hold_unbroken`;
     the weights are in ``AnimateResult.weights``) or ``"rbf"`` (the paper's Eq. 3-5; the
-    default with ``face_mesh``). ``adapt="fmllr"`` adapts the audio chain to the speaker on
-    the input itself (``talkface.model.synthesize``; with the phone loop, the phones are
-    recognised again from the adapted LPCC, :func:`recognize_loop`).
+    default with ``face_mesh``). ``adapt="fmllr"`` (the default, :data:`DEFAULT_ADAPT`) adapts
+    the audio chain to the speaker on the input itself (``talkface.model.synthesize``; with the
+    phone loop, the phones are recognised again from the adapted LPCC, :func:`recognize_loop`);
+    ``"none"`` is the unadapted chain.
     """
     from talkface.audio import check_audio_quality, load_audio, match_model_rate
     from talkface.features.acoustic import acoustic_features, default_n_frames

@@ -488,6 +488,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     from talkface.synthesis.inversion import DEFAULT_SMOOTH_HZ
 
+    # = talkface.app.animate.DEFAULT_ADAPT (not imported: it would slow every command's start)
+    DEFAULT_ADAPT = "fmllr"
+
     an = sub.add_parser("animate", help="speech in, talking face out (MP4, C3D, CSV, glb)")
     an.add_argument("speech", type=Path, help="WAV or FLAC, any rate (stereo is mixed down)")
     an.add_argument("--model", type=Path, required=True, help="a folder from talkface train")
@@ -523,10 +526,10 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--smooth", type=float, default=DEFAULT_SMOOTH_HZ, metavar="HZ",
                     help="low-pass the synthesised motion at HZ (zero phase; default "
                     f"{DEFAULT_SMOOTH_HZ:g}; 0 = off, the paper's raw output)")
-    an.add_argument("--adapt", default="none", choices=["none", "fmllr"],
+    an.add_argument("--adapt", default=DEFAULT_ADAPT, choices=["none", "fmllr"],
                     help="fmllr: adapt the audio chain to the speaker on the input itself "
                     "(unsupervised constrained MLLR, decode -> estimate -> decode; "
-                    "docs/voices.md; default none)")
+                    f"docs/voices.md); none: the unadapted chain (default {DEFAULT_ADAPT})")
     an.add_argument("--size", type=int, default=512, help="video height in pixels")
     an.add_argument("--mesh", type=Path, help="a face mesh file (default: the built-in face)")
     an.add_argument("--rig", type=Path, help="marker correspondences on the mesh, a "
