@@ -95,3 +95,66 @@ def test_nearest_rotation_is_the_polar_factor(rng):
         np.testing.assert_allclose(b, scipy.linalg.polar(a)[0], atol=1e-12)
     mirror = np.diag([1.0, 1.0, -1.0])
     assert np.linalg.det(nearest_rotation(mirror)) == pytest.approx(1.0)
+
+
+def _rotation_factor_by_svd(a: np.ndarray) -> np.ndarray:
+    """The earlier implementation, one LAPACK SVD per matrix: U diag(1, 1, sign det) V^T."""
+    u, _, vt = np.linalg.svd(a)
+    d = np.sign(np.linalg.det(u @ vt))
+    d = np.where(d == 0, 1.0, d)
+    u[..., :, 2] *= d[..., None]
+    return u @ vt
+
+
+def test_rotation_factor_equals_the_svd_on_every_kind_of_matrix(rng):
+    """Newton's polar iteration where it applies, the SVD elsewhere: the same rotation."""
+    near = Rotation.random(200, random_state=rng).as_matrix() + rng.normal(0, 1e-3, (200, 3, 3))
+    general = [rng.normal(size=(300, 3, 3)) * scale for scale in (1e-6, 1.0, 1e6)]
+    ill = rng.normal(size=(50, 3, 3)) @ np.diag([1.0, 1.0, 1e-4])  # condition number ~1e4
+    flat = rng.normal(size=(20, 3, 3)) @ np.diag([1.0, 1.0, 0.0])  # rank 2: not unique
+    mirror = Rotation.random(20, random_state=rng).as_matrix() @ np.diag([1.0, 1.0, -1.0])
+    for m in [near, *general, ill, flat, mirror, np.zeros((1, 3, 3))]:
+        got = nearest_rotation(m)
+        ref = _rotation_factor_by_svd(m)
+        # the polar factor's condition number is 1 / (s_2 + s_3) in units of |m|
+        s = np.linalg.svd(m, compute_uv=False)
+        cond = s[:, 0] / np.maximum(s[:, 1] + s[:, 2], 1e-300)
+        tol = 1e-14 * np.maximum(cond, 1.0)[:, None, None]
+        assert (np.abs(got - ref) <= tol).all() or m is flat
+        assert np.abs(np.linalg.det(got) - 1.0).max() < 1e-12
+        assert np.abs(got @ np.swapaxes(got, 1, 2) - np.eye(3)).max() < 1e-13
+    # rank 2 with its two singular vectors well defined: the same rotation (a Kabsch fit of
+    # three points, whose third axis the sign rule fixes)
+    three = rng.normal(0.0, 40.0, (30, 3, 3))
+    r, t = random_motion(rng, 30)
+    r_hat, _ = kabsch(three, apply_rigid(r, t, three))
+    np.testing.assert_allclose(r_hat, r, atol=1e-11)
+    # the leading axes keep their shape
+    batch = rng.normal(size=(2, 4, 3, 3))
+    np.testing.assert_allclose(nearest_rotation(batch), _rotation_factor_by_svd(batch),
+                               atol=1e-12)
+
+
+def test_kabsch_equals_the_svd_solution_on_head_like_fits(rng):
+    """Weighted fits of 4 jittered references (one at weight 0 in some frames, the case of the
+    marker cleaning): the Newton path gives the SVD's rotation to rounding."""
+    ref = rng.normal(0.0, 60.0, (4, 3)) + [0.0, 0.0, 1400.0]
+    r, t = random_motion(rng, 300)
+    moved = apply_rigid(r, t, np.broadcast_to(ref, (300, 4, 3))) + rng.normal(0, 0.3, (300, 4, 3))
+    w = np.ones((300, 4))
+    w[100:150, 1] = 0.0
+    r_hat, t_hat = kabsch(moved, ref, w)
+    wn = w / w.sum(axis=1, keepdims=True)
+    pc, qc = np.einsum("tk,tki->ti", wn, moved), wn @ ref
+    h = np.einsum("tk,tki,tkj->tij", wn, moved - pc[:, None], ref[None] - qc[:, None])
+    r_ref = _rotation_factor_by_svd(np.swapaxes(h, 1, 2))
+    np.testing.assert_allclose(r_hat, r_ref, atol=1e-14)
+    np.testing.assert_allclose(t_hat, qc - np.einsum("tij,tj->ti", r_ref, pc), atol=1e-10)
+    np.testing.assert_allclose(r_hat, np.swapaxes(r, 1, 2), atol=0.1)  # and near the motion
+
+
+def test_apply_rigid_equals_the_per_frame_product(rng):
+    r, t = random_motion(rng, 7)
+    x = rng.normal(0.0, 100.0, (7, 5, 3))
+    ref = np.stack([x[k] @ r[k].T + t[k] for k in range(7)])
+    np.testing.assert_allclose(apply_rigid(r, t, x), ref, rtol=0, atol=1e-12)

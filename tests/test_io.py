@@ -50,3 +50,33 @@ def test_atomic_output_leaves_nothing_on_error_and_normal_permissions(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert stat.S_IMODE(target.stat().st_mode) == 0o666 & ~mask
+
+
+def test_uncompressed_artefact_stores_its_members_and_reads_back_the_same(tmp_path, rng):
+    import zipfile
+
+    a = {"w": rng.normal(size=(40, 7)), "m": rng.random((5, 3)) < 0.5}
+    packed = save_artifact(tmp_path / "z.npz", kind="thing", version=1, arrays=a, meta={"k": 1})
+    plain = save_artifact(tmp_path / "s.npz", kind="thing", version=1, arrays=a, meta={"k": 1},
+                          compress=False)
+    # the zip directory, read by the standard library: deflated members vs stored ones
+    with zipfile.ZipFile(packed) as z:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED}
+    with zipfile.ZipFile(plain) as z:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_STORED}
+        assert z.getinfo("w.npy").compress_size == z.getinfo("w.npy").file_size
+    for p in (packed, plain):
+        back, meta = load_artifact(p, kind="thing", versions=1)
+        assert meta == {"k": 1}
+        with np.load(p) as raw:  # any npz reader
+            for k in a:
+                np.testing.assert_array_equal(back[k], a[k])
+                np.testing.assert_array_equal(raw[k], a[k])
+    # a stored member is checked like a deflated one: one flipped bit is refused
+    raw = bytearray(plain.read_bytes())
+    with zipfile.ZipFile(plain) as z:
+        info = z.getinfo("w.npy")
+    raw[info.header_offset + 30 + len(info.filename) + len(info.extra) + 200] ^= 0x01
+    (tmp_path / "bad.npz").write_bytes(bytes(raw))
+    with pytest.raises(ModelFormatError, match="bad.npz"):
+        load_artifact(tmp_path / "bad.npz", kind="thing", versions=1)

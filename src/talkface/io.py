@@ -331,6 +331,7 @@ def save_artifact(
     version: int,
     arrays: Mapping[str, np.ndarray],
     meta: Mapping[str, Any] | None = None,
+    compress: bool = True,
 ) -> Path:
     """Write ``arrays`` and JSON-serialisable ``meta`` to ``path`` atomically.
 
@@ -346,6 +347,11 @@ def save_artifact(
         Numeric arrays only (object arrays are refused: they would need pickle).
     meta : mapping, optional
         Configuration and provenance; must be JSON-serialisable.
+    compress : bool
+        Deflate the members (``numpy.savez_compressed``); False stores them as they are
+        (``numpy.savez``), for files written often and read back soon, such as the feature
+        cache, whose float64 arrays deflate by about 13 % at the cost of most of the write
+        time.  Either kind is read by :func:`load_artifact` (and by any npz reader).
     """
     meta = dict(meta or {})
     clean: dict[str, np.ndarray] = {}
@@ -370,7 +376,7 @@ def save_artifact(
     path = Path(path)
     with atomic_output(path, suffix=".npz") as tmp:
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **{HEADER_KEY: blob}, **clean)
+            (np.savez_compressed if compress else np.savez)(fh, **{HEADER_KEY: blob}, **clean)
     return path
 
 

@@ -425,3 +425,92 @@ def test_gap_rank_choice_equals_one_least_squares_fit_per_rank(rng):
         assert k == by_lstsq(x, y, 30)
         chosen.append(k)
     assert len(set(chosen)) > 3  # the ranks really vary
+
+
+# ---------------------------------------------------------------- the cleaning's speed-ups
+
+
+def _smooth_pose_by_parts(rotation, translation, cutoff_hz, centre):
+    """The earlier smooth_pose: the rotations and the moved centre filtered in two calls."""
+    from talkface.geometry import nearest_rotation
+
+    moved = translation + rotation @ centre
+    r = lowpass(rotation.reshape(-1, 9), cutoff_hz, 120.0, 4).reshape(-1, 3, 3)
+    m = lowpass(moved, cutoff_hz, 120.0, 4)
+    r = nearest_rotation(r)
+    return r, m - r @ centre
+
+
+def test_smooth_pose_in_one_filter_call_equals_the_two_calls(rng):
+    t = np.arange(300) / 120.0
+    angles = 0.1 * np.sin(2 * np.pi * rng.uniform(0.2, 3.0, 3) * t[:, None]) + rng.normal(
+        0, 0.01, (300, 3))
+    r = Rotation.from_rotvec(angles).as_matrix()
+    trans = rng.normal(0.0, 3.0, (300, 3)) + np.array([900.0, -400.0, 1500.0])
+    centre = np.array([10.0, -20.0, 30.0])
+    r_ref, t_ref = _smooth_pose_by_parts(r, trans, 4.0, centre)
+    r_new, t_new = smooth_pose(r, trans, 4.0, centre=centre)
+    assert np.abs(r_new - r_ref).max() <= 1e-15
+    assert np.abs(t_new - t_ref).max() <= 1e-12
+
+
+def test_the_neutral_face_is_computed_once_per_take(rng, monkeypatch):
+    from talkface.features.optical import clean, head
+
+    face, neutral = synthetic_face(rng)
+    r, t = random_motion(rng, 20)
+    take = move(r, t, np.repeat(neutral[None], 20, axis=0)) + rng.normal(0, 0.1, (20, 15, 3))
+    take[3:6, LABELS.index("UL")] = np.nan  # the take's own gap fill runs too
+    rec = move(*random_motion(rng, len(face)), face)
+    calls = []
+    monkeypatch.setattr(clean, "neutral_frame",
+                        lambda *a, **k: calls.append(1) or head.neutral_frame(*a, **k))
+    monkeypatch.setattr(clean, "_NEUTRAL_FACES", type(clean._NEUTRAL_FACES)())
+    first = clean_markers(rec, take, ROLES)
+    again = clean_markers(rec[:100], take.copy(), ROLES)  # the same take, another array
+    assert len(calls) == 1
+    # what the cleaning would give with the neutral face computed afresh (no memory)
+    fresh = head.neutral_frame(take, ROLES)
+    face_used = clean._NEUTRAL_FACES[next(iter(clean._NEUTRAL_FACES))]
+    np.testing.assert_array_equal(face_used, fresh)
+    assert not face_used.flags.writeable
+    np.testing.assert_array_equal(again.markers, clean_markers(rec[:100], take, ROLES).markers)
+    np.testing.assert_array_equal(first.neutral, again.neutral)
+    # the same array edited in place is another take: its own face, not the remembered one
+    take[:, LABELS.index("LL")] += 2.0
+    moved = clean_markers(rec, take, ROLES)
+    assert len(calls) == 2
+    keep = [LABELS.index(n) for n in moved.labels]
+    np.testing.assert_array_equal(moved.neutral, head.neutral_frame(take, ROLES)[keep])
+    assert np.abs(moved.neutral - first.neutral).max() > 0.1  # the edit matters
+    # a bad take is not remembered: every call names its own file
+    take[:, LABELS.index("CH")] = np.nan
+    for name in ("a.c3d", "b.c3d"):
+        with pytest.raises(DataError, match=rf"{name} \(neutral\)"):
+            clean_markers(rec, take, ROLES, source=name)
+
+
+def _spatial_denoise_by_svd(smooth, residual, cutoff_hz):
+    """The earlier spatial_denoise: an SVD of the (T, 3M) data."""
+    from talkface.features.optical.noise import _noise_gains
+
+    T = len(smooth)
+    y = smooth.reshape(T, -1)
+    passed, removed = _noise_gains(cutoff_hz, 120.0, 4)
+    sigma2 = float(np.mean(residual**2)) / removed * passed
+    mu = y.mean(axis=0)
+    u, s, vt = np.linalg.svd(y - mu, full_matrices=False)
+    lam = s**2 / max(T - 1, 1)
+    gain = np.clip(1.0 - sigma2 / np.maximum(lam, np.finfo(float).tiny), 0.0, 1.0)
+    return (mu + (u * (s * gain)) @ vt).reshape(smooth.shape)
+
+
+@pytest.mark.parametrize("T", [300, 40, 12])  # more frames than coordinates, and fewer
+def test_spatial_denoise_by_the_scatter_equals_the_svd(rng, T):
+    face, _ = synthetic_face(rng, T=T)
+    noisy = face + rng.normal(0.0, 0.3, face.shape) + [0.0, 0.0, 1400.0]  # a far lab origin
+    smooth = lowpass(noisy, 15.0)
+    ref = _spatial_denoise_by_svd(smooth, noisy - smooth, 15.0)
+    got = spatial_denoise(smooth, noisy - smooth, 15.0)
+    assert np.abs(got - ref).max() < 1e-10
+    assert np.abs(got - smooth).max() > 1e-3  # it did shrink something

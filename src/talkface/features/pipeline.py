@@ -186,7 +186,7 @@ def _save(path: Path, f: UtteranceFeatures, key: str) -> None:
         "lpcc": f.lpcc, "lsp": f.lsp, "markers": f.markers, "neutral": f.neutral,
         "filled": f.filled, "segment_frames": seg_frames,
     }, meta={"id": f.id, "key": key, "labels": f.labels, "phones": f.phones,
-             "audio_path": f.audio_path})
+             "audio_path": f.audio_path}, compress=False)  # deflating took 1/5 of the time
 
 
 def _load(path: Path, key: str) -> UtteranceFeatures | None:

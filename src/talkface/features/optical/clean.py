@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,7 +95,7 @@ def clean_markers(
     x = _check_markers(recorded, "recorded")
     labels = _check_labels(x, roles.labels)
     # the neutral is checked first: a bad neutral is a problem of another file
-    n = neutral_frame(neutral, roles, config=config, source=None if source is None
+    n = _neutral_face(neutral, roles, config, None if source is None
                       else f"{source} (neutral)")
     filled, report = fill_gaps(x, labels, config=config, source=source)
     miss = _missing(x)
@@ -142,6 +144,35 @@ def clean_markers(
         translation=t,
         scale=s,
     )
+
+
+#: neutral faces computed in this process, by (shape, sha256 of the take, roles, config)
+_NEUTRAL_FACES: OrderedDict[tuple, np.ndarray] = OrderedDict()
+_NEUTRAL_FACES_KEPT = 8
+
+
+def _neutral_face(neutral: np.ndarray, roles: MarkerRoles, config: OpticalConfig,
+                  source: str | None) -> np.ndarray:
+    """:func:`neutral_frame` of the take, computed once per process for the same take.
+
+    Every utterance of a corpus is cleaned against the same neutral take, and the take's gap
+    fill and Procrustes mean cost as much as the utterance's own cleaning.  The key is the
+    take's bytes (not its identity: a caller may edit an array in place), the roles and the
+    configuration; the face is returned read-only.  A take that fails is not remembered, so
+    the error names the current ``source`` every time.
+    """
+    n = np.ascontiguousarray(neutral, dtype=np.float64)
+    key = (n.shape, hashlib.sha256(n.tobytes()).hexdigest(), roles, config)
+    face = _NEUTRAL_FACES.get(key)
+    if face is None:
+        face = neutral_frame(n, roles, config=config, source=source)
+        face.setflags(write=False)
+        _NEUTRAL_FACES[key] = face
+        while len(_NEUTRAL_FACES) > _NEUTRAL_FACES_KEPT:
+            _NEUTRAL_FACES.popitem(last=False)
+    else:
+        _NEUTRAL_FACES.move_to_end(key)
+    return face
 
 
 def displacements(markers: np.ndarray, neutral: np.ndarray) -> np.ndarray:

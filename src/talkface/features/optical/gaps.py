@@ -88,13 +88,15 @@ def _choose_rank(x: np.ndarray, y: np.ndarray, max_rank: int, n_folds: int = 5) 
     for fold in np.array_split(np.arange(n), n_folds):
         train = np.ones(n, dtype=bool)
         train[fold] = False
-        mu = x[train].mean(axis=0)
-        vt = _principal_axes(x[train] - mu)
-        ztr, zte = (x[train] - mu) @ vt[:top].T, (x[fold] - mu) @ vt[:top].T
-        ybar = y[train].mean(axis=0)
+        x_train, y_train = x[train], y[train]
+        mu = x_train.mean(axis=0)
+        x_centred = x_train - mu
+        vt = _principal_axes(x_centred)
+        ztr, zte = x_centred @ vt[:top].T, (x[fold] - mu) @ vt[:top].T
+        ybar = y_train.mean(axis=0)
         norm = np.einsum("ij,ij->j", ztr, ztr)
         tiny = (np.finfo(float).eps * max(len(ztr), top + 1)) ** 2 * max(norm.max(), len(ztr))
-        coef = ztr.T @ (y[train] - ybar) / np.where(norm > tiny, norm, np.inf)[:, None]
+        coef = ztr.T @ (y_train - ybar) / np.where(norm > tiny, norm, np.inf)[:, None]
         pred = ybar + np.cumsum(zte[:, :, None] * coef[None], axis=1)  # (n_fold, top, 3)
         err += np.sum((pred - y[fold][:, None, :]) ** 2, axis=(0, 2))
     return int(np.argmin(err) + 1)

@@ -67,9 +67,10 @@ def smooth_pose(
     rotation = np.asarray(rotation, dtype=np.float64)
     c = np.zeros(3) if centre is None else np.asarray(centre, dtype=np.float64)
     moved = np.asarray(translation, dtype=np.float64) + rotation @ c
-    r = lowpass(rotation.reshape(-1, 9), cutoff_hz, frame_rate, order).reshape(-1, 3, 3)
-    m = lowpass(moved, cutoff_hz, frame_rate, order)
-    r = nearest_rotation(r)
+    # one filter call for the 12 columns (the filter runs on each column on its own)
+    both = lowpass(np.hstack([rotation.reshape(-1, 9), moved]), cutoff_hz, frame_rate, order)
+    r = nearest_rotation(both[:, :9].reshape(-1, 3, 3))
+    m = both[:, 9:]
     return r, m - r @ c
 
 

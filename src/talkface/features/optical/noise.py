@@ -3,6 +3,8 @@ shrinkage of the principal components."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import scipy.interpolate
 import scipy.signal
@@ -10,6 +12,7 @@ import scipy.signal
 from talkface.signal import FRAME_RATE
 
 
+@functools.lru_cache(maxsize=16)  # designing and sampling the filter cost more than using it
 def _noise_gains(cutoff_hz: float, frame_rate: float, order: int) -> tuple[float, float]:
     """Power fractions of white noise passed by :func:`talkface.signal.lowpass` and by its
     complement."""
@@ -38,7 +41,12 @@ def spatial_denoise(
     passed, removed = _noise_gains(cutoff_hz, frame_rate, order)
     sigma2 = float(np.mean(np.asarray(residual) ** 2)) / removed * passed
     mu = y.mean(axis=0)
-    u, s, vt = np.linalg.svd(y - mu, full_matrices=False)
-    lam = s**2 / max(T - 1, 1)
+    yc = y - mu
+    # the shrinkage is a smooth function of the scatter matrix, yc V diag(gain) V^T, so the
+    # eigenvectors of the (3M x 3M) scatter give it as well as an SVD of the (T x 3M) data (to
+    # rounding even where eigenvalues crowd: there the gains are equal too) at a third of the
+    # cost; a null direction (T < 3M) gets lambda 0 and gain 0, and carries nothing anyway
+    ev, vec = np.linalg.eigh(yc.T @ yc)
+    lam = np.maximum(ev, 0.0) / max(T - 1, 1)
     gain = np.clip(1.0 - sigma2 / np.maximum(lam, np.finfo(float).tiny), 0.0, 1.0)
-    return (mu + (u * (s * gain)) @ vt).reshape(x.shape)
+    return (mu + ((yc @ vec) * gain) @ vec.T).reshape(x.shape)
