@@ -256,3 +256,35 @@ def test_silence_and_noise_give_finite_features(shipped, rng):
     for X in (np.zeros((1200, D)), np.full((40, D), 3.0), 50.0 * rng.normal(size=(400, D))):
         res = fm.adapt_features(dbn, X, phones)
         assert np.all(np.isfinite(res.features)) and np.all(np.isfinite(res.transform))
+
+
+def test_passes_on_real_revoiced_speech(shipped):
+    """A held-out sentence of the built-in corpus re-voiced (formants x 0.85): the penalised
+    objective never falls over passes and every pass's likelihood is above the unadapted one,
+    recomputed from the transformed features and the Jacobian."""
+    from corpus_helpers import REPO
+
+    from talkface.audio import load_audio
+    from talkface.corpus import load_corpus
+    from talkface.corpus.formats import read_labels
+    from talkface.features.acoustic import acoustic_features, default_n_frames
+    from talkface.features.normalise import cmvn
+    from talkface.features.perturb import revoice
+    from talkface.features.pipeline import frame_segments
+
+    corpus = load_corpus(REPO / "data" / "vtl-de")
+    utt = corpus.utterances[-1]  # held out of the shipped model (its last 8)
+    y, sr = load_audio(utt.audio)
+    z = revoice(y, sr, formant_ratio=0.85, f0_hz=150.0, random_state=3)
+    T = default_n_frames(len(z), sr)
+    X = cmvn(acoustic_features(z, sr, n_frames=T)["lpcc"])
+    phones = [p for p, _, _ in frame_segments(read_labels(utt.labels), T)]
+    res = fm.adapt_features(shipped, X, phones, fm.FmllrConfig(passes=3))
+    assert res.mode == "full" and len(res.objectives) >= 2
+    objs = np.array(res.objectives)
+    assert np.all(np.diff(objs) >= -1e-9 * np.abs(objs[1:]))
+    assert min(res.log_likelihoods[1:]) > res.log_likelihoods[0]
+    A = res.transform[:, :-1]
+    ll = shipped.log_likelihood(fm.apply_transform(X, res.transform), phones) + T * np.log(
+        abs(np.linalg.det(A)))
+    assert res.log_likelihoods[-1] == pytest.approx(ll, rel=1e-9)
