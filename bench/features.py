@@ -5,11 +5,12 @@ talkface: ``talkface.features.pipeline.corpus_features`` with an empty cache fol
 framing, numba Levinson-Durbin and LSP root search), the five optical preprocessing steps and
 the displacements, written to the cache.
 
-Reference, measured in the same run on the same utterances and the same number of processes:
-the same pipeline with the acoustic features computed by plain library calls frame by frame
-(``acoustic_features_reference``: numpy autocorrelation, pysptk's levdur, lpc2lsp and lpc2c per
-frame); the optical part is the same code in both, so the ratio is the acoustic speed-up
-diluted by the shared work.  Both sides run with one BLAS thread per process.
+Reference, measured in the same run on the same utterances, the same number of processes and
+the same batches of utterances per task: the same pipeline with the acoustic features computed
+by plain library calls frame by frame (``acoustic_features_reference``: numpy
+autocorrelation, pysptk's levdur, lpc2lsp and lpc2c per frame); the optical part is the same
+code in both, so the ratio is the acoustic speed-up diluted by the shared work.  Both sides
+run with one BLAS thread per process.
 
 Second line pair: the acoustic features alone (decoded audio in memory, one process), the
 batched path (framing, autocorrelation, Levinson-Durbin and the LSP root search over all
@@ -48,11 +49,11 @@ def _since(start: tuple[float, float]) -> tuple[float, float]:
     return now[0] - start[0], now[1] - start[1]
 
 
-def _reference_one(args):
+def _reference_batch(batch):
     from talkface.parallel import one_blas_thread
 
-    with one_blas_thread():  # as the talkface side
-        return _reference_features(*args)
+    with one_blas_thread():  # as the talkface side: once per batch of utterances
+        return [_reference_features(*args) for args in batch]
 
 
 def _reference_features(utt, neutral, roles, config):
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from talkface.corpus import load_corpus
-    from talkface.features.pipeline import FeatureConfig, _roles_for, corpus_features
+    from talkface.features.pipeline import FeatureConfig, _batches, _roles_for, corpus_features
 
     corpus = load_corpus(args.corpus)
     ids = [u.id for u in corpus.utterances][: args.limit]
@@ -104,8 +105,9 @@ def main(argv=None) -> int:
     from talkface.parallel import open_pool
 
     t0 = _clock()
-    with open_pool(args.jobs) as pool:
-        n = pool.map(_reference_one, [((u, neutral, roles, cfg),) for u in utts])
+    with open_pool(args.jobs) as pool:  # the same batches as corpus_features
+        batches = _batches([(u, neutral, roles, cfg) for u in utts], pool.n_workers)
+        n = [k for done in pool.map(_reference_batch, [(b,) for b in batches]) for k in done]
     t_ref, c_ref = _since(t0)
     (t_ac, c_ac), (t_ac_ref, c_ac_ref), n_ac = _acoustic_only(utts[: args.acoustic])
     failed = sum(1 for k in n if k < 0)

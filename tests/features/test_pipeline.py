@@ -88,3 +88,43 @@ def test_extract_audio_features_writes_a_versioned_file(tmp_path, fixtures_dir):
     (tmp_path / "g.npz").write_bytes(bytes(raw))
     with pytest.raises(ModelFormatError):
         load_audio_features(tmp_path / "g.npz")
+
+
+def test_batches_cover_the_work_in_order():
+    from talkface.features.pipeline import _batches
+
+    for n in (0, 1, 5, 7, 8, 9, 31, 64, 320, 1001):
+        for workers in (1, 2, 3, 16):
+            todo = list(range(n))
+            got = _batches(todo, workers)
+            assert [j for b in got for j in b] == todo  # every utterance once, in order
+            assert all(1 <= len(b) <= 16 for b in got)
+            assert len(got) >= min(n, 4 * workers)  # enough batches to keep the workers busy
+
+
+def test_batched_workers_give_the_serial_features_and_plain_cache_files(tmp_path):
+    import zipfile
+
+    c = mini_corpus(tmp_path / "c", n=9)
+    corpus = load_corpus(c)
+    bad = corpus.utterances[4]
+    bad.audio.write_bytes(bad.audio.read_bytes()[:500])
+    serial, fail_1, _ = corpus_features(corpus, use_cache=False)
+    cache = tmp_path / "cache"
+    pooled, fail_2, n_cached = corpus_features(corpus, n_jobs=2, cache_dir=cache)
+    assert n_cached == 0 and list(fail_1) == list(fail_2) == [bad.id]
+    assert list(pooled) == list(serial) == [u.id for u in corpus.utterances if u is not bad]
+    for uid, f in serial.items():
+        for name in ("lpcc", "lsp", "markers", "vdisp", "filled"):
+            np.testing.assert_array_equal(getattr(pooled[uid], name), getattr(f, name))
+        assert pooled[uid].segments == f.segments
+    files = sorted(cache.glob("*.npz"))
+    assert len(files) == 8
+    for p in files:
+        with zipfile.ZipFile(p) as z:  # the standard library's reader: stored, not deflated
+            assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_STORED}
+        uid = p.name.split("-")[0]
+        with np.load(p) as raw:
+            np.testing.assert_array_equal(raw["markers"], serial[uid].markers)
+    again, _, n_cached = corpus_features(corpus, n_jobs=2, cache_dir=cache)
+    assert n_cached == 8 and list(again) == list(serial)

@@ -206,11 +206,10 @@ def _load(path: Path, key: str) -> UtteranceFeatures | None:
     )
 
 
-def _job(args) -> tuple[str, UtteranceFeatures | str]:
-    utt, neutral, roles, config, path, key = args
+def _job(utt, neutral, roles, config, path, key) -> tuple[str, UtteranceFeatures | str]:
+    """One utterance's features (written to the cache at ``path``), or its one-line error."""
     try:
-        with one_blas_thread():  # small products; threads would only contend (see parallel)
-            f = utterance_features(utt, neutral, roles, config)
+        f = utterance_features(utt, neutral, roles, config)
     except DataError as exc:
         return utt.id, str(exc)
     if path is not None:
@@ -219,6 +218,24 @@ def _job(args) -> tuple[str, UtteranceFeatures | str]:
         except DataError as exc:  # the cache is an optimisation: a full disk must not stop us
             log.warning("feature cache not written (%s)", exc)
     return utt.id, f
+
+
+def _batch_job(jobs) -> list[tuple[str, UtteranceFeatures | str]]:
+    """:func:`_job` for several utterances under one BLAS-thread limit.
+
+    Small products; threads would only contend (see parallel).  Setting the limit costs 1-3 ms
+    (threadpoolctl scans the loaded libraries), a tenth of an utterance's features, so it is
+    paid once per batch rather than once per utterance.
+    """
+    with one_blas_thread():
+        return [_job(*job) for job in jobs]
+
+
+def _batches(todo: list, n_workers: int) -> list[list]:
+    """``todo`` in contiguous batches of at most 16, at least 4 batches per worker where
+    there are enough utterances (so that the last batches still spread over the workers)."""
+    size = max(1, min(16, len(todo) // (4 * max(n_workers, 1))))
+    return [todo[i:i + size] for i in range(0, len(todo), size)]
 
 
 def corpus_features(
@@ -251,7 +268,8 @@ def corpus_features(
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     if use_cache:
         _announce_cache(cache)
-    utts = [u for u in corpus.utterances if ids is None or u.id in set(ids)]
+    wanted = None if ids is None else set(ids)
+    utts = [u for u in corpus.utterances if wanted is None or u.id in wanted]
     neutral_path = corpus.spec.neutral_file
     extra = {"config": config.to_dict(), "roles": asdict(roles), "version": FEATURES_VERSION}
     out: dict[str, UtteranceFeatures] = {}
@@ -272,9 +290,11 @@ def corpus_features(
     with contextlib.ExitStack() as stack:
         if pool is None:
             pool = stack.enter_context(open_pool(min(n_jobs, len(todo)) if len(todo) > 1 else 1))
-        for _, (uid, res) in pool.imap_unordered(_job, [(job,) for job in todo]):
-            _collect(uid, res, out, failures)
-            bar.update(1)
+        for _, done in pool.imap_unordered(_batch_job, [(b,) for b in
+                                                        _batches(todo, pool.n_workers)]):
+            for uid, res in done:
+                _collect(uid, res, out, failures)
+            bar.update(len(done))
     bar.close()
     ordered = {u.id: out[u.id] for u in utts if u.id in out}
     return ordered, failures, n_cached
