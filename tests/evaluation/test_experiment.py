@@ -66,8 +66,12 @@ def test_no_test_utterance_reaches_any_fitted_part(tmp_path, monkeypatch):
     monkeypatch.setattr(model_mod, "train_model", spy)
     res = ex.run_task(task, feats, str(c), TINY)
     assert seen["ids"] == ids[:3] and res["test_ids"] == [ids[3]]
-    clean = train_model([feats[i] for i in ids[:3]], seen["model"].dbn.config,
-                        n_components=4, lms_seconds=None, phone_set=load_corpus(c).spec.inventory)
+    from talkface.parallel import one_blas_thread
+
+    with one_blas_thread():  # as run_task: a multithreaded BLAS sums in another order
+        clean = train_model([feats[i] for i in ids[:3]], seen["model"].dbn.config,
+                            n_components=4, lms_seconds=None,
+                            phone_set=load_corpus(c).spec.inventory)
     np.testing.assert_array_equal(seen["model"].transform.w_lms_, clean.transform.w_lms_)
     np.testing.assert_array_equal(seen["model"].transform.components_, clean.transform.components_)
     np.testing.assert_array_equal(seen["model"].dbn.means_v, clean.dbn.means_v)
