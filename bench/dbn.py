@@ -31,22 +31,33 @@ and sentence joint state, the forward pass does one multiply-add per predecessor
 emission product, the multiply by it and the normalisation (sum and scale); the backward pass
 one multiply per state for ``b * beta / c``, per arc one multiply and one add for beta and one
 multiply-add for the arc count, plus the posterior product and two occupancy adds per state;
-the emission tables and the Gaussian moments are matrix products (2 flops per multiply-add).
-The bound is that flop count, over *every* joint state of every frame (the banded recursion
-as defined), divided by this core's measured peak rate (a single-threaded 1024 x 1024 matrix
-product, i.e. vectorised FMA throughput).  The reported ratio says how far the kernel is from
-it.  The kernel itself only visits each frame's *active window* (the joint states whose scaled
-forward mass is above 1e-290; in a left-to-right sentence model a few phones wide: the script
-prints the share), which is how it gets within a small factor of a bound it would otherwise
-exceed by an order of magnitude (per-state gathers of the tied emissions, dependency chains and
-memory traffic keep a recursion far from matmul speed).
+the emission tables and the Gaussian moments are matrix products (2 flops per multiply-add,
+over the utterance's chain states).  The bound is that flop count, over *every* joint state of
+every frame (the banded recursion as defined), divided by this core's measured peak rate (a
+single-threaded 1024 x 1024 matrix product, i.e. vectorised FMA throughput).  The reported
+ratio says how far the kernel is from it.
 
-Output ends with exactly the four lines the team's checks read (numbers measured)::
+The **Viterbi bound** is defined the same way: per frame and joint state one add and one
+compare per predecessor arc (max-plus) and two adds for the emission (``la + lv``), over every
+joint state, plus the emission tables as a matrix product, at the same peak rate.
+
+What the bounds leave out, and why the ratios stay well above 1 (docs/performance.md has the
+measured parts): the kernel only visits each frame's *active window* of the forward pass (the
+joint states whose scaled forward mass is above 1e-290; a few phones wide, the script prints
+the share) and the support of beta inside it, so the recursion itself does far fewer flops than
+the bound counts; but the safe kernel's exact check runs the log-domain Viterbi recursion over
+every reachable joint state (it may prune nothing), which needs the full emission tables, and
+those are (T, 2D) x (2D, ~80) products with D = 15-20, which a BLAS runs at a fraction of the
+1024 x 1024 peak.  What remains is latency- and gather-bound (per-state gathers of the tied
+emissions, an exp per active chain state, loops a few dozen states long), far from FMA speed.
+
+Output ends with exactly the five lines the team's checks read (numbers measured)::
 
     E-step speedup vs hmmlearn: 312.4x
     Viterbi speedup vs hmmlearn: 41.0x
     E-step seconds for the full job: 0.61
     E-step ratio to the arithmetic bound: 5.2x
+    Viterbi ratio to the arithmetic bound: 4.1x
 """
 
 from __future__ import annotations
@@ -246,28 +257,37 @@ def estep_flops(model: PhoneDBNSet, utts) -> float:
         T, S = a.shape[0], sen.n_states
         arcs = int((sa.pred_p > 0).sum())
         per_frame = (2 * arcs + 4 * S) + (1 * S + 4 * arcs + 3 * S)
-        sa_u, sv_u = sen.audio_states.size, sen.visual_states.size
-        blas = 2 * T * (2 * sa_u * D_A + 2 * sv_u * D_V)  # emission tables
-        blas += 2 * T * (2 * sa_u * D_A + 2 * sv_u * D_V)  # first and second moments
-        total += T * per_frame + blas
+        total += T * per_frame + 2 * _emission_flops(sen, T)  # emission tables and moments
+    return total
+
+
+def _emission_flops(sen, T: int) -> float:
+    """One (T, 2D) x (2D, S_chain) product per stream: 2 flops per multiply-add."""
+    return 2 * T * (2 * sen.audio_states.size * D_A + 2 * sen.visual_states.size * D_V)
+
+
+def viterbi_flops(model: PhoneDBNSet, utts) -> float:
+    total = 0.0
+    for a, _, ph, _ in utts:
+        sen = model.sentence(ph)
+        sa = model.sentence_arrays(ph)
+        T, S = a.shape[0], sen.n_states
+        arcs = int((sa.pred_p > 0).sum())
+        total += T * (2 * arcs + 2 * S) + _emission_flops(sen, T)
     return total
 
 
 def active_fraction(model: PhoneDBNSet, utts) -> float:
     """Share of (frame, joint state) pairs inside the forward pass's active windows."""
-    from talkface.dbn import kernels
-
     inside = total = 0
+    ws = decoding.Workspace()
     for a, v, ph, _ in utts:
-        sen = model.sentence(ph)
         sa = model.sentence_arrays(ph)
-        la, lv = model.emission_tables(sen, a, v)
-        T, S = a.shape[0], sen.n_states
-        lo, hi = np.empty(T, dtype=np.int64), np.empty(T, dtype=np.int64)
-        kernels.forward_scaled(
-            la, lv, *kernels.shifted_tables(la, lv), sen.audio_col, sen.visual_col, sen.offsets,
-            sa.dia_p, sa.start_p, np.empty((T, S)), np.empty((T, S)), np.empty(T), np.empty(T),
-            lo, hi)
+        la, lv = model.emission_tables(sa.sentence, a, v)
+        T, S = a.shape[0], sa.n_states
+        decoding.run_scaled(sa, ws, la, lv, check=False, backward=False)
+        lo = ws.get("lo", (T,), dtype=np.int64)
+        hi = ws.get("hi", (T,), dtype=np.int64)
         inside += int((hi - lo + 1).sum())
         total += T * S
     return inside / total
@@ -321,14 +341,18 @@ def main(argv: list[str] | None = None) -> int:
     flops = estep_flops(model, utts) * scale_full
     bound = flops / peak
     frac = active_fraction(model, utts[: max(4, len(utts) // 8)])
+    vflops = viterbi_flops(model, utts) * scale_full
+    vbound = vflops / peak
     print(f"arithmetic bound: {flops / 1e9:.2f} GFLOP at {peak / 1e9:.1f} GFLOP/s "
           f"(1-thread matmul) = {bound:.3f} s")
+    print(f"Viterbi arithmetic bound: {vflops / 1e9:.2f} GFLOP = {vbound:.3f} s")
     print(f"active windows: {100 * frac:.1f}% of (frame, joint state) pairs carry forward mass "
           f"above 1e-290 (the recursion skips the rest)")
     print(f"E-step speedup vs hmmlearn: {h_estep_full / t_estep_full:.1f}x")
     print(f"Viterbi speedup vs hmmlearn: {h_vit_full / t_vit_full:.1f}x")
     print(f"E-step seconds for the full job: {t_estep_full:.2f}")
     print(f"E-step ratio to the arithmetic bound: {t_estep_full / bound:.1f}x")
+    print(f"Viterbi ratio to the arithmetic bound: {t_vit_full / vbound:.1f}x")
     return 0
 
 

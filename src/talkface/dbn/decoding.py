@@ -91,8 +91,10 @@ class SentenceArrays:
 
 
 def _log(x: np.ndarray) -> np.ndarray:
-    with np.errstate(divide="ignore"):
-        return np.log(x)
+    """``log x`` with ``-inf`` for zeros (``where`` instead of ``np.errstate``: the E-step takes
+    three of these per utterance and the context manager costs more than the logs)."""
+    out = np.full(x.shape, -np.inf)
+    return np.log(x, out=out, where=x != 0.0)
 
 
 def sentence_arrays(
@@ -132,11 +134,12 @@ class Workspace:
     def __init__(self) -> None:
         self._buffers: dict[str, np.ndarray] = {}
 
-    def get(self, name: str, shape: tuple[int, ...], zero: bool = False) -> np.ndarray:
+    def get(self, name: str, shape: tuple[int, ...], zero: bool = False,
+            dtype: type = np.float64) -> np.ndarray:
         n = math.prod(shape)
         buf = self._buffers.get(name)
-        if buf is None or buf.size < n:
-            buf = np.empty(max(n, 1))
+        if buf is None or buf.size < n or buf.dtype != dtype:
+            buf = np.empty(max(n, 1), dtype=dtype)
             self._buffers[name] = buf
         out = buf[:n].reshape(shape)
         if zero:
@@ -176,43 +179,46 @@ class FBResult:
     log_domain: bool = False
 
 
-def _scaled_answer_holds(
-    sa: SentenceArrays, la: np.ndarray, lv: np.ndarray, log_prob: float, alpha: np.ndarray,
-    lo: np.ndarray, hi: np.ndarray, post: tuple[np.ndarray, ...],
-) -> bool:
-    """Checks a scaled forward(-backward) answer must pass, else the log domain recomputes it.
+def run_scaled(
+    sa: SentenceArrays,
+    ws: Workspace,
+    la: np.ndarray,
+    lv: np.ndarray,
+    *,
+    check: bool = True,
+    backward: bool = True,
+    gamma: np.ndarray = _EMPTY2,
+    occ_a: np.ndarray = _EMPTY2,
+    occ_v: np.ndarray = _EMPTY2,
+    moments: tuple[np.ndarray, ...] | None = None,
+    arc_counts: np.ndarray = _EMPTY1,
+) -> tuple[int, float]:
+    """One call of :func:`talkface.dbn.kernels.scaled_fb` with workspace buffers.
 
-    The scaled recursion flushes joint states whose share of the forward mass is below
-    1e-290 (and cannot represent shares below ~e^-745 at all): after an outlier frame the
-    true path can be among them, and the scaled ``log p(O)`` is then thousands of nats short.
-    Exact bounds catch that: ``log p(O) >= max_q log p(O, q)`` (the log-domain Viterbi score,
-    which prunes nothing), and the Viterbi path must keep non-zero forward mass (and posterior,
-    when computed) at every frame; the posteriors of each frame must sum to one.
-
-    ``post`` holds whatever posteriors were computed: ``(gamma,)``, ``(occ_a, occ_v)`` or
-    nothing.
+    ``moments`` = ``(xa, xv, mom_a, mom_v, sum_a, sum_v)``: the augmented features (T, 2D) and
+    the (zeroed) accumulators their Gaussian moments go to.  Returns the kernel's
+    ``(status, log_prob)``; its forward output stays in the workspace buffers ``alpha``, ``lo``,
+    ``hi``.
     """
     sen = sa.sentence
-    path = np.empty(la.shape[0], dtype=np.int64)
-    lp_vit = kernels.viterbi(la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_lp,
-                             sa.start_lp, sa.final_lp, path)
-    if not np.isfinite(lp_vit):
-        return False
-    if log_prob < lp_vit - (1e-12 * abs(lp_vit) + 1e-9):
-        return False
-    t = np.arange(path.size)
-    if not (np.all(lo <= path) and np.all(path <= hi) and np.all(alpha[t, path] > 0.0)):
-        return False
-    for arr, col in zip(post, _post_columns(sen, len(post)), strict=True):
-        if not np.all(arr[t, path if col is None else col[path]] > 0.0):
-            return False
-        if np.abs(arr.sum(axis=1) - 1.0).max() > 1e-6:
-            return False
-    return True
-
-
-def _post_columns(sen: SentenceModel, n: int) -> tuple[np.ndarray | None, ...]:
-    return {0: (), 1: (None,), 2: (sen.audio_col, sen.visual_col)}[n]
+    T, S = la.shape[0], sa.n_states
+    alpha = ws.get("alpha", (T, S))
+    B = ws.get("B", (T, S))
+    bp = ws.get("bp", (T, S), dtype=np.int8)
+    path = ws.get("path", (T,), dtype=np.int64)
+    c = ws.get("c", (T,))
+    shift = ws.get("shift", (T,))
+    lo = ws.get("lo", (T,), dtype=np.int64)
+    hi = ws.get("hi", (T,), dtype=np.int64)
+    xa, xv, mom_a, mom_v, sum_a, sum_v = moments or (_EMPTY2,) * 4 + (_EMPTY1,) * 2
+    status, log_prob = kernels.scaled_fb(
+        la, lv, xa, xv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.dia_lp,
+        sa.start_p, sa.start_lp, sa.final_p, sa.final_lp, sen.dia_arc, sa.final_arc,
+        alpha, B, bp, path, c, shift, lo, hi,
+        gamma, occ_a, occ_v, mom_a, mom_v, sum_a, sum_v, arc_counts,
+        check, backward, gamma.size > 0, occ_a.size > 0, moments is not None,
+    )
+    return int(status), float(log_prob)
 
 
 def forward_backward(
@@ -241,8 +247,9 @@ def forward_backward(
     force_log : bool
         Use the log-domain kernel (tests).
     check : bool
-        Check the scaled answer against exact bounds (:func:`_scaled_answer_holds`) and
-        recompute it in the log domain where it fails them.  Off only to time the unchecked
+        Check the scaled answer against exact bounds (the checks of
+        :func:`talkface.dbn.kernels.scaled_fb`) and recompute it in the log domain where it
+        fails them.  Off only to time the unchecked
         kernel.
     workspace : Workspace, optional
         Scratch buffers to reuse; the returned ``occ_a``, ``occ_v`` then are views into it,
@@ -265,33 +272,10 @@ def forward_backward(
     counts = np.zeros(n_flat_arcs) if accumulate else _EMPTY1
     ok = False
     if not force_log:
-        alpha = ws.get("alpha", (T, S))
-        B = ws.get("B", (T, S))
-        c = np.empty(T)
-        shift = np.empty(T)
-        lo = np.empty(T, dtype=np.int64)
-        hi = np.empty(T, dtype=np.int64)
-        ea, ev, base = kernels.shifted_tables(la, lv)
-        ok = kernels.forward_scaled(
-            la, lv, ea, ev, base, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p,
-            sa.start_p, alpha, B, c, shift, lo, hi,
-        )
-        if ok:
-            log_cf = kernels.backward_accumulate(
-                B, c, alpha, lo, hi, sen.offsets, sa.dia_p, sa.final_p, sen.audio_col,
-                sen.visual_col, gamma, occ_a, occ_v, sen.dia_arc, sa.final_arc, counts,
-                store_gamma, accumulate,
-            )
-            # A finite likelihood with non-finite statistics also goes to the log kernel: on a
-            # 312-utterance corpus the scaled backward pass produced NaN occupancies (0 * inf
-            # where an active window had lost all its mass) although log_cf was finite.
-            ok = bool(np.isfinite(log_cf)) and all(
-                np.isfinite(a).all() for a in (gamma, occ_a, occ_v, counts) if a.size)
-            if ok:
-                log_prob = float(np.log(c).sum() + shift.sum() + log_cf)
-            if ok and check:
-                post = (gamma,) if store_gamma else (occ_a, occ_v) if accumulate else ()
-                ok = _scaled_answer_holds(sa, la, lv, log_prob, alpha, lo, hi, post)
+        status, log_prob = run_scaled(
+            sa, ws, la, lv, check=check, backward=store_gamma or accumulate, gamma=gamma,
+            occ_a=occ_a, occ_v=occ_v, arc_counts=counts)
+        ok = status == kernels.OK
     if not ok:
         # Underflow in the scaled domain, or truly impossible: the log kernel decides.
         for arr in (gamma, occ_a, occ_v, counts):
@@ -335,7 +319,9 @@ def log_likelihood(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> float:
     return forward_backward(sa, la, lv, store_gamma=False).log_prob
 
 
-def viterbi_path(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> tuple[np.ndarray, float]:
+def viterbi_path(
+    sa: SentenceArrays, la: np.ndarray, lv: np.ndarray, workspace: Workspace | None = None
+) -> tuple[np.ndarray, float]:
     """Best joint-state path.  ``(T, Sa), (T, Sv) -> (T,)`` sentence joint-state indices.
 
     Returns ``(path, log_prob)``; ``path`` is all -1 and ``log_prob`` is ``-inf`` if no path
@@ -344,10 +330,12 @@ def viterbi_path(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> tuple[np
     la = np.ascontiguousarray(la, dtype=np.float64)
     lv = np.ascontiguousarray(lv, dtype=np.float64)
     sen = sa.sentence
-    path = np.empty(la.shape[0], dtype=np.int64)
+    T = la.shape[0]
+    path = np.empty(T, dtype=np.int64)
+    bp = (workspace or Workspace()).get("bp", (T, sa.n_states), dtype=np.int8)
     lp = kernels.viterbi(
         la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_lp, sa.start_lp, sa.final_lp,
-        path,
+        bp, path,
     )
     return path, float(lp)
 
@@ -369,21 +357,10 @@ def causal_path(sa: SentenceArrays, la: np.ndarray, lv: np.ndarray) -> tuple[np.
     T = la.shape[0]
     S = sa.n_states
     sen = sa.sentence
-    alpha = np.zeros((T, S))  # zeros: the kernel writes only the active windows
-    B = np.empty((T, S))
-    c = np.empty(T)
-    shift = np.empty(T)
-    lo = np.empty(T, dtype=np.int64)
-    hi = np.empty(T, dtype=np.int64)
-    ea, ev, base = kernels.shifted_tables(la, lv)
-    ok = kernels.forward_scaled(
-        la, lv, ea, ev, base, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.start_p,
-        alpha, B, c, shift, lo, hi,
-    )
-    if ok:
-        fin = float((alpha[-1] * sa.final_p).sum())
-        lp = float(np.log(c).sum() + shift.sum() + (np.log(fin) if fin > 0 else -np.inf))
-        ok = np.isfinite(lp) and _scaled_answer_holds(sa, la, lv, lp, alpha, lo, hi, ())
+    ws = Workspace()
+    alpha = ws.get("alpha", (T, S), zero=True)  # zeros: the kernel writes only the windows
+    status, lp = run_scaled(sa, ws, la, lv, backward=False)
+    ok = status == kernels.OK
     if not ok:
         # Underflow, a failed check or impossible: the log-domain forward decides.
         lalpha = np.empty((T, S))

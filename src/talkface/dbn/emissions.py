@@ -36,14 +36,10 @@ def log_gaussian_diag(X: np.ndarray, means: np.ndarray, variances: np.ndarray) -
     ndarray of shape (T, S), float64
         ``log N(X[t]; means[s], diag(variances[s]))``.
     """
-    X = np.asarray(X, dtype=np.float64)
-    prec = 1.0 / variances
-    const = -0.5 * (
-        X.shape[1] * _LOG_2PI + np.log(variances).sum(axis=1) + (means**2 * prec).sum(axis=1)
-    )
-    # Expanded square: two BLAS products instead of a (T, S, D) temporary.
-    out = X @ (means * prec).T
-    out -= 0.5 * ((X * X) @ prec.T)
+    # Expanded square, one BLAS product with a contiguous (2D, S) operand: [x*x, x] @ W + c
+    # (gaussian_table), instead of a (T, S, D) temporary or two products with transposes.
+    W, const = gaussian_table(means, variances)
+    out = augment(X) @ W
     out += const
     return out
 
@@ -132,7 +128,7 @@ def chain_log_likelihoods(
 def gaussian_table(means: np.ndarray, variances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Linear form of diagonal Gaussian log densities for :func:`table_log_likelihoods`.
 
-    ``(P, N, D) -> W (2D, P*N), const (P*N,)`` with
+    ``(P, N, D)`` (or ``(S, D)``) ``-> W (2D, P*N), const (P*N,)`` with
     ``log N(x; mu, diag(var)) = [x*x, x] @ W + const``: one matrix product per utterance
     instead of several array operations (the E-step evaluates it for every utterance).
     """

@@ -45,43 +45,122 @@ _FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal ari
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def forward_scaled(
-    la, lv, ea, ev, base, acol, vcol, offsets, dia_p, start_p, alpha, B, c, shift, lo, hi,
+def _viterbi_step(delta, best, bpt, offsets, dia_lp, lat, lvt, acol, vcol, vhi):
+    """One max-plus step over the joint states ``0..vhi`` (those above are unreachable).
+
+    ``best[s] = max_m delta[s - d_m] + log a(s - d_m -> s)`` with the argmax diagonal in
+    ``bpt[s]`` (the first on ties), then ``delta[s] = best[s] + la[acol[s]] + lv[vcol[s]]``.
+    ``offsets[0] == 0`` (the self loops) initialises the maximum.
+    """
+    row0 = dia_lp[0]
+    for s in range(vhi + 1):
+        best[s] = delta[s] + row0[s]
+        bpt[s] = 0
+    for m in range(1, offsets.size):
+        # Slices and plain loop counters as indices keep numba from emitting wraparound tests.
+        d = offsets[m]
+        n = vhi + 1 - d
+        row = dia_lp[m, d:vhi + 1]
+        src = delta[:n]
+        bst = best[d:vhi + 1]
+        bpm = bpt[d:vhi + 1]
+        for i in range(n):
+            v = src[i] + row[i]
+            if v > bst[i]:
+                bst[i] = v
+                bpm[i] = m
+    for s in range(vhi + 1):
+        delta[s] = best[s] + lat[acol[s]] + lvt[vcol[s]]
+
+
+# Return codes of scaled_fb (anything but OK: the caller recomputes in the log domain).
+OK = 0
+UNDERFLOW = 1  # no reachable joint state in floating point at some frame, or no final state
+CHECK_FAILED = 2  # the scaled answer failed one of the exact checks (or no path exists)
+NOT_FINITE = 3  # a non-finite statistic
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def scaled_fb(
+    la, lv, xa, xv,
+    acol, vcol, offsets, dia_p, dia_lp, start_p, start_lp, final_p, final_lp, dia_arc, final_arc,
+    alpha, B, bp, path, c, shift, lo, hi,
+    gamma, occ_a, occ_v, mom_a, mom_v, sum_a, sum_v, arc_counts,
+    check, backward, store_gamma, occ_tables, moments,
 ):
-    """Scaled forward pass over the active window.  ``(T, Sa), (T, Sv) -> alpha-hat (T, S)``.
+    """The safe scaled forward-backward of one utterance, fused with its checks and the E-step sums.
 
-    ``ea = exp(la - max_k la[:, k])`` and ``ev`` likewise are the per-frame shifted chain-state
-    emissions and ``base[t]`` the sum of the two per-frame maxima (see :func:`shifted_tables`;
-    numpy's vectorised exp makes them cheaper outside the kernel).  Transitions are in diagonal
-    form: ``a(s - offsets[m] -> s) = dia_p[m, s]``.  Writes ``alpha[t] = p(q_t | O_1..t)`` (rows
-    sum to 1), ``B[t, s]`` the emission of joint state ``s`` divided by ``exp(shift[t])``, and
+    Emissions: the chain-state tables ``la`` (T, Sa), ``lv`` (T, Sv) (stream-weighted
+    log-likelihoods), ``log b_t(s) = la[t, acol[s]] + lv[t, vcol[s]]`` (Eq. 9).  ``xa`` (T, 2Da),
+    ``xv`` (T, 2Dv) are the augmented features ``[x*x, x]`` the moments are taken of (zero
+    width for a stream without moments).
+
+    **Forward** (each frame t): only the chain states of the *active window* (the joint states
+    whose scaled forward mass is above ``_FLUSH``: ``lo[t] <= s <= hi[t]``, and their
+    successors) are exponentiated, shifted by their maxima (``shift[t] = max la[t, k] +
+    max lv[t, k]`` over the window's chain states k), and ``alpha[t] = p(q_t | O_1..t)`` (rows
+    sum to 1, written only inside the window), ``B[t, s]`` the shifted joint emission and
     ``c[t]`` the normaliser, so that
-    ``log p(O_1..T, q_T) = sum_t log c[t] + shift[t] + log alpha[T-1]``.
+    ``log p(O) = sum_t log c[t] + shift[t] + log sum_s alpha[T-1, s] final_p[s]``.  A frame whose
+    normaliser falls below ``_TINY`` is recomputed with an exact shift (its best reachable
+    state).  With ``check``, the same loop runs the log-domain Viterbi recursion over *every*
+    reachable joint state (it prunes nothing: the exact bound ``log p(O) >= max_q log p(O, q)``).
 
-    Only the *active window* ``lo[t] <= s <= hi[t]`` (first and last state with non-zero
-    alpha) is computed and valid; ``alpha`` and ``B`` are not written outside it.  In a
-    left-to-right sentence model the window is a few phones wide (states behind decay below
-    ``_FLUSH``, states ahead are not reachable yet), so the work per frame is a fraction of S.
+    **Checks** (``check``): the scaled recursion flushes states whose share of the forward mass
+    is below 1e-290, which loses the true path after an outlier frame.  The answer must satisfy
+    ``log p(O) >= max_q log p(O, q) - (1e-12 |.| + 1e-9)``; the Viterbi path must stay inside the
+    active windows with non-zero forward mass and (when posteriors are computed) non-zero
+    posterior (of its joint state with ``store_gamma``, else of its chain states); the
+    posteriors of every frame must sum to one within 1e-6.
+
+    **Backward** (``backward``): the scaled backward recursion over the same windows, fused with
+    the statistics: ``gamma`` (T, S) if ``store_gamma`` (zeroed by the caller); chain-state
+    posteriors added to the tables ``occ_a`` (T, Sa), ``occ_v`` if ``occ_tables``, or, if
+    ``moments``, to their sums ``sum_a`` (Sa,) and first and second moments
+    ``mom_a[k] += gamma_t(k) [x_t*x_t, x_t]`` (Sa, 2Da) (zeroed by the caller); expected arc
+    counts ``sum_t xi_t(s - d_m -> s)`` to ``arc_counts[dia_arc[m, s]]`` and the final exit to
+    ``arc_counts[final_arc]`` (if ``final_arc >= 0``) when either is accumulated.
 
     Returns
     -------
-    ok : bool
-        False when some frame has no reachable joint state in floating point (the caller falls
-        back to the log-domain kernel, which tells true impossibility from underflow).
+    status : int
+        ``OK``, or why the log domain must recompute the item (``UNDERFLOW``, ``CHECK_FAILED``,
+        ``NOT_FINITE``); the outputs are then incomplete.
+    log_prob : float
+        ``log p(O)`` when ``status == OK``.
     """
     T, S = alpha.shape
     M = offsets.size
     dmax = offsets[M - 1]
+    Sa = la.shape[1]
+    Sv = lv.shape[1]
+    accumulate = occ_tables or moments
+    ea = np.empty(Sa)
+    ev = np.empty(Sv)
+    stamp_a = np.full(Sa, -1)
+    stamp_v = np.full(Sv, -1)
+    cols_a = np.empty(Sa, dtype=np.int64)
+    cols_v = np.empty(Sv, dtype=np.int64)
     pre = np.zeros(S)
+    delta = np.full(S, -np.inf)
+    best = np.empty(S)
     plo = S
     phi = -1
     for s in range(S):
         if start_p[s] > 0.0:
             plo = min(plo, s)
             phi = max(phi, s)
+    vhi = phi
     for t in range(T):
-        if not np.isfinite(base[t]):
-            return False
+        lat = la[t]
+        lvt = lv[t]
+        if check:
+            if t == 0:
+                for s in range(vhi + 1):
+                    delta[s] = start_lp[s] + lat[acol[s]] + lvt[vcol[s]]
+            else:
+                vhi = min(S - 1, vhi + dmax)
+                _viterbi_step(delta, best, bp[t], offsets, dia_lp, lat, lvt, acol, vcol, vhi)
         if t == 0:
             wlo, whi = plo, phi
             for s in range(wlo, whi + 1):
@@ -90,9 +169,7 @@ def forward_scaled(
             prev = alpha[t - 1]
             wlo = plo
             whi = min(S - 1, phi + dmax)
-            # One contiguous multiply-add sweep per diagonal over the window (this vectorises;
-            # plain loop counters as indices keep numba from emitting wraparound tests).
-            # offsets[0] == 0 (the self loops) initialises the sum.
+            # One contiguous multiply-add sweep per diagonal over the window (this vectorises).
             row0 = dia_p[0]
             for s in range(wlo, phi + 1):
                 pre[s] = row0[s] * prev[s]
@@ -105,32 +182,56 @@ def forward_scaled(
                 row = dia_p[m]
                 for s in range(s0, s1 + 1):
                     pre[s] += row[s] * prev[s - d]
-        eat = ea[t]
-        evt = ev[t]
         Bt = B[t]
         at = alpha[t]
+        # The chain states the window needs (exp only of those), shifted by their maxima.
+        na = 0
+        nv = 0
+        ma = -np.inf
+        mv = -np.inf
+        for s in range(wlo, whi + 1):
+            ka = acol[s]
+            kv = vcol[s]
+            if stamp_a[ka] != t:
+                stamp_a[ka] = t
+                cols_a[na] = ka
+                na += 1
+                ma = max(ma, lat[ka])
+            if stamp_v[kv] != t:
+                stamp_v[kv] = t
+                cols_v[nv] = kv
+                nv += 1
+                mv = max(mv, lvt[kv])
+        if not (np.isfinite(ma) and np.isfinite(mv)):
+            return UNDERFLOW, -np.inf
+        for i in range(na):
+            ea[cols_a[i]] = math.exp(lat[cols_a[i]] - ma)
+        for i in range(nv):
+            ev[cols_v[i]] = math.exp(lvt[cols_v[i]] - mv)
         tot = 0.0
         for s in range(wlo, whi + 1):
-            bb = eat[acol[s]] * evt[vcol[s]]
+            ka = acol[s]
+            kv = vcol[s]
+            bb = ea[ka] * ev[kv]
             Bt[s] = bb
             x = bb * pre[s]
             at[s] = x
             tot += x
-        sh = base[t]
+        sh = ma + mv
         if tot < _TINY:
             # Exact recomputation of this frame: shift by the best reachable joint state.
             mx = -np.inf
             for s in range(wlo, whi + 1):
                 if pre[s] > 0.0:
-                    v = math.log(pre[s]) + la[t, acol[s]] + lv[t, vcol[s]]
+                    v = math.log(pre[s]) + lat[acol[s]] + lvt[vcol[s]]
                     if v > mx:
                         mx = v
             if not np.isfinite(mx):
-                return False
+                return UNDERFLOW, -np.inf
             tot = 0.0
             for s in range(wlo, whi + 1):
                 if pre[s] > 0.0:
-                    e = la[t, acol[s]] + lv[t, vcol[s]] - mx
+                    e = lat[acol[s]] + lvt[vcol[s]] - mx
                     bb = math.exp(min(e, _MAX_EXP))
                     Bt[s] = bb
                     x = bb * pre[s]
@@ -146,7 +247,7 @@ def forward_scaled(
         for s in range(wlo, whi + 1):
             # Flush mass below _FLUSH to zero: denormal arithmetic is ~100x slower.  Usually
             # such states are decaying out of reach; when one was not (it wins later), the
-            # caller's checks catch it and the log domain recomputes the item.
+            # checks catch it and the log domain recomputes the item.
             x = at[s] * inv
             if x > _FLUSH:
                 at[s] = x
@@ -162,123 +263,153 @@ def forward_scaled(
         lo[t] = nlo
         hi[t] = nhi
         plo, phi = nlo, nhi
-    return True
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _shift_rows(x, out, base):
-    """``out[t] = x[t] - max x[t]``; adds the row maxima to ``base`` (-inf rows stay -inf)."""
-    T, S = x.shape
+    cf = 0.0
+    for s in range(lo[T - 1], hi[T - 1] + 1):
+        cf += alpha[T - 1, s] * final_p[s]
+    if not cf > 0.0:
+        return UNDERFLOW, -np.inf
+    log_prob = math.log(cf)
     for t in range(T):
-        r = x[t]
-        m = -np.inf
-        for k in range(S):
-            v = r[k]
-            m = v if v > m else m
-        o = out[t]
-        if np.isfinite(m):
-            for k in range(S):
-                o[k] = r[k] - m
-        else:
-            for k in range(S):
-                o[k] = 0.0
-        base[t] += m
-
-
-def shifted_tables(la, lv):
-    """``(T, Sa), (T, Sv) -> ea, ev, base``: chain-state emissions shifted by per-frame maxima.
-
-    ``ea[t] = exp(la[t] - max la[t])`` (in (0, 1], the best state is 1), likewise ``ev``, and
-    ``base[t] = max la[t] + max lv[t]``; ``base`` is -inf on frames where a chain has no finite
-    value (the forward kernel then reports failure).  The shift runs in numba (row maxima of
-    short rows are slow in numpy), the exp in numpy (vectorised).
-    """
-    T = la.shape[0]
-    base = np.zeros(T)
-    ea = np.empty_like(la)
-    ev = np.empty_like(lv)
-    _shift_rows(la, ea, base)
-    _shift_rows(lv, ev, base)
-    np.exp(ea, out=ea)
-    np.exp(ev, out=ev)
-    return ea, ev, base
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def backward_accumulate(
-    B, c, alpha, lo, hi, offsets, dia_p, final_p, acol, vcol,
-    gamma, occ_a, occ_v, dia_arc, final_arc, arc_counts, store_gamma, accumulate,
-):
-    """Scaled backward pass over the forward's active windows, fused with the E-step sums.
-
-    Uses the output of :func:`forward_scaled` (``lo``, ``hi``: its windows).  Beta is only
-    needed where alpha is non-zero (the posterior is their product), so the recursion runs over
-    the same windows.  If ``accumulate``, adds the chain-state posteriors to
-    ``occ_a[t, acol[s]]`` and ``occ_v[t, vcol[s]]`` (zeroed by the caller) and the expected
-    number of uses of every arc, ``sum_t xi_t(s - offsets[m] -> s)``, to
-    ``arc_counts[dia_arc[m, s]]`` (and one final exit to ``arc_counts[final_arc]`` if
-    ``final_arc >= 0``); writes ``gamma`` (T, S; zeroed by the caller) if ``store_gamma``.
-
-    Returns
-    -------
-    log_cf : float
-        ``log sum_s alpha[T-1, s] final_p[s]``, the final term of ``log p(O)`` (``-inf`` when
-        no final state is active: the caller falls back to the log domain).
-    """
-    T, S = alpha.shape
-    M = offsets.size
+        log_prob += math.log(c[t]) + shift[t]
+    if check:
+        top = -np.inf
+        arg = -1
+        for s in range(S):
+            v = delta[s] + final_lp[s]
+            if v > top:
+                top = v
+                arg = s
+        if arg < 0 or not np.isfinite(top):
+            return CHECK_FAILED, -np.inf
+        if log_prob < top - (1e-12 * abs(top) + 1e-9):
+            return CHECK_FAILED, -np.inf
+        s = arg
+        for t in range(T - 1, -1, -1):
+            path[t] = s
+            if not (lo[t] <= s <= hi[t] and alpha[t, s] > 0.0):
+                return CHECK_FAILED, -np.inf
+            if t > 0:
+                s = s - offsets[bp[t, s]]
+    if not backward:
+        return OK, log_prob
+    check_post = check and (store_gamma or accumulate)
     beta = np.zeros(S)
     nb = np.zeros(S)
     g = np.zeros(S)
     xs = np.zeros((M, S)) if accumulate else np.zeros((0, 0))
-    cf = 0.0
-    wlo, whi = lo[T - 1], hi[T - 1]
-    for s in range(wlo, whi + 1):
-        cf += alpha[T - 1, s] * final_p[s]
-    if cf <= 0.0:
-        return -np.inf
-    for s in range(wlo, whi + 1):
-        beta[s] = final_p[s] / cf
+    oa = np.zeros(Sa if moments else 0)  # one frame's chain-state posteriors (moments)
+    ov = np.zeros(Sv if moments else 0)
+    touched_a = np.empty(Sa if moments else 0, dtype=np.int64)
+    touched_v = np.empty(Sv if moments else 0, dtype=np.int64)
+    stamp_a[:] = -1
+    stamp_v[:] = -1
+
+    # Beta is carried only over its *support* [blo, bhi] inside the forward window: half of
+    # a window's states have no path to the end that survives the flush (beta exactly 0), and
+    # skipping exact zeros changes no bit of any sum.
+    blo = S
+    bhi = -1
+    for s in range(lo[T - 1], hi[T - 1] + 1):
+        b = final_p[s] / cf
+        beta[s] = b
+        if b > 0.0:
+            blo = min(blo, s)
+            bhi = s
     for t in range(T - 1, -1, -1):
         at = alpha[t]
-        wlo, whi = lo[t], hi[t]
-        if store_gamma or accumulate:
-            gt = gamma[t] if store_gamma else g  # g is free at this point
-            oa = occ_a[t] if accumulate else g
-            ov = occ_v[t] if accumulate else g
-            for s in range(wlo, whi + 1):
+        tot = 0.0
+        if store_gamma:
+            gt = gamma[t]
+            for s in range(blo, bhi + 1):
                 gm = at[s] * beta[s]
-                if store_gamma:
-                    gt[s] = gm
-                if accumulate:
-                    oa[acol[s]] += gm
-                    ov[vcol[s]] += gm
+                gt[s] = gm
+                tot += gm
+            if check_post and not gt[path[t]] > 0.0:
+                return CHECK_FAILED, -np.inf
+        if occ_tables:
+            ta = occ_a[t]
+            tv = occ_v[t]
+            tot = 0.0
+            for s in range(blo, bhi + 1):
+                gm = at[s] * beta[s]
+                ta[acol[s]] += gm
+                tv[vcol[s]] += gm
+                tot += gm
+            if check_post and not store_gamma and not (
+                    ta[acol[path[t]]] > 0.0 and tv[vcol[path[t]]] > 0.0):
+                return CHECK_FAILED, -np.inf
+        if moments:
+            na = 0
+            nv = 0
+            tot = 0.0
+            for s in range(blo, bhi + 1):
+                gm = at[s] * beta[s]
+                if gm == 0.0:
+                    continue
+                ka = acol[s]
+                kv = vcol[s]
+                if stamp_a[ka] != t:
+                    stamp_a[ka] = t
+                    touched_a[na] = ka
+                    na += 1
+                if stamp_v[kv] != t:
+                    stamp_v[kv] = t
+                    touched_v[nv] = kv
+                    nv += 1
+                oa[ka] += gm
+                ov[kv] += gm
+                tot += gm
+            if check_post and not store_gamma and not (
+                    oa[acol[path[t]]] > 0.0 and ov[vcol[path[t]]] > 0.0):
+                return CHECK_FAILED, -np.inf
+            xat = xa[t]
+            xvt = xv[t]
+            for i in range(na):
+                k = touched_a[i]
+                o = oa[k]
+                oa[k] = 0.0
+                sum_a[k] += o
+                mk = mom_a[k]
+                for d in range(xat.size):
+                    mk[d] += o * xat[d]
+            for i in range(nv):
+                k = touched_v[i]
+                o = ov[k]
+                ov[k] = 0.0
+                sum_v[k] += o
+                mk = mom_v[k]
+                for d in range(xvt.size):
+                    mk[d] += o * xvt[d]
+        if check_post and not abs(tot - 1.0) <= 1e-6:
+            return CHECK_FAILED, -np.inf
+        if not np.isfinite(tot):
+            return NOT_FINITE, -np.inf
         if t == 0:
             break
         inv = 1.0 / c[t]
         Bt = B[t]
         plo, phi = lo[t - 1], hi[t - 1]
-        for s in range(wlo, whi + 1):
+        glo = S
+        ghi = -1
+        for s in range(blo, bhi + 1):
             x = Bt[s] * beta[s] * inv
-            g[s] = x if x > _FLUSH else 0.0  # as in the forward pass: no denormals
+            if x > _FLUSH:  # as in the forward pass: no denormals
+                g[s] = x
+                glo = min(glo, s)
+                ghi = s
+            else:
+                g[s] = 0.0
         # beta_{t-1}[j] = sum_m a(j -> j + d_m) g[j + d_m], for j in the window of t - 1 and
-        # j + d_m in the window of t.
-        row0 = dia_p[0]
-        for j in range(plo, phi + 1):
-            nb[j] = 0.0
-        j0 = max(plo, wlo)
-        j1 = min(phi, whi)
+        # j + d_m in the support of g.
+        j0 = max(plo, glo - dmax)
+        j1 = min(phi, ghi)
         for j in range(j0, j1 + 1):
-            nb[j] = row0[j] * g[j]
+            nb[j] = 0.0
         prev = alpha[t - 1]
-        if accumulate:
-            x0 = xs[0]
-            for j in range(j0, j1 + 1):
-                x0[j] += prev[j] * g[j]
-        for m in range(1, M):
+        for m in range(M):
             d = offsets[m]
-            s0 = max(plo + d, wlo)
-            s1 = min(phi + d, whi)
+            s0 = max(plo + d, glo)
+            s1 = min(phi + d, ghi)
             row = dia_p[m]
             if accumulate:
                 xrow = xs[m]
@@ -289,8 +420,14 @@ def backward_accumulate(
             else:
                 for s in range(s0, s1 + 1):
                     nb[s - d] += row[s] * g[s]
-        for j in range(plo, phi + 1):
-            beta[j] = nb[j]
+        blo = S
+        bhi = -1
+        for j in range(j0, j1 + 1):
+            b = nb[j]
+            beta[j] = b
+            if b > 0.0:
+                blo = min(blo, j)
+                bhi = j
     if accumulate:
         # xi needs the transition probability once per arc, not once per frame.
         for m in range(M):
@@ -300,7 +437,10 @@ def backward_accumulate(
                     arc_counts[k] += dia_p[m, s] * xs[m, s]
         if final_arc >= 0:
             arc_counts[final_arc] += 1.0  # every utterance leaves by its final exit
-    return math.log(cf)
+        for k in range(arc_counts.size):
+            if not np.isfinite(arc_counts[k]):
+                return NOT_FINITE, -np.inf
+    return OK, log_prob
 
 
 @njit(cache=True, nogil=True)
@@ -396,11 +536,13 @@ def fb_log(
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def viterbi(la, lv, acol, vcol, offsets, dia_lp, start_lp, final_lp, path):
+def viterbi(la, lv, acol, vcol, offsets, dia_lp, start_lp, final_lp, bp, path):
     """Best joint-state path.  ``(T, Sa), (T, Sv) -> path (T,)``.
 
     Log domain (max-plus needs no scaling), transitions in diagonal form
-    (``log a(s - offsets[m] -> s) = dia_lp[m, s]``); back-pointers are the diagonal (int8).
+    (``log a(s - offsets[m] -> s) = dia_lp[m, s]``); back-pointers ``bp`` (T, S) are the
+    diagonal (int8, a workspace the caller provides).  Frame t only visits the joint states
+    reachable in t steps (the rest are -inf).
 
     Returns
     -------
@@ -409,32 +551,18 @@ def viterbi(la, lv, acol, vcol, offsets, dia_lp, start_lp, final_lp, path):
     """
     T = la.shape[0]
     S = dia_lp.shape[1]
-    M = offsets.size
-    bp = np.zeros((T, S), dtype=np.int8)
-    delta = np.empty(S)
+    dmax = offsets[offsets.size - 1]
+    delta = np.full(S, -np.inf)
     best = np.empty(S)
+    vhi = -1
     for s in range(S):
+        if start_lp[s] > -np.inf:
+            vhi = s
+    for s in range(vhi + 1):
         delta[s] = start_lp[s] + la[0, acol[s]] + lv[0, vcol[s]]
     for t in range(1, T):
-        bpt = bp[t]
-        for s in range(S):
-            best[s] = -np.inf
-        for m in range(M):
-            d = offsets[m]
-            n = S - d
-            row = dia_lp[m, d:]
-            src = delta[:n]
-            bst = best[d:]
-            bpm = bpt[d:]
-            for i in range(n):
-                v = src[i] + row[i]
-                if v > bst[i]:
-                    bst[i] = v
-                    bpm[i] = m
-        lat = la[t]
-        lvt = lv[t]
-        for s in range(S):
-            delta[s] = best[s] + lat[acol[s]] + lvt[vcol[s]]
+        vhi = min(S - 1, vhi + dmax)
+        _viterbi_step(delta, best, bp[t], offsets, dia_lp, la[t], lv[t], acol, vcol, vhi)
     top = -np.inf
     arg = -1
     for s in range(S):

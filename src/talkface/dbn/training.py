@@ -51,8 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from talkface.dbn import decoding
-from talkface.dbn.emissions import augment, gaussian_mstep, gaussian_table, table_log_likelihoods
+from talkface.dbn import decoding, kernels
+from talkface.dbn.emissions import augment, gaussian_mstep, gaussian_table
 from talkface.dbn.models import (
     DBNConfig,
     PhoneDBNSet,
@@ -191,6 +191,31 @@ def _estep_shared(payload: dict[str, Any], refs: Sequence[tuple], mode: str) -> 
     return estep_chunk(payload, items, mode)
 
 
+def _tables(xa, xv, Wa, ca, Wv, cv, wa, wv, sen, T, ws=None):
+    """Chain-state log-likelihood tables ``(T, Sa), (T, Sv)`` (zeros for a left-out stream);
+    in workspace buffers when ``ws`` is given (fresh arrays per utterance cost page faults)."""
+    out = []
+    for name, x, W, c, w, states in (("la", xa, Wa, ca, wa, sen.audio_states),
+                                     ("lv", xv, Wv, cv, wv, sen.visual_states)):
+        buf = np.zeros((T, states.size)) if ws is None else ws.get(name, (T, states.size))
+        if x is None:
+            buf.fill(0.0)
+        else:
+            np.matmul(x, W[:, states], out=buf)
+            buf += c[states]
+            if w != 1.0:
+                buf *= w
+        out.append(buf)
+    return out[0], out[1]
+
+
+def _moments(occ, x):
+    """Chain-state occupancies (T, S) -> their sums (S,) and moments ``occ.T @ x`` (S, 2D)."""
+    if x is None:
+        return None, None
+    return occ.sum(axis=0), occ.T @ x
+
+
 def estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> _Stats:
     """E-step statistics of a chunk of items ``(index, audio, visual, phone_ids[, ref])``.
 
@@ -226,40 +251,50 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
         sen = sa.sentence
         xa = augment(audio) if wa != 0.0 else None
         xv = augment(visual) if wv != 0.0 else None
-        if mode == "uniform":
-            path = _uniform_path(topo, T)
-            counts, occ_a, occ_v = _hard_counts(sen, sa, path, P * n_arcs)
-            lp = 0.0
-        else:
-            la = (table_log_likelihoods(xa, Wa, ca, sen.audio_states, wa) if xa is not None
-                  else np.zeros((T, sen.audio_states.size)))
-            lv = (table_log_likelihoods(xv, Wv, cv, sen.visual_states, wv) if xv is not None
-                  else np.zeros((T, sen.visual_states.size)))
-            if mode == "viterbi":
-                path, lp = decoding.viterbi_path(sa, la, lv)
-                if not np.isfinite(lp):
-                    st.failed.append(idx)
-                    continue
-                counts, occ_a, occ_v = _hard_counts(sen, sa, path, P * n_arcs)
+        if mode == "bw":
+            # The fused kernel: checked scaled forward-backward with the Gaussian moments
+            # accumulated over the active windows; the log domain recomputes what fails.
+            la, lv = _tables(xa, xv, Wa, ca, Wv, cv, wa, wv, sen, T, ws)
+            counts = np.zeros(P * n_arcs)
+            xm_a = xa if xa is not None else np.empty((T, 0))  # zero width: no moments
+            xm_v = xv if xv is not None else np.empty((T, 0))
+            mom = (xm_a, xm_v, np.zeros((la.shape[1], xm_a.shape[1])),
+                   np.zeros((lv.shape[1], xm_v.shape[1])), np.zeros(la.shape[1]),
+                   np.zeros(lv.shape[1]))
+            status, lp = decoding.run_scaled(sa, ws, la, lv, moments=mom, arc_counts=counts)
+            if status == kernels.OK:
+                mom_a, mom_v, sum_a, sum_v = mom[2:]
             else:
                 res = decoding.forward_backward(sa, la, lv, n_flat_arcs=P * n_arcs,
-                                                store_gamma=False, accumulate=True, workspace=ws)
+                                                store_gamma=False, accumulate=True,
+                                                force_log=True, workspace=ws)
                 if not np.isfinite(res.log_prob):
                     st.failed.append(idx)
                     continue
-                lp, counts, occ_a, occ_v = res.log_prob, res.arc_counts, res.occ_a, res.occ_v
+                lp, counts = res.log_prob, res.arc_counts
+                sum_a, mom_a, sum_v, mom_v = (*_moments(res.occ_a, xa), *_moments(res.occ_v, xv))
+        else:
+            if mode == "uniform":
+                path = _uniform_path(topo, T)
+                lp = 0.0
+            else:
+                la, lv = _tables(xa, xv, Wa, ca, Wv, cv, wa, wv, sen, T, ws)
+                path, lp = decoding.viterbi_path(sa, la, lv, workspace=ws)
+                if not np.isfinite(lp):
+                    st.failed.append(idx)
+                    continue
+            counts, occ_a, occ_v = _hard_counts(sen, sa, path, P * n_arcs)
+            sum_a, mom_a, sum_v, mom_v = (*_moments(occ_a, xa), *_moments(occ_v, xv))
         st.arcs += counts
-        # Moments of [x*x, x] in one product per stream: second moments first.
+        # Moments of [x*x, x]: second moments first.
         if xa is not None:
-            mom = occ_a.T @ xa
-            st.occ_a[sen.audio_states] += occ_a.sum(axis=0)
-            st.sxx_a[sen.audio_states] += mom[:, :Da]
-            st.sx_a[sen.audio_states] += mom[:, Da:]
+            st.occ_a[sen.audio_states] += sum_a
+            st.sxx_a[sen.audio_states] += mom_a[:, :Da]
+            st.sx_a[sen.audio_states] += mom_a[:, Da:]
         if xv is not None:
-            mom = occ_v.T @ xv
-            st.occ_v[sen.visual_states] += occ_v.sum(axis=0)
-            st.sxx_v[sen.visual_states] += mom[:, :Dv]
-            st.sx_v[sen.visual_states] += mom[:, Dv:]
+            st.occ_v[sen.visual_states] += sum_v
+            st.sxx_v[sen.visual_states] += mom_v[:, :Dv]
+            st.sx_v[sen.visual_states] += mom_v[:, Dv:]
         st.log_prob += lp
         st.n_frames += T
         st.n_items += 1
