@@ -22,7 +22,9 @@ outside the bound over everything. The last two lines are
                                                           spline, as `talkface animate` runs)
     implausible frames: N of M
 
-Run: ``.venv/bin/python bench/voices.py [--model DIR] [--sentences N] [--adapt fmllr]``.
+Run: ``.venv/bin/python bench/voices.py [--model DIR] [--sentences N] [--adapt none|fmllr]
+[--warp none|ml]`` (``--warp``: animate's LSP frequency warp; the line of each condition then
+gives the range of the warp factors chosen).
 """
 
 from __future__ import annotations
@@ -81,7 +83,7 @@ def _write(path: Path, y: np.ndarray, sr: int) -> Path:
 
 
 def main() -> None:
-    from talkface.app.animate import DEFAULT_ADAPT, animate_file
+    from talkface.app.animate import DEFAULT_ADAPT, DEFAULT_WARP, animate_file
     from talkface.audio import load_audio
     from talkface.corpus import load_corpus
     from talkface.evaluation.metrics import pearson_r
@@ -103,6 +105,9 @@ def main() -> None:
                     help="ablation: the fMLLR prior's weight (default: DEFAULT_CONFIG's)")
     ap.add_argument("--fmllr-largest", choices=("full", "diag", "bias"), default="full",
                     help="ablation: the richest transform family fMLLR may estimate")
+    ap.add_argument("--warp", choices=("none", "ml"), default=DEFAULT_WARP,
+                    help=f"animate's --warp (the LSP frequency warp; default animate's, "
+                    f"{DEFAULT_WARP})")
     args = ap.parse_args()
     logging.getLogger("talkface").setLevel(logging.ERROR)
     if args.fmllr_prior is not None or args.fmllr_largest != "full":
@@ -129,7 +134,7 @@ def main() -> None:
           f"sentences; animate's path with the true labels, post-filter {DEFAULT_SMOOTH_HZ} Hz;"
           f" adaptation: {args.adapt}"
           + (f" (prior {args.fmllr_prior} frames, largest {args.fmllr_largest})"
-             if args.adapt == "fmllr" else ""))
+             if args.adapt == "fmllr" else "") + f"; warp: {args.warp}")
 
     n_bad, n_all = 0, 0
 
@@ -138,20 +143,22 @@ def main() -> None:
         out = {}
         for traj in ("spline", "posterior"):
             res = animate_file(model, path, labels_path=labels, recognize=labels is None,
-                               trajectory=traj, smooth_hz=DEFAULT_SMOOTH_HZ, adapt=args.adapt)
+                               trajectory=traj, smooth_hz=DEFAULT_SMOOTH_HZ, adapt=args.adapt,
+                               warp=args.warp)
             vdisp = (res.markers - model.neutral[None]).reshape(len(res.markers), -1)
             bad = int(bound.violations(vdisp).sum())
             n_bad += bad
             n_all += len(vdisp)
             moved = sum("held inside it" in w for w in res.warnings)
             out[traj] = (vdisp, bad, moved)
+        out["alpha"] = res.warp_alpha
         return out
 
     rows = []
     per_sentence: dict[str, dict[str, list[float]]] = {}
     with tempfile.TemporaryDirectory(prefix="talkface-voices-") as tmp:
         for ci, (name, fn) in enumerate(conditions().items()):
-            r_sp, r_po, touched, bad_c, frames = [], [], 0, 0, 0
+            r_sp, r_po, touched, bad_c, frames, alphas = [], [], 0, 0, 0, []
             for k, uid in enumerate(held):
                 u = utts[uid]
                 y, sr = load_audio(u.audio)
@@ -166,11 +173,13 @@ def main() -> None:
                 touched += got["spline"][2]
                 bad_c += got["spline"][1] + got["posterior"][1]
                 frames += len(got["spline"][0])
+                alphas += [] if got["alpha"] is None else [got["alpha"]]
             rows.append((name, float(np.mean(r_sp)), float(np.mean(r_po)), touched, bad_c))
             per_sentence[name] = {"spline": [float(v) for v in r_sp],
                                   "posterior": [float(v) for v in r_po]}
             print(f"{name:34s} r spline {rows[-1][1]:.3f}  posterior {rows[-1][2]:.3f}  "
-                  f"sentences the bound acted on {touched}/{len(held)}  outside {bad_c}",
+                  f"sentences the bound acted on {touched}/{len(held)}  outside {bad_c}"
+                  + (f"  warp {np.min(alphas):.3f}-{np.max(alphas):.3f}" if alphas else ""),
                   flush=True)
 
         real = realdata_dir()

@@ -19,7 +19,7 @@ fitted on the training frames, which a model file does not hold).
 
 Public API
 ----------
-TalkingFaceModel, train_model, synthesize, SynthesisResult, METHODS, TRAJECTORIES
+TalkingFaceModel, train_model, synthesize, warp_to_model, SynthesisResult, METHODS, TRAJECTORIES
 """
 
 from __future__ import annotations
@@ -375,11 +375,18 @@ def train_from_corpus(
             raise DataError(corpus.root, "no usable training utterance")
         t0 = time.perf_counter()
         train = list(feats.values())
+        warp_alphas = None
         if perturb:  # voice-perturbed copies, interleaved so W_lms's first minutes mix voices
             from talkface.features.perturb import perturbed_features
 
             extra = perturbed_features(train, perturb, perturb_seed, n_jobs=n_jobs,
                                        audio={u.id: u.audio for u in corpus.utterances})
+            if front_end is not None and front_end.warp == "ml":
+                extra, warp_alphas = warp_normalised_copies(
+                    train, extra, config, front_end, lms_seconds=lms_seconds,
+                    n_components=None if variance else n_components, variance=variance,
+                    visual_deltas=visual_deltas, phone_set=corpus.spec.inventory,
+                    n_jobs=n_jobs, executor=pool)
             train = [g for i, f in enumerate(train)
                      for g in (f, *extra[i * perturb:(i + 1) * perturb])]
         model = train_model(train, config, lms_seconds=lms_seconds, front_end=front_end,
@@ -411,9 +418,37 @@ def train_from_corpus(
                        "train_seconds": round(time.perf_counter() - t0, 2),
                        "voice_perturbation": None if not perturb else {
                            "copies": perturb, "seed": perturb_seed, "grid": TRAINING_GRID}})
+    if warp_alphas is not None:
+        model.meta["warp_normalised"] = warp_alphas
     if command is not None:
         model.meta["command"] = command
     return CorpusTraining(model, train_ids, held, list(feats), dict(failures))
+
+
+def warp_normalised_copies(originals: Sequence[Any], copies: Sequence[Any],
+                           config: DBNConfig | None, front_end: FrontEnd, **train_kw: Any
+                           ) -> tuple[list[Any], dict[str, float]]:
+    """Voice-perturbed training copies warped to the talker's model (speaker-adaptive VTLN).
+
+    A first model is trained on the ``originals`` alone (the corpus's own talker, with the
+    front end's normalisations but no warp); each copy's LSP frequencies are then warped by
+    the factor of maximum likelihood of its audio chain against that model and its phones
+    (:func:`warp_to_model`), and its LPCC re-derived, so the final model sees every copy's
+    vocal tract brought to the talker's. Returns the warped copies (ids kept) and
+    ``{copy id: warp factor}``.
+    """
+    from dataclasses import replace
+
+    first = train_model(list(originals), config,
+                        front_end=FrontEnd(front_end.cmvn, front_end.lsp_mean), **train_kw)
+    out, alphas = [], {}
+    for g in copies:
+        lpcc, lsp, choice = warp_to_model(first, g.lpcc, g.lsp, g.phones)
+        out.append(replace(g, lpcc=lpcc, lsp=lsp))
+        alphas[g.id] = choice.alpha
+    log.info("warp-normalised %d voice-perturbed copies (factors %.3f-%.3f)", len(out),
+             min(alphas.values(), default=1.0), max(alphas.values(), default=1.0))
+    return out, alphas
 
 
 @dataclass
@@ -428,6 +463,8 @@ class SynthesisResult:
     decode : DecodeResult or None
     bound : BoundReport or None
         What the plausibility bound did (None when it was not applied).
+    warp : WarpChoice or None
+        The LSP frequency warp chosen by maximum likelihood (None without ``warp="ml"``).
     """
 
     vdisp: np.ndarray
@@ -438,6 +475,7 @@ class SynthesisResult:
     #: what the test-time fMLLR did (:class:`talkface.dbn.adaptation.AdaptationResult`), or
     #: None without ``adapt="fmllr"``
     adaptation: Any = None
+    warp: Any = None
 
 
 def synthesize(
@@ -454,6 +492,7 @@ def synthesize(
     smooth_hz: float | None = None,
     bound: bool = True,
     adapt: str = "none",
+    warp: str | None = None,
 ) -> SynthesisResult:
     """Speech features to marker trajectories.
 
@@ -489,6 +528,13 @@ def synthesize(
         of the baseline are not transformed (the transform lives in the cepstral space; W_lms
         is a regression with no density to adapt against). ``lsp-map`` and ``baseline`` with
         ``segments`` do not read the audio chain and are unaffected. See docs/voices.md.
+    warp : {"none", "ml"}, optional
+        ``"ml"``: warp the LSP frequencies towards the model first (VTLN), by the factor of
+        maximum likelihood of the audio chain against the sentence model of ``phones``
+        (:func:`warp_to_model`); the LSP map, the baseline and the DBN all see the warped
+        features. Default: the model's front end (``"ml"`` if it was trained
+        warp-normalised, else ``"none"``). The warp comes first; the front end's
+        normalisation and then ``adapt`` act on the warped features.
     """
     if adapt not in ADAPT_METHODS:
         raise ParameterError(f"adapt must be one of {', '.join(ADAPT_METHODS)}; got {adapt!r}")
@@ -496,9 +542,14 @@ def synthesize(
     if bound and plaus is None:
         raise ParameterError("this model has no plausibility bound; train it with train_model "
                              "or pass bound=False")
+    choice = None
+    if (model.front_end.warp if warp is None else warp) != "none":
+        lpcc, lsp, choice = warp_to_model(model, lpcc, lsp, phones, segments=segments,
+                                          warp=warp or model.front_end.warp)
     res = _synthesize(model, lpcc, lsp, phones, method=method, trajectory=trajectory,
                       segments=segments, decoder=decoder, spline=spline, plaus=plaus,
                       adapt=adapt)
+    res.warp = choice
     if smooth_hz is None and plaus is None:
         return res
     vdisp = res.vdisp if smooth_hz is None else lowpass(res.vdisp, smooth_hz)
@@ -511,7 +562,39 @@ def synthesize(
                      report.rate_limited, report.max_distance)
     M = len(model.labels)
     return SynthesisResult(vdisp, model.neutral[None] + vdisp.reshape(len(vdisp), M, 3),
-                           res.vrpc, res.decode, report, adaptation=res.adaptation)
+                           res.vrpc, res.decode, report, adaptation=res.adaptation,
+                           warp=choice)
+
+
+def warp_to_model(model: TalkingFaceModel, lpcc: np.ndarray, lsp: np.ndarray,
+                  phones: Sequence[str] | None, *, segments=None, warp: str = "ml",
+                  grid: Sequence[float] | None = None):
+    """An utterance's features warped towards the model (VTLN, :mod:`talkface.features.warp`).
+
+    ``(T, 15), (T, 17) -> (T, 15), (T, 17), WarpChoice``: the warp factor maximises
+    ``log p(front_end(lpcc_alpha) | sentence model of phones) + log |J_alpha|`` (the forward
+    log-likelihood of the audio chain, :meth:`PhoneDBNSet.log_likelihood`, and the warp's
+    Jacobian on the modelled features) over ``grid`` (default
+    :data:`~talkface.features.warp.WARP_GRID`); the returned features are unnormalised (the
+    front end is applied after, as without a warp).
+    """
+    from talkface.features.warp import WARP_CHOICES, WARP_GRID, choose_warp, warped_features
+
+    if warp not in WARP_CHOICES:
+        raise ParameterError(f"warp: expected one of {', '.join(WARP_CHOICES)}, got {warp!r}")
+    if phones is None and segments is not None:
+        phones = [p for p, _, _ in segments]
+    if phones is None:
+        raise ParameterError("the frequency warp is chosen against the utterance's phones; "
+                             "give them (or segments)")
+    phones = list(phones)
+    choice = choose_warp(lpcc, lsp, lambda z: model.dbn.log_likelihood(z, phones),
+                         normalise=model.front_end.lpcc,
+                         grid=WARP_GRID if grid is None else grid)
+    log.info("frequency warp: alpha %.4f (log-likelihood %+.1f against no warp)", choice.alpha,
+             float(choice.score.max() - choice.score[list(choice.grid).index(1.0)])
+             if 1.0 in choice.grid else float("nan"))
+    return (*warped_features(lpcc, lsp, choice.alpha), choice)
 
 
 def _synthesize(model, lpcc, lsp, phones, *, method, trajectory, segments, decoder,

@@ -11,7 +11,7 @@ optionally markers as C3D / CSV and the mesh animation as glTF (.glb).
 Public API
 ----------
 phones_from_labels, phone_source, animate_file, AnimateResult, DeformedFace, BlendshapeFrames,
-choose_deform, PHONE_SOURCES, DEFAULT_ADAPT
+choose_deform, PHONE_SOURCES, DEFAULT_ADAPT, DEFAULT_WARP
 """
 
 from __future__ import annotations
@@ -32,9 +32,13 @@ log = logging.getLogger(__name__)
 LABEL_TOLERANCE_S = 0.010
 #: Where speech without labels gets its phones (``--phones``); see :func:`phone_source`.
 PHONE_SOURCES = ("auto", "pocketsphinx", "loop")
-#: ``--adapt``: test-time fMLLR of the audio chain by default (selected by bench/voices.py:
-#: robustness 0.901 -> 0.937; docs/voices.md)
-DEFAULT_ADAPT = "fmllr"
+#: ``--adapt``: no test-time fMLLR by default. Alone it was selected (bench/voices.py:
+#: robustness 0.901 -> 0.937), but on top of the default warp it adds nothing measurable to
+#: the re-voiced r (-0.003, p = 0.19) and costs the talker's own voice 0.010 (docs/voices.md)
+DEFAULT_ADAPT = "none"
+#: ``--warp``: the LSP frequency warp of maximum likelihood (VTLN) by default, before any
+#: fMLLR (selected by bench/voices.py: robustness 0.901 -> 0.937; docs/voices.md)
+DEFAULT_WARP = "ml"
 
 
 @dataclass
@@ -54,6 +58,8 @@ class AnimateResult:
     #: the face driven by ``--compare``'s recording; None without video / glb output
     frames: object = None
     compare_frames: object = None
+    #: the LSP frequency warp factor chosen by maximum likelihood (``warp="ml"``), else None
+    warp_alpha: float | None = None
 
 
 def phones_from_labels(path: str | Path, model_phones, *, n_frames: int, duration: float,
@@ -263,6 +269,7 @@ def animate_file(
     arkit_rate: float = 60.0,
     deform: str | None = None,
     adapt: str = DEFAULT_ADAPT,
+    warp: str | None = DEFAULT_WARP,
 ) -> AnimateResult:
     """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
 
@@ -282,10 +289,16 @@ def animate_file(
     ARKit-52 rig posed by weights solved from the markers, :mod:`talkface.synthesis.blendshapes`,
     and held back where the pose would break, :func:`talkface.synthesis.facecheck.hold_unbroken`;
     the weights are in ``AnimateResult.weights``) or ``"rbf"`` (the paper's Eq. 3-5; the
-    default with ``face_mesh``). ``adapt="fmllr"`` (the default, :data:`DEFAULT_ADAPT`) adapts
-    the audio chain to the speaker on the input itself (``talkface.model.synthesize``; with the
-    phone loop, the phones are recognised again from the adapted LPCC, :func:`recognize_loop`);
-    ``"none"`` is the unadapted chain.
+    default with ``face_mesh``). ``adapt="fmllr"`` adapts the audio chain to the speaker on
+    the input itself (``talkface.model.synthesize``; with the phone loop, the phones are
+    recognised again from the adapted LPCC, :func:`recognize_loop`); ``"none"`` (the
+    default, :data:`DEFAULT_ADAPT`) is the unadapted chain.
+    ``warp``: ``"ml"`` (the default, :data:`DEFAULT_WARP`) first warps the LSP frequencies
+    towards the model by the factor of maximum likelihood against the utterance's phones
+    (VTLN, :func:`talkface.model.warp_to_model`; the factor is in
+    ``AnimateResult.warp_alpha``; the phone loop recognises from the unwarped LPCC), and
+    fMLLR, when on, adapts the warped LPCC; ``"none"`` does not warp, None follows the
+    model's front end.
     """
     from talkface.audio import check_audio_quality, load_audio, match_model_rate
     from talkface.features.acoustic import acoustic_features, default_n_frames
@@ -316,14 +329,15 @@ def animate_file(
     elif method == "baseline":
         kw["segments"] = segments
     res = synthesize(model, ac["lpcc"], ac["lsp"], phone_seq, smooth_hz=smooth_hz,
-                     adapt=adapt, **kw)
+                     adapt=adapt, warp=warp, **kw)
     if res.bound is not None and res.bound.touched:
         warnings.append(f"{audio_path}: the face left the range of the training faces in "
                         f"{res.bound.touched} of {res.bound.n_frames} frames and was held "
                         "inside it (speech unlike the model's training voice, or not speech; "
                         "docs/voices.md)")
     out = AnimateResult(res.markers, list(model.labels), segments, warnings,
-                        labels_from=labels_from, phone_map_used=map_used)
+                        labels_from=labels_from, phone_map_used=map_used,
+                        warp_alpha=None if res.warp is None else res.warp.alpha)
     # every input (the recording to compare, the mesh, the rig) is read before the first write
     rec = recorded_markers(model, compare_c3d) if compare_c3d is not None else None
     if video is None and glb is None and arkit_csv is None:

@@ -142,7 +142,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.corpus, config, exclude=[i for i in args.exclude.split(",") if i],
         holdout=args.holdout, lms_seconds=args.lms_seconds, n_components=args.components,
         variance=args.variance, visual_deltas=args.visual_deltas,
-        front_end=FrontEnd(cmvn="cmvn" in args.front_end, lsp_mean="lsp-mean" in args.front_end),
+        front_end=FrontEnd(cmvn="cmvn" in args.front_end, lsp_mean="lsp-mean" in args.front_end,
+                           warp=args.warp),
         perturb=args.perturb, perturb_seed=args.perturb_seed, n_jobs=args.jobs,
         scheduler=args.scheduler, progress=_progress(),
         command=" ".join(["talkface", *sys.argv[1:]]))
@@ -199,7 +200,8 @@ def cmd_animate(args: argparse.Namespace) -> int:
         **_transcript(args),
         phone_map=read_phone_map(args.phone_map) if args.phone_map else None,
         marker_map=read_marker_map(args.marker_map) if args.marker_map else None,
-        marker_map_source=args.marker_map, arkit_csv=args.arkit, arkit_rate=args.arkit_rate)
+        marker_map_source=args.marker_map, arkit_csv=args.arkit, arkit_rate=args.arkit_rate,
+        warp=args.warp)
     for w in res.warnings:
         print(f"talkface: warning: {w}", file=sys.stderr)
     T = len(res.markers)
@@ -209,6 +211,8 @@ def cmd_animate(args: argparse.Namespace) -> int:
                                                                   f"from {res.labels_from}")
     if res.phone_map_used:
         source += f", {res.phone_map_used} map"
+    if res.warp_alpha is not None:
+        source += f"; frequency warp {res.warp_alpha:.4g}"
     print(f"{args.speech}: {T} frames ({T / FRAME_RATE:.2f} s), {len(res.segments)} phones "
           f"({source}), {len(res.labels)} markers; wrote {', '.join(map(str, res.outputs))}")
     return 0
@@ -476,6 +480,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="add N voice-perturbed copies of each training utterance "
                          "(re-voiced, noise, rooms; docs/voices.md)")
     tr.add_argument("--perturb-seed", type=int, default=0)
+    tr.add_argument("--warp", choices=("none", "ml"), default="none",
+                    help="ml: warp each voice-perturbed copy's LSP frequencies to a first "
+                    "model of the corpus's talker (speaker-adaptive VTLN); the model then "
+                    "warps by default at synthesis (docs/voices.md)")
     tr.add_argument("--visual-deltas", action="store_true",
                     help="train the visual stream with deltas (needed by --trajectory mlpg)")
     tr.add_argument("--exclude", default="", help="comma-separated utterance ids to hold out")
@@ -489,7 +497,8 @@ def build_parser() -> argparse.ArgumentParser:
     from talkface.synthesis.inversion import DEFAULT_SMOOTH_HZ
 
     # = talkface.app.animate.DEFAULT_ADAPT (not imported: it would slow every command's start)
-    DEFAULT_ADAPT = "fmllr"
+    DEFAULT_ADAPT = "none"
+    DEFAULT_WARP = "ml"  # = talkface.app.animate.DEFAULT_WARP
 
     an = sub.add_parser("animate", help="speech in, talking face out (MP4, C3D, CSV, glb)")
     an.add_argument("speech", type=Path, help="WAV or FLAC, any rate (stereo is mixed down)")
@@ -530,6 +539,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fmllr: adapt the audio chain to the speaker on the input itself "
                     "(unsupervised constrained MLLR, decode -> estimate -> decode; "
                     f"docs/voices.md); none: the unadapted chain (default {DEFAULT_ADAPT})")
+    an.add_argument("--warp", choices=["none", "ml"], default=DEFAULT_WARP,
+                    help="ml: warp the speech's LSP frequencies towards the model by the factor "
+                    "of maximum likelihood (VTLN, for voices with another vocal tract length; "
+                    f"before --adapt); none: as analysed (default {DEFAULT_WARP}; "
+                    "docs/voices.md)")
     an.add_argument("--size", type=int, default=512, help="video height in pixels")
     an.add_argument("--mesh", type=Path, help="a face mesh file (default: the built-in face)")
     an.add_argument("--rig", type=Path, help="marker correspondences on the mesh, a "

@@ -12,6 +12,11 @@ every training utterance, ``synthesize`` and the phone recogniser to the input.
 ``lsp_mean``  the same mean removal for the LSPs (the LSP map of Eq. 1-2 and the baseline),
               with the training set's mean LSP vector added back so the map keeps its
               operating point: ``l'_td = l_td - mean_t l_td + mu_d``.
+``warp``      ``"ml"``: the LSP frequencies warped towards the model (VTLN) by the factor of
+              maximum likelihood before the normalisations above
+              (:mod:`talkface.features.warp`); recorded when training warp-normalised the
+              voice-perturbed copies, and then the default at synthesis. The search needs the
+              DBN and the phones, so :func:`talkface.model.synthesize` applies it, not this class.
 
 Public API
 ----------
@@ -27,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from talkface.errors import ModelFormatError, ParameterError
+from talkface.features.warp import WARP_CHOICES
 
 #: Standard deviations below this are treated as this (constant dims, digital silence).
 STD_FLOOR = 1e-6
@@ -52,10 +58,17 @@ class FrontEnd:
     cmvn: bool = False
     lsp_mean: bool = False
     lsp_reference: list[float] = field(default_factory=list)  # (P,) training mean LSP
+    warp: str = "none"  # "none" | "ml" (talkface.features.warp.WARP_CHOICES)
+
+    def __post_init__(self) -> None:
+        if self.warp not in WARP_CHOICES:
+            raise ParameterError(f"front end warp: expected one of {', '.join(WARP_CHOICES)}, "
+                                 f"got {self.warp!r}")
 
     @property
     def name(self) -> str:
-        parts = [n for n, on in (("cmvn", self.cmvn), ("lsp-mean", self.lsp_mean)) if on]
+        parts = [n for n, on in (("cmvn", self.cmvn), ("lsp-mean", self.lsp_mean),
+                                 ("warp-ml", self.warp == "ml")) if on]
         return "+".join(parts) or "none"
 
     def fit(self, lsp_list: list[np.ndarray]) -> FrontEnd:
@@ -80,7 +93,7 @@ class FrontEnd:
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "cmvn": self.cmvn, "lsp_mean": self.lsp_mean,
-                "lsp_reference": list(self.lsp_reference)}
+                "lsp_reference": list(self.lsp_reference), "warp": self.warp}
 
     @classmethod
     def from_dict(cls, doc: dict[str, Any] | None,
@@ -89,8 +102,9 @@ class FrontEnd:
             return cls()
         try:
             out = cls(bool(doc["cmvn"]), bool(doc["lsp_mean"]),
-                      [float(v) for v in doc.get("lsp_reference", [])])
-        except (KeyError, TypeError, ValueError) as exc:
+                      [float(v) for v in doc.get("lsp_reference", [])],
+                      str(doc.get("warp", "none")))  # models before the warp have none
+        except (KeyError, TypeError, ValueError, ParameterError) as exc:
             raise ModelFormatError(source, f"front_end: {exc}") from None
         if out.lsp_mean and not out.lsp_reference:
             raise ModelFormatError(source, "front_end: lsp_mean without a reference")
