@@ -147,7 +147,7 @@ def clean_markers(
 
 
 #: neutral faces computed in this process, by (shape, sha256 of the take, roles, config)
-_NEUTRAL_FACES: OrderedDict[tuple, np.ndarray] = OrderedDict()
+_NEUTRAL_FACES: OrderedDict[tuple[object, ...], np.ndarray] = OrderedDict()
 _NEUTRAL_FACES_KEPT = 8
 
 
