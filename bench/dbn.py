@@ -84,7 +84,7 @@ from talkface.dbn.training import estep_chunk  # noqa: E402
 
 N_UTT, N_FRAMES, PHONES_PER_UTT, N_PHONES = 320, 95_000, 30, 41
 D_A, D_V = 15, 20
-REPEATS = 3  # talkface timings: best of 3 (CPU time of this process)
+REPEATS = 5  # talkface timings: best of 5 (CPU time of this process)
 HMMLEARN_REPEATS = 2  # hmmlearn: best of 2 per utterance
 
 
@@ -293,12 +293,91 @@ def active_fraction(model: PhoneDBNSet, utts) -> float:
     return inside / total
 
 
+def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
+    """CPU seconds of the E-step's parts over ``utts`` (best of REPEATS each, interleaved).
+
+    The kernel runs with its flags switched: forward alone, forward + the exact check (the
+    log-domain Viterbi over every reachable joint state), forward + backward (beta only),
+    forward + backward + statistics (arc counts, Gaussian moments), everything.  The emission
+    tables are the training code's products; ``estep_chunk`` minus tables and kernel is the
+    per-utterance Python around them.
+    """
+    from talkface.dbn.emissions import augment, gaussian_table, table_log_likelihoods
+
+    Wa, ca = gaussian_table(model.means_a, model.vars_a)
+    Wv, cv = gaussian_table(model.means_v, model.vars_v)
+    sas = [model.sentence_arrays(ph) for _, _, ph, _ in utts]
+    xs = [(augment(a), augment(v)) for a, v, _, _ in utts]
+    tabs = [(table_log_likelihoods(xa, Wa, ca, sa.sentence.audio_states, 1.0),
+             table_log_likelihoods(xv, Wv, cv, sa.sentence.visual_states, 1.0))
+            for (xa, xv), sa in zip(xs, sas, strict=True)]
+    n_flat = model.arc_p.size
+    ws = decoding.Workspace()
+
+    def kernel(check: bool, backward: bool, stats: bool):
+        def run() -> None:
+            for sa, (xa, xv), (la, lv) in zip(sas, xs, tabs, strict=True):
+                mom = ((xa, xv, np.zeros((la.shape[1], xa.shape[1])),
+                        np.zeros((lv.shape[1], xv.shape[1])), np.zeros(la.shape[1]),
+                        np.zeros(lv.shape[1])) if stats else None)
+                decoding.run_scaled(sa, ws, la, lv, check=check, backward=backward,
+                                    moments=mom, arc_counts=np.zeros(n_flat))
+        return run
+
+    def tables() -> None:
+        for (a, v, _, _), sa in zip(utts, sas, strict=True):
+            table_log_likelihoods(augment(a), Wa, ca, sa.sentence.audio_states, 1.0)
+            table_log_likelihoods(augment(v), Wv, cv, sa.sentence.visual_states, 1.0)
+
+    items = [(i, a, v, ids) for i, (a, v, _, ids) in enumerate(utts)]
+    pl = payload(model)
+    runs = {"forward": kernel(False, False, False), "forward+check": kernel(True, False, False),
+            "forward+backward": kernel(False, True, False),
+            "forward+backward+stats": kernel(False, True, True),
+            "kernel": kernel(True, True, True), "tables": tables,
+            "estep": lambda: estep_chunk(pl, items, "bw")}
+    best = dict.fromkeys(runs, np.inf)
+    for f in runs.values():
+        f()
+    for _ in range(REPEATS):
+        for k, f in runs.items():
+            t0 = time.process_time()
+            f()
+            best[k] = min(best[k], time.process_time() - t0)
+    return best
+
+
+def table_rate(model: PhoneDBNSet, utts) -> float:
+    """GFLOP/s of the E-step's emission-table products ((T, 2D) x (2D, S_chain), one per
+    stream and utterance) on this core, against :func:`peak_flops`' 1024 x 1024 rate."""
+    from talkface.dbn.emissions import augment, gaussian_table
+
+    Wa, _ = gaussian_table(model.means_a, model.vars_a)
+    Wv, _ = gaussian_table(model.means_v, model.vars_v)
+    pairs = []
+    for a, v, ph, _ in utts:
+        sen = model.sentence(ph)
+        pairs.append((augment(a), np.ascontiguousarray(Wa[:, sen.audio_states])))
+        pairs.append((augment(v), np.ascontiguousarray(Wv[:, sen.visual_states])))
+    out = [np.empty((x.shape[0], w.shape[1])) for x, w in pairs]
+    flops = sum(2 * x.shape[0] * x.shape[1] * w.shape[1] for x, w in pairs)
+    best = np.inf
+    for _ in range(REPEATS + 2):
+        t0 = time.process_time()
+        for (x, w), o in zip(pairs, out, strict=True):
+            np.matmul(x, w, out=o)
+        best = min(best, time.process_time() - t0)
+    return flops / best
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="1/8 of the job, times scaled up")
     ap.add_argument("--hmmlearn-utterances", type=int, default=None,
                     help="utterances hmmlearn runs on (default 2 quick, 6 full)")
     ap.add_argument("--seed", type=int, default=2006)
+    ap.add_argument("--parts", action="store_true",
+                    help="also time the E-step's parts (docs/performance.md)")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     fraction = 1 / 8 if args.quick else 1.0
@@ -348,6 +427,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Viterbi arithmetic bound: {vflops / 1e9:.2f} GFLOP = {vbound:.3f} s")
     print(f"active windows: {100 * frac:.1f}% of (frame, joint state) pairs carry forward mass "
           f"above 1e-290 (the recursion skips the rest)")
+    if args.parts:
+        p = {k: v * scale_full for k, v in estep_parts(model, utts).items()}
+        py = p["estep"] - p["tables"] - p["kernel"]
+        check = p["forward+check"] - p["forward"]
+        rest = p["kernel"] - p["forward+backward+stats"] - check  # the checks in the backward
+        print(f"E-step parts (s, full job): emission tables {p['tables']:.3f}; kernel "
+              f"{p['kernel']:.3f} = forward {p['forward']:.3f} + exact check "
+              f"{check:.3f} + backward {p['forward+backward'] - p['forward']:.3f} + statistics "
+              f"{p['forward+backward+stats'] - p['forward+backward']:.3f} + posterior checks "
+              f"{rest:.3f}; per-utterance Python {py:.3f} (estep_chunk {p['estep']:.3f})")
+        rate = table_rate(model, utts)
+        print(f"emission-table products run at {rate / 1e9:.1f} GFLOP/s, "
+              f"{100 * rate / peak:.0f}% of the 1024 x 1024 peak")
     print(f"E-step speedup vs hmmlearn: {h_estep_full / t_estep_full:.1f}x")
     print(f"Viterbi speedup vs hmmlearn: {h_vit_full / t_vit_full:.1f}x")
     print(f"E-step seconds for the full job: {t_estep_full:.2f}")

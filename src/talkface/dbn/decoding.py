@@ -204,7 +204,7 @@ def run_scaled(
     T, S = la.shape[0], sa.n_states
     alpha = ws.get("alpha", (T, S))
     B = ws.get("B", (T, S))
-    bp = ws.get("bp", (T, S), dtype=np.int8)
+    bp = ws.get("bp", (T, S), zero=True, dtype=np.int8)  # unwritten entries: valid diagonals
     path = ws.get("path", (T,), dtype=np.int64)
     c = ws.get("c", (T,))
     shift = ws.get("shift", (T,))
@@ -332,7 +332,7 @@ def viterbi_path(
     sen = sa.sentence
     T = la.shape[0]
     path = np.empty(T, dtype=np.int64)
-    bp = (workspace or Workspace()).get("bp", (T, sa.n_states), dtype=np.int8)
+    bp = (workspace or Workspace()).get("bp", (T, sa.n_states), zero=True, dtype=np.int8)
     lp = kernels.viterbi(
         la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_lp, sa.start_lp, sa.final_lp,
         bp, path,

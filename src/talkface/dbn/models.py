@@ -560,6 +560,11 @@ class PosteriorResult:
 # ---------------------------------------------------------------------------------------------
 
 
+#: Sentence models (and their numeric arrays) kept per model set: a corpus's worth (the
+#: paper's 320 sentences; 256 made every decode of a 320-sentence loop rebuild its sentence).
+_SENTENCE_CACHE = 1024
+
+
 def _as_frames(name: str, X: Any, dim: int) -> np.ndarray:
     X = np.asarray(X)
     if X.ndim != 2 or X.shape[1] != dim:
@@ -653,7 +658,7 @@ class PhoneDBNSet:
         ids = self.phone_ids(phones)
         key = tuple(int(i) for i in ids)
         if key not in self._cache:
-            if len(self._cache) > 256:
+            if len(self._cache) > _SENTENCE_CACHE:
                 self._cache.clear()
             self._cache[key] = build_sentence(self.topology, ids)
         return self._cache[key]
@@ -674,7 +679,7 @@ class PhoneDBNSet:
             self._arcs_stamp = stamp
         key = (tuple(int(i) for i in sen.phone_ids), free_end)
         if key not in self._arcs_cache:
-            if len(self._arcs_cache) > 256:
+            if len(self._arcs_cache) > _SENTENCE_CACHE:
                 self._arcs_cache.clear()
             self._arcs_cache[key] = decoding.sentence_arrays(sen, self.arc_p, free_end=free_end)
         return self._arcs_cache[key]
