@@ -11,6 +11,8 @@ Public API
 SentenceArrays       numeric sentence model (predecessor table, start and final weights)
 sentence_arrays      SentenceModel + (P, n_arcs) arc probabilities -> SentenceArrays
 Workspace            reusable scratch buffers for loops over utterances
+run_scaled           one call of the fused scaled kernel with workspace buffers (the training
+                     E-step's path: Gaussian moments accumulated in the kernel)
 forward_backward     log p(O), posteriors and E-step statistics (scaled kernel, checked; log
                      domain where the check fails)
 viterbi_path         best joint-state path

@@ -9,8 +9,8 @@ log-domain fallback uses the equivalent *predecessor table* ``pred[s, w]``, ``pr
 Emissions are passed *per chain state*: ``la`` (T, Sa) and ``lv`` (T, Sv), the (stream
 weighted) log-likelihoods of the audio and visual chain states, with ``acol[s]`` / ``vcol[s]``
 the columns of joint state ``s`` (Eq. 9: ``log b_t(s) = la[t, acol[s]] + lv[t, vcol[s]]``).  The
-joint emission is never materialised in log form: the scaled kernels exponentiate the Sa + Sv
-chain-state values once per frame (shifted by their per-frame maxima) and multiply the two
+joint emission is never materialised in log form: the scaled kernel exponentiates, per frame,
+the chain-state values its active window needs (shifted by their maxima) and multiplies the two
 factors per joint state.
 
 The forward-backward recursion runs in the scaled linear domain (alpha normalised every frame);
@@ -19,14 +19,16 @@ per-frame maxima of the chain tables), that frame is recomputed with the log val
 exact shift; if no reachable state remains at all the kernel reports failure and the caller
 falls back to :func:`fb_log`, the log-domain implementation.  Mass below ``_FLUSH`` of a frame's
 total is dropped, which loses a path that falls that far behind at one frame and wins later
-(one outlier frame suffices): :func:`talkface.dbn.decoding.forward_backward` checks every
-scaled answer against exact bounds and recomputes it with :func:`fb_log` where they fail.
+(one outlier frame suffices): :func:`scaled_fb` checks its answer against exact bounds (the
+log-domain Viterbi recursion runs in the same frame loop) and reports failure, and the callers
+(:func:`talkface.dbn.decoding.forward_backward`, the training E-step) recompute the item with
+:func:`fb_log`.
 
 Public API (all arrays float64 / int64, C-contiguous)
 ----------
-shifted_tables        per-frame shifted exp of the chain-state tables (numpy)
-forward_scaled        alpha-hat (T, S), scaled emissions (T, S), normalisers (T,) -> log p(O)
-backward_accumulate   gamma, chain-state occupancies and expected arc counts from forward output
+scaled_fb             the safe scaled forward-backward of one utterance: checks, posteriors,
+                      occupancies or Gaussian moments, expected arc counts (status, log p(O))
+OK, UNDERFLOW, CHECK_FAILED, NOT_FINITE   its status codes
 forward_log           log-domain forward pass (causal decoding fallback)
 fb_log                the same in the log domain (slow, robust fallback and cross-check)
 viterbi               best joint-state path and its log probability
