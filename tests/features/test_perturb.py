@@ -117,3 +117,25 @@ def test_revoice_is_seeded():
                                                      random_state=4))
     assert not np.array_equal(a, perturb.revoice(y, SR, formant_ratio=1.1, f0_hz=150.0,
                                                  random_state=5))
+
+
+
+def test_a_perturbed_copy_cached_by_other_feature_code_is_recomputed(tmp_path, monkeypatch):
+    pytest.importorskip("parselmouth")
+    import soundfile as sf
+    from test_model import _utterance
+
+    from talkface.features import pipeline
+
+    f = _utterance(np.random.default_rng(2), "u0")
+    audio = tmp_path / "u0.wav"
+    sf.write(audio, _vowel(seconds=f.n_frames / 120), SR)
+    cache = tmp_path / "cache"
+    kw = {"cache_dir": str(cache), "audio": {"u0": audio}}
+    perturb.perturbed_features([f], 1, 5, **kw)
+    first = sorted(p.name for p in cache.rglob("*.npz"))
+    perturb.perturbed_features([f], 1, 5, **kw)
+    assert sorted(p.name for p in cache.rglob("*.npz")) == first  # served from the cache
+    monkeypatch.setattr(pipeline, "feature_code_digest", lambda root=None: "other code")
+    perturb.perturbed_features([f], 1, 5, **kw)
+    assert len(list(cache.rglob("*.npz"))) == 2 * len(first)  # recomputed under a new key

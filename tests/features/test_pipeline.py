@@ -128,3 +128,49 @@ def test_batched_workers_give_the_serial_features_and_plain_cache_files(tmp_path
             np.testing.assert_array_equal(raw["markers"], serial[uid].markers)
     again, _, n_cached = corpus_features(corpus, n_jobs=2, cache_dir=cache)
     assert n_cached == 8 and list(again) == list(serial)
+
+
+def test_a_cache_filled_by_other_feature_code_is_not_served(tmp_path, monkeypatch):
+    """The cache key covers the source that computes the features, not a hand-bumped version:
+    a cleaning change that moved markers by 0.09 mm once kept the same key and the old
+    features were served (FEATURES_VERSION stayed 1)."""
+    from talkface.features import pipeline
+
+    c = mini_corpus(tmp_path / "c", n=2)
+    cache = tmp_path / "cache"
+    _, _, n_cached = corpus_features(load_corpus(c), cache_dir=cache)
+    assert n_cached == 0
+    _, _, n_cached = corpus_features(load_corpus(c), cache_dir=cache)
+    assert n_cached == 2
+    monkeypatch.setattr(pipeline, "feature_code_digest", lambda root=None: "other code")
+    _, _, n_cached = corpus_features(load_corpus(c), cache_dir=cache)
+    assert n_cached == 0
+
+
+def test_the_feature_code_digest_covers_the_feature_and_reader_sources(tmp_path):
+    import shutil
+    from pathlib import Path
+
+    from talkface.features.pipeline import feature_code_digest
+
+    import talkface
+
+    src = Path(talkface.__file__).resolve().parent
+    copy = tmp_path / "talkface"
+    shutil.copytree(src, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    base = feature_code_digest(copy)
+    assert base == feature_code_digest(src) and len(base) == 64
+    for rel in ("features/optical/clean.py", "features/acoustic.py", "corpus/formats.py",
+                "signal.py", "geometry.py"):
+        f = copy / rel
+        text = f.read_bytes()
+        f.write_bytes(text + b"\n# changed\n")
+        feature_code_digest.cache_clear()
+        assert feature_code_digest(copy) != base, rel
+        f.write_bytes(text)
+        feature_code_digest.cache_clear()
+        assert feature_code_digest(copy) == base
+    # code that does not compute features leaves the cache alone
+    (copy / "model.py").write_bytes(b"# another model\n")
+    feature_code_digest.cache_clear()
+    assert feature_code_digest(copy) == base

@@ -202,14 +202,15 @@ def _perturbed_job(args: tuple[str, str, int, int, dict[str, float], str | None]
     from talkface.audio import load_audio
     from talkface.errors import ModelFormatError
     from talkface.features.acoustic import acoustic_features
-    from talkface.features.pipeline import FEATURES_VERSION, _hash_files
+    from talkface.features.pipeline import FEATURES_VERSION, _hash_files, feature_code_digest
     from talkface.io import load_artifact, save_artifact
 
     key, audio, n_frames, seed, voice, cache = args
     path = None
     if cache is not None:
         digest = _hash_files([Path(audio)], {"voice": voice, "seed": seed, "n": n_frames,
-                                              "version": FEATURES_VERSION})
+                                              "version": FEATURES_VERSION,
+                                              "code": feature_code_digest()})
         path = Path(cache) / f"{key}-{digest[:20]}.npz"
         if path.is_file():
             try:

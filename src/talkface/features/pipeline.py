@@ -4,8 +4,9 @@
 cleaned markers and their displacements V_disp, and the phone segments in frames. Results are
 cached as talkface artefacts (npz + versioned JSON header) under a key that hashes the bytes
 of the utterance's audio, C3D and label files, the neutral face, the marker roles, both
-configurations and the feature format version: editing any of them recomputes that utterance
-and nothing else. The transforms fitted on training data (W_lms, PCA) are not cached here:
+configurations, the feature format version and the source code that computes the features
+(:func:`feature_code_digest`): editing any of them recomputes that utterance and nothing else,
+so a cache filled by an older talkface is never served to a newer one. The transforms fitted on training data (W_lms, PCA) are not cached here:
 they depend on the training split.
 
 Public API
@@ -17,6 +18,7 @@ default_cache_dir
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import logging
@@ -114,6 +116,32 @@ def frame_segments(segments: Sequence[Segment], n_frames: int,
         else:
             out.append((s.label, a, b))
     return out
+
+
+#: the source that turns files into cached features: the readers, the acoustic and optical
+#: feature code and the base modules they call.  A change to any of them (even a fix that
+#: moves the cleaned markers by 0.1 mm) must invalidate the cache; a version number bumped by
+#: hand was not (FEATURES_VERSION stayed 1 through every cleaning change).
+_FEATURE_SOURCES = ("audio.py", "signal.py", "geometry.py", "validation.py", "_random.py",
+                    "corpus", "features")
+
+
+@functools.lru_cache(maxsize=4)
+def feature_code_digest(root: Path | None = None) -> str:
+    """SHA-256 of the source files listed in ``_FEATURE_SOURCES`` (sorted by path).
+
+    ``root`` is the ``talkface`` package folder (default: this one's).
+    """
+    root = Path(__file__).resolve().parents[1] if root is None else Path(root)
+    files: list[Path] = []
+    for name in _FEATURE_SOURCES:
+        p = root / name
+        files.extend(sorted(p.rglob("*.py")) if p.is_dir() else [p])
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.relative_to(root).as_posix().encode() + b"\0")
+        h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def _hash_files(paths: Sequence[Path], extra: dict) -> str:
@@ -271,7 +299,8 @@ def corpus_features(
     wanted = None if ids is None else set(ids)
     utts = [u for u in corpus.utterances if wanted is None or u.id in wanted]
     neutral_path = corpus.spec.neutral_file
-    extra = {"config": config.to_dict(), "roles": asdict(roles), "version": FEATURES_VERSION}
+    extra = {"config": config.to_dict(), "roles": asdict(roles), "version": FEATURES_VERSION,
+             "code": feature_code_digest()}
     out: dict[str, UtteranceFeatures] = {}
     todo = []
     for u in utts:
