@@ -151,9 +151,8 @@ def test_the_feature_code_digest_covers_the_feature_and_reader_sources(tmp_path)
     import shutil
     from pathlib import Path
 
-    from talkface.features.pipeline import feature_code_digest
-
     import talkface
+    from talkface.features.pipeline import feature_code_digest
 
     src = Path(talkface.__file__).resolve().parent
     copy = tmp_path / "talkface"

@@ -6,13 +6,13 @@ cached as talkface artefacts (npz + versioned JSON header) under a key that hash
 of the utterance's audio, C3D and label files, the neutral face, the marker roles, both
 configurations, the feature format version and the source code that computes the features
 (:func:`feature_code_digest`): editing any of them recomputes that utterance and nothing else,
-so a cache filled by an older talkface is never served to a newer one. The transforms fitted on training data (W_lms, PCA) are not cached here:
-they depend on the training split.
+so a cache filled by an older talkface is never served to a newer one. The transforms fitted
+on training data (W_lms, PCA) are not cached here: they depend on the training split.
 
 Public API
 ----------
 UtteranceFeatures, FeatureConfig, utterance_features, corpus_features, frame_segments,
-default_cache_dir
+default_cache_dir, feature_code_digest
 """
 
 from __future__ import annotations
