@@ -202,5 +202,4 @@ def _polar_newton(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no
 
 def apply_rigid(r: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
     """R (T, 3, 3), t (T, 3) applied to x (T, M, 3): ``R_t x_tm + t_t``."""
-    # a batched matmul (x_t R_t^T): several times faster than the equivalent einsum
-    return np.asarray(x) @ np.swapaxes(r, -1, -2) + np.asarray(t)[:, None, :]
+    return np.einsum("tij,tmj->tmi", r, x) + t[:, None, :]
