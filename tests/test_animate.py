@@ -238,6 +238,23 @@ def test_demo_writes_videos_plot_and_table(tmp_path, model_dir):
     per = re.search(r"pocketsphinx phone error rate ([0-9.]+) \((\d+) / (\d+)\)", r.stdout)
     assert per and int(per[3]) == 38 and float(per[1]) <= 0.5  # bench/phones.py: 15 / 38
     assert (tmp_path / "demo" / "metrics.md").read_text().count("arctic_a0009") >= 3
+    # a row per voice condition: the first sentence re-voiced, r against its recorded face
+    from talkface.app.demo import VOICE_CONDITIONS
+
+    lines = r.stdout.splitlines()
+    first = next(line for line in lines if "12 Hz low-pass (the videos)" in line)
+    r_original = float(first.split("|")[3])
+    voices = {}
+    for name, *_ in VOICE_CONDITIONS:
+        row = next(line for line in lines if f", {name} |" in line)
+        warp = float(re.search(r"warp ([0-9.]+)\)", row)[1])
+        voices[name] = (float(row.split("|")[3]), warp)
+    longer, shorter = (voices[n] for n, *_ in VOICE_CONDITIONS[:2])
+    # the ML warp undoes the formant change (1 / 0.85 = 1.18, 1 / 1.2 = 0.83) ...
+    assert longer[1] > 1.05 and shorter[1] < 0.95
+    # ... and the face follows the other vocal tracts nearly as well as the model's own voice
+    assert longer[0] > r_original - 0.15 and shorter[0] > r_original - 0.15
+    assert all(0.2 < rv <= 1 for rv, _ in voices.values())
 
 
 def test_demo_figure_draws_the_synthesised_curves(tmp_path, model_dir):

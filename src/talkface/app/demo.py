@@ -13,6 +13,11 @@ with no labels: phones from pocketsphinx. It has no recorded face, so its table 
 RMSE; the notes under the table give its phone error rate against the hand labels, the face's
 range of lip opening against the built-in sentences', and how close its motion is to the motion
 from the hand labels.
+
+The first sentence is also re-voiced (``VOICE_CONDITIONS``: formants x0.85 and x1.2 with a new
+pitch, white noise at 10 dB SNR, a room; timing unchanged, so the recorded face is still the
+truth) and animated through ``animate``'s path with its labels: one table row per voice, its
+r against the recorded face (``bench/voices.py`` runs the whole grid).
 """
 
 from __future__ import annotations
@@ -83,6 +88,57 @@ def _real_english(model, out: Path, roles: dict, size: int, smooth_hz: float,
     return rows, notes, res.outputs
 
 
+#: the demo's other voices for its first sentence (a few of ``bench/voices.py``'s grid): the
+#: timing is unchanged, so the recorded face stays the truth.  (name, formant ratio, F0 Hz,
+#: SNR dB or None, RT60 s or None)
+VOICE_CONDITIONS = (
+    ("formants x0.85, F0 150 Hz (a longer vocal tract)", 0.85, 150.0, None, None),
+    ("formants x1.2, F0 250 Hz (a shorter vocal tract)", 1.2, 250.0, None, None),
+    ("white noise, 10 dB SNR", 1.0, None, 10.0, None),
+    ("a room, RT60 0.5 s", 1.0, None, None, 0.5),
+)
+
+
+def _other_voices(model, utt, recorded_vdisp: np.ndarray, lips: list[int], smooth_hz: float,
+                  deform: str) -> tuple[list, list[str]]:
+    """Table rows for ``utt`` re-voiced (``VOICE_CONDITIONS``), animated as ``animate`` does."""
+    import importlib.util
+    import tempfile
+
+    import soundfile as sf
+
+    from talkface.app.animate import animate_file
+    from talkface.audio import load_audio
+    from talkface.evaluation.metrics import utterance_metrics
+    from talkface.features.perturb import add_noise, reverberate, revoice
+
+    if importlib.util.find_spec("parselmouth") is None:
+        return [], ["other voices: not shown (praat-parselmouth is not installed: "
+                    "pip install 'talkface[voices]')"]
+    y, sr = load_audio(utt.audio)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="talkface-demo-") as tmp:
+        for k, (name, formants, f0, snr, rt60) in enumerate(VOICE_CONDITIONS):
+            v = y
+            if formants != 1.0 or f0 is not None:
+                v = revoice(v, sr, formant_ratio=formants, f0_hz=f0, random_state=k)
+            if rt60 is not None:
+                v = reverberate(v, sr, rt60, random_state=k)
+            if snr is not None:
+                v = add_noise(v, snr, random_state=k)
+            peak = float(np.abs(v).max())
+            path = Path(tmp) / f"voice{k}.wav"
+            sf.write(path, v / peak * 0.9 if peak > 0.99 else v, sr, subtype="FLOAT")
+            res = animate_file(model, path, labels_path=utt.labels, smooth_hz=smooth_hz,
+                               deform=deform)
+            vdisp = (res.markers - model.neutral[None]).reshape(len(res.markers), -1)
+            m = utterance_metrics(vdisp, recorded_vdisp, lip_idx=lips or None)
+            warp = "off" if res.warp_alpha is None else f"{res.warp_alpha:.3g}"
+            rows.append((f"{utt.id}, {name}", f"C-HMM spline, {smooth_hz:g} Hz low-pass "
+                         f"(animate's path; warp {warp})", m))
+    return rows, []
+
+
 def _cell(m: dict | None, key: str, fmt: str) -> str:
     return "-" if m is None else format(m[key], fmt)
 
@@ -132,6 +188,7 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
     roles = corpus.spec.roles
     lips = [model.labels.index(m) for m in roles.get("lips", []) if m in model.labels]
     rows, written, drawn = [], [], []
+    voice_notes: list[str] = []
     for k, utt in enumerate(held):
         f = feats[utt.id]
         res = animate_file(model, utt.audio, labels_path=utt.labels, video=out / f"{utt.id}.mp4",
@@ -157,11 +214,14 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
             if plot:
                 curves[name] = r.markers
         if k == 0:
+            voice_rows, voice_notes = _other_voices(model, utt, f.vdisp, lips,
+                                                    DEFAULT_SMOOTH_HZ, deform)
+            rows += voice_rows
             drawn = list(curves)
             fig = figure4(out / "figure4.png", f"{utt.id}: " + " ".join(f.phones), f.markers,
                           curves, model.labels, roles)
             written += [] if fig is None else [fig]
-    notes: list[str] = []
+    notes: list[str] = list(voice_notes)
     if real_recording is not None and Path(real_recording).is_file():
         real_rows, real_notes, real_out = _real_english(model, out, roles, size,
                                                         DEFAULT_SMOOTH_HZ, Path(real_recording),
