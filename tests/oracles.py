@@ -100,6 +100,22 @@ def brute_force(sa, la: np.ndarray, lv: np.ndarray) -> dict:
     }
 
 
+def put_outlier_frame(model, phones, audio, visual, path) -> int:
+    """Set the middle frame to the means of a later joint state of ``path``, in place.
+
+    The scaled forward pass flushes the true path at such a frame, so its checks must fail and
+    the item be recomputed in the log domain.  Returns the frame.
+    """
+    sen = model.sentence(phones)
+    st = sen.local_states()
+    pid = sen.phone_ids[sen.position]
+    t = path.size // 2
+    nxt = path[np.flatnonzero(path > path[t])[0]]
+    audio[t] = model.means_a[pid[nxt], st[nxt, 0]]
+    visual[t] = model.means_v[pid[nxt], st[nxt, 1]]
+    return t
+
+
 def sample_utterance(model, phones, rng: np.random.Generator, *, max_frames: int = 100000):
     """Ancestral sample of an utterance from a PhoneDBNSet.
 

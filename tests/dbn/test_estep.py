@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from oracles import random_model, sample_utterance
+from oracles import put_outlier_frame, random_model, sample_utterance
 
 from talkface.dbn import decoding
 from talkface.dbn.emissions import augment
@@ -54,15 +54,7 @@ def _utterances(model, rng, n, outlier=False):
                                  int(rng.integers(3, 9))))
         audio, visual, path, _ = sample_utterance(model, phones, rng)
         if outlier and i == 0:
-            # One frame at the means of a later joint state: the scaled pass flushes the true
-            # path there, its checks fail and the item is recomputed in the log domain.
-            sen = model.sentence(phones)
-            st = sen.local_states()
-            pid = sen.phone_ids[sen.position]
-            t = path.size // 2
-            nxt = path[np.flatnonzero(path > path[t])[0]]
-            audio[t] = model.means_a[pid[nxt], st[nxt, 0]]
-            visual[t] = model.means_v[pid[nxt], st[nxt, 1]]
+            put_outlier_frame(model, phones, audio, visual, path)
         utts.append((audio, visual, phones))
     return utts
 

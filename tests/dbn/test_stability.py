@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from oracles import random_model, sample_utterance
+from oracles import put_outlier_frame, random_model, sample_utterance
 
 from talkface.dbn import decoding
 
@@ -80,13 +80,7 @@ def _outlier_case():
                          spread=1.0, var_range=(0.01, 0.02))
     phones = list(rng.choice(model.phones, size=12))
     audio, visual, path, _ = sample_utterance(model, phones, rng)
-    sen = model.sentence(phones)
-    st = sen.local_states()
-    pid = sen.phone_ids[sen.position]
-    t = path.size // 2
-    nxt = path[np.flatnonzero(path > path[t])[0]]
-    audio[t] = model.means_a[pid[nxt], st[nxt, 0]]
-    visual[t] = model.means_v[pid[nxt], st[nxt, 1]]
+    put_outlier_frame(model, phones, audio, visual, path)
     return model, phones, audio, visual
 
 
