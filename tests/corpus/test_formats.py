@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import struct
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +21,9 @@ from talkface.corpus.formats import (
     write_textgrid,
 )
 from talkface.errors import DataError
+
+REPO = Path(__file__).resolve().parents[2]
+BUILTIN = REPO / "data" / "vtl-de"
 
 
 def test_c3d_roundtrip_with_gaps(tmp_path, rng):
@@ -58,6 +63,146 @@ def test_real_c3d_files_read_and_roundtrip(realdata_dir, tmp_path, name, n_marke
     np.testing.assert_array_equal(np.isnan(back.points), np.isnan(m.points))
     ok = ~np.isnan(m.points)
     np.testing.assert_allclose(back.points[ok], m.points[ok], rtol=1e-6, atol=1e-3)
+
+
+def _read_both_ways(path, monkeypatch):
+    """read_c3d of ``path`` twice: as it is (direct where it can) and with ezc3d only."""
+    from talkface.corpus import formats
+
+    direct = formats._c3d_points_direct(Path(path), formats._c3d_scan(Path(path)))
+    fast = read_c3d(path)
+    with monkeypatch.context() as m:
+        m.setattr(formats, "_c3d_points_direct", lambda p, scan: None)
+        ref = read_c3d(path)
+    return direct is not None, fast, ref
+
+
+def _assert_same_markers(a, b):
+    assert a.labels == b.labels and a.rate == b.rate and a.points.shape == b.points.shape
+    assert a.points.dtype == b.points.dtype == np.float64
+    np.testing.assert_array_equal(np.isnan(a.points), np.isnan(b.points))
+    assert np.array_equal(a.points, b.points, equal_nan=True)  # bit for bit, not to a tolerance
+
+
+@pytest.mark.parametrize("name", ["Optotrak", "Qualisys", "Vicon"])
+def test_direct_c3d_reader_equals_ezc3d_on_real_files(realdata_dir, name, monkeypatch):
+    """Optotrak (truncated: 29 of 1,149 frames), Qualisys and Vicon (analog channels between
+    the frames, Vicon with gaps): the direct path is taken and gives ezc3d's arrays."""
+    took, fast, ref = _read_both_ways(realdata_dir / "c3d" / f"{name}.c3d", monkeypatch)
+    assert took
+    _assert_same_markers(fast, ref)
+
+
+def test_direct_c3d_reader_equals_ezc3d_on_the_built_in_corpus(monkeypatch):
+    files = sorted(BUILTIN.glob("*.c3d")) + sorted((BUILTIN / "truth").glob("*.c3d"))
+    assert len(files) > 600
+    n_gaps = 0
+    for f in files:
+        took, fast, ref = _read_both_ways(f, monkeypatch)
+        assert took, f
+        _assert_same_markers(fast, ref)
+        n_gaps += int(np.isnan(fast.points).any())
+    assert n_gaps > 250  # most recordings have gaps (264 of 320); the truth has none
+
+
+def test_direct_c3d_reader_reads_the_residual_word_as_ezc3d(tmp_path, monkeypatch):
+    """Missing means the residual word read as a float32 is negative: -1.0 (what Vicon,
+    Qualisys and ezc3d write), any negative float and -inf, but not -0.0 or a NaN, whatever
+    its sign bit (ezc3d 1.7 keeps those samples)."""
+    patterns = [0x00000000, 0x80000000, 0xBF800000, 0xBF000000, 0xFF9E0000, 0x7FC00000,
+                0xFF800000, 0x7F800000, 0x00010000, 0x0001FFFF, 0x3F800000, 0xC1200000,
+                0x00008000, 0x80000001, 0x80010000, 0xFFFF0000, 0x0000FFFF, 0xFFFFFFFF]
+    n = len(patterns)
+    p = write_c3d(tmp_path / "r.c3d", np.full((4, n, 3), 100.0), [f"m{i}" for i in range(n)],
+                  120.0)
+    from talkface.corpus import formats
+
+    scan = formats._c3d_scan(p)
+    raw = bytearray(p.read_bytes())
+    for t in range(4):
+        for m, word in enumerate(patterns):
+            at = scan.data_start + t * scan.frame_bytes + 16 * m + 12
+            raw[at:at + 4] = struct.pack("<I", word)
+    p.write_bytes(bytes(raw))
+    took, fast, ref = _read_both_ways(p, monkeypatch)
+    assert took
+    _assert_same_markers(fast, ref)
+    as_float = np.array(patterns, dtype="<u4").view("<f4")
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(np.isnan(fast.points[0, :, 0]), as_float < 0)
+    assert 4 < int(np.isnan(fast.points[0, :, 0]).sum()) < n - 4
+
+
+def test_c3d_variants_the_direct_reader_does_not_take_go_through_ezc3d(tmp_path, monkeypatch):
+    """Integer point data (a positive POINT:SCALE), a DEC or MIPS processor, or a header
+    that disagrees with POINT:FRAMES: the direct path declines and ezc3d reads the file."""
+    from talkface.corpus import formats
+
+    p = write_c3d(tmp_path / "v.c3d", np.full((6, 2, 3), 10.0), ["a", "b"], 120.0)
+    raw = p.read_bytes()
+    assert formats._c3d_points_direct(p, formats._c3d_scan(p)) is not None
+    params = formats._c3d_scan(p).records
+    scale_at = raw.index(b"SCALE") + len("SCALE") + 2 + 2  # offset, type, dims: the value
+    assert next(r for r in params if r[:2] == ("POINT", "SCALE"))[3] == ()
+    page = (raw[0] - 1) * 512
+    variants = {
+        "integer": raw[:scale_at] + struct.pack("<f", 0.01) + raw[scale_at + 4:],
+        # DEC, its header scale -1.0 as a DEC float (the 16-bit halves of 4 x -1.0 swapped)
+        "dec": (raw[:12] + bytes.fromhex("80c00000") + raw[16:page + 3] + bytes([85])
+                + raw[page + 4:]),
+        "mips": raw[:page + 3] + bytes([86]) + raw[page + 4:],
+        "frames": raw[:8] + struct.pack("<H", 5) + raw[10:],  # header: last frame 5, not 6
+    }
+    calls = []
+    real = formats._c3d_points_ezc3d
+    monkeypatch.setattr(formats, "_c3d_points_ezc3d",
+                        lambda path, layout: calls.append(path.name) or real(path, layout))
+    for name, data in variants.items():
+        f = tmp_path / f"{name}.c3d"
+        f.write_bytes(data)
+        assert formats._c3d_points_direct(f, formats._c3d_scan(f)) is None, name
+        try:
+            read_c3d(f)
+        except DataError:
+            pass  # ezc3d may refuse the variant; what counts is that it was asked
+        assert calls[-1] == f.name
+    read_c3d(p)
+    assert calls[-1] != p.name  # and the plain file did not go there
+
+
+def test_direct_c3d_reader_equals_ezc3d_on_mutated_files(tmp_path, monkeypatch):
+    """Differential fuzzing: byte mutants of talkface-written, built-in and Optotrak files.
+    Wherever both readers accept a mutant the arrays are identical; a mutant only ezc3d
+    refuses is damaged outside the point data (its header's event area, a parameter record
+    pointing past others, a ROTATION group without DATA_START)."""
+    import importlib.util
+    import logging
+    import sys
+
+    spec = importlib.util.spec_from_file_location("fuzz_readers",
+                                                  REPO / "bench" / "fuzz_readers.py")
+    fz = importlib.util.module_from_spec(spec)
+    sys.modules["fuzz_readers"] = fz
+    spec.loader.exec_module(fz)
+
+    seeds = fz._c3d_seeds(tmp_path)
+    rng = np.random.default_rng(2)
+    both = 0
+    logging.disable(logging.WARNING)
+    try:
+        for i in range(300):
+            f = tmp_path / f"m{i}.c3d"
+            f.write_bytes(fz.mutate_bytes(seeds[i % len(seeds)][1], rng))
+            try:
+                took, fast, ref = _read_both_ways(f, monkeypatch)
+            except DataError:
+                continue
+            if took:
+                _assert_same_markers(fast, ref)
+                both += 1
+    finally:
+        logging.disable(logging.NOTSET)
+    assert both > 150
 
 
 def test_c3d_missing_labels_is_a_data_error(tmp_path):

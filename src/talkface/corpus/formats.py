@@ -1,9 +1,12 @@
 """Readers and writers for the formats labs use, through maintained libraries.
 
-* C3D (motion capture; Vicon, Qualisys, OptiTrack, Optotrak export it) via ezc3d. Points are
-  returned as (T, M, 3) float64 in millimetres whatever the file's POINT:UNITS (m, cm, mm; one
-  unit or one per marker), with NaN where the residual is negative (the C3D convention for a
-  missing sample) or the coordinates are not finite.
+* C3D (motion capture; Vicon, Qualisys, OptiTrack, Optotrak export it): float point data
+  from an Intel-order file is sliced out of the data section with numpy, every other variant
+  is read by ezc3d (the same arrays bit for bit where both apply; ezc3d's Python wrapper
+  builds every parameter of the file, 3 ms per utterance). Points are returned as (T, M, 3)
+  float64 in millimetres whatever the file's POINT:UNITS (m, cm, mm; one unit or one per
+  marker), with NaN where the residual is negative (the C3D convention for a missing sample)
+  or the coordinates are not finite.
 * Praat TextGrid (short and long text format; UTF-8, UTF-16 or Latin-1) by a strict reader of
   Praat's token stream (:func:`parse_textgrid`: every declared interval must be there, every
   time finite and in order); written with praatio. The phone tier is chosen by name.
@@ -111,7 +114,23 @@ def c3d_layout(path: str | Path) -> C3DLayout:
     anything is allocated. ``frames x (points x 4 + analog) x word`` data bytes should follow
     the data start block; a shorter file is truncated (a full disk, an interrupted copy).
     """
-    path = Path(path)
+    return _c3d_scan(Path(path)).layout
+
+
+@dataclass(frozen=True)
+class _C3DScan:
+    """A C3D file's header and parameter section, walked once (:func:`_c3d_scan`)."""
+
+    layout: C3DLayout
+    processor: int          # 84 Intel, 85 DEC, 86 MIPS
+    header_words: tuple     # the header's 256 16-bit words
+    header_scale: float     # the header's point scale (< 0: float data)
+    records: list           # [(group, name, type, dims, data bytes, exact)], file order
+    data_start: int         # byte offset of the first frame
+    frame_bytes: int        # bytes per frame (points and analog samples)
+
+
+def _c3d_scan(path: Path) -> _C3DScan:
     try:
         with open(path, "rb") as fh:
             head = fh.read(C3D_BLOCK)
@@ -126,6 +145,10 @@ def c3d_layout(path: str | Path) -> C3DLayout:
                 raise DataError(path, f"not a C3D file (parameter block {param_block})")
             fh.seek((param_block - 1) * C3D_BLOCK)
             phead = fh.read(4)
+            section = b""
+            if len(phead) == 4:
+                fh.seek((param_block - 1) * C3D_BLOCK)
+                section = fh.read(phead[2] * C3D_BLOCK)
     except OSError as exc:
         raise DataError(path, f"unreadable ({exc.strerror})") from None
     if len(phead) < 4:
@@ -140,10 +163,8 @@ def c3d_layout(path: str | Path) -> C3DLayout:
     if size < param_end:
         raise DataError(path, f"truncated C3D file: {size} bytes, the parameter section alone "
                               f"ends at {param_end}")
-    with open(path, "rb") as fh:
-        fh.seek(param_start)
-        section = fh.read(n_param_blocks * C3D_BLOCK)
-    params = _c3d_parameters(section, order, path)
+    records = _c3d_parameter_records(section, order, path)
+    params = {(g, n): (t, d, b) for g, n, t, d, b, _ in records}
     words = struct.unpack(order + "256H", head)
     n_points, n_analog, first, last = words[1], words[2], words[3], words[4]
     data_block = words[8]
@@ -164,7 +185,8 @@ def c3d_layout(path: str | Path) -> C3DLayout:
     complete = n_frames
     if n_frames and data_block >= 2 and size < declared:
         complete = max(0, (size - data_start) // frame_bytes) if frame_bytes else 0
-    return C3DLayout(size, declared, n_frames, int(complete), order)
+    layout = C3DLayout(size, declared, n_frames, int(complete), order)
+    return _C3DScan(layout, phead[3], words, scale, records, data_start, frame_bytes)
 
 
 _C3D_TYPE_BYTES = {-1: 1, 1: 1, 2: 2, 4: 4}
@@ -176,8 +198,17 @@ def _c3d_parameters(section: bytes, order: str, path: Path) -> dict:
     Every record must lie inside the section and its data must fit its dimensions; a
     malformed section is a DataError here, before the C3D library walks it.
     """
+    return {(g, n): (t, d, b)
+            for g, n, t, d, b, _ in _c3d_parameter_records(section, order, path)}
+
+
+def _c3d_parameter_records(section: bytes, order: str, path: Path) -> list:
+    """The records of :func:`_c3d_parameters` in file order: [(GROUP, NAME, type, dims, data
+    bytes, exact)] (a name may repeat; the dict keeps the last). ``exact``: the group's and
+    the parameter's names are stored upper case without padding, as they are returned."""
     groups: dict[int, str] = {}
-    raw: list[tuple[int, str, int, tuple[int, ...], bytes]] = []
+    exact_groups: dict[int, bool] = {}
+    raw: list[tuple[int, str, int, tuple[int, ...], bytes, bool]] = []
     pos = 4
     n = len(section)
     for _ in range(100_000):
@@ -191,7 +222,8 @@ def _c3d_parameters(section: bytes, order: str, path: Path) -> dict:
         if name_end + 2 > n:
             raise DataError(path, f"malformed C3D parameter section (record at byte {pos} "
                                   "runs past it)")
-        name = section[pos + 2:name_end].decode("latin-1").strip().upper()
+        raw_name = section[pos + 2:name_end].decode("latin-1")
+        name = raw_name.strip().upper()
         offset = struct.unpack(order + "h", section[name_end:name_end + 2])[0]
         body = name_end + 2
         if gid < 0:
@@ -199,6 +231,7 @@ def _c3d_parameters(section: bytes, order: str, path: Path) -> dict:
                 raise DataError(path, f"malformed C3D parameter section (group {name!r} "
                                       f"defined twice)")
             groups[-gid] = name
+            exact_groups[-gid] = raw_name == name
         else:
             if body + 2 > n:
                 raise DataError(path, f"malformed C3D parameter {name!r}")
@@ -217,7 +250,8 @@ def _c3d_parameters(section: bytes, order: str, path: Path) -> dict:
             if data_end > n:
                 raise DataError(path, f"malformed C3D parameter {name!r} (its data runs past "
                                       "the parameter section)")
-            raw.append((gid, name, ptype, dims, section[data_start:data_end]))
+            raw.append((gid, name, ptype, dims, section[data_start:data_end],
+                        raw_name == name))
             body = data_end
         # the description (a length byte and the text) ends the record, before the next one
         if body >= n or body + 1 + section[body] > n:
@@ -234,8 +268,9 @@ def _c3d_parameters(section: bytes, order: str, path: Path) -> dict:
             raise DataError(path, f"malformed C3D parameter section (record {name!r} points "
                                   f"to byte {nxt})")
         pos = nxt
-    return {(groups.get(gid, f"#{gid}"), name): (ptype, dims, data)
-            for gid, name, ptype, dims, data in raw}
+    return [(groups.get(gid, f"#{gid}"), name, ptype, dims, data,
+             exact and exact_groups.get(gid, False))
+            for gid, name, ptype, dims, data, exact in raw]
 
 
 def _c3d_float(raw: bytes, order: str, dec: bool) -> float:
@@ -246,47 +281,43 @@ def _c3d_float(raw: bytes, order: str, dec: bool) -> float:
 
 
 def read_c3d(path: str | Path) -> MarkerData:
-    """Read marker trajectories from a C3D file (see the module docstring for conventions)."""
-    import ezc3d
+    """Read marker trajectories from a C3D file (see the module docstring for conventions).
 
+    Files with float point data from an Intel-order processor (what Vicon, Qualisys,
+    Optotrak and talkface write) are read directly (:func:`_c3d_points_direct`: the point
+    records sliced out of the data section with numpy); every other variant (DEC or MIPS
+    processors, integer data, parameters that disagree with the header) goes through ezc3d.
+    Both give the same arrays bit for bit where the direct path applies
+    (``tests/corpus/test_formats.py::test_direct_c3d_reader_equals_ezc3d_*``).
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "file not found")
-    layout = c3d_layout(path)  # a malformed parameter section never reaches ezc3d
-    try:
-        c = ezc3d.c3d(str(path))
-    except Exception as exc:  # ezc3d raises plain RuntimeError/IOError on bad files
-        why = str(exc).strip() or type(exc).__name__
-        raise DataError(path, f"not a readable C3D file ({why})") from None
-    pts = np.asarray(c["data"]["points"], dtype=float)
+    scan = _c3d_scan(path)  # a malformed parameter section never reaches ezc3d
+    layout = scan.layout
+    direct = _c3d_points_direct(path, scan)
+    pts, missing, labels, rate, units = direct if direct is not None else _c3d_points_ezc3d(
+        path, layout)
     if layout.truncated:
-        # ezc3d reads what there is; only the frames wholly inside the file are kept
+        # only the frames wholly inside the file are kept
         log.warning("%s: truncated C3D file: %d of %d bytes, %d of the %d declared frames "
                     "complete (only those are read)", path, layout.size, layout.declared,
                     layout.complete, layout.n_frames)
-        if pts.ndim == 3:
-            pts = pts[:, :, :layout.complete]
-    if pts.ndim != 3 or pts.shape[0] < 3 or pts.shape[2] == 0:
+    if pts.ndim != 3 or pts.shape[2] < 3 or pts.shape[0] == 0:
         raise DataError(path, "C3D file holds no 3-D point data")
     n_markers = pts.shape[1]
-    labels = [str(s).strip() for s in (_param(c, "POINT", "LABELS", []) or [])]
-    for extra in ("LABELS2", "LABELS3", "LABELS4"):
-        labels += [str(s).strip() for s in (_param(c, "POINT", extra, []) or [])]
-    labels = labels[:n_markers]
+    labels = [str(s).strip() for s in labels][:n_markers]
     if len(labels) < n_markers or any(not lab for lab in labels):
         raise DataError(path, f"C3D file has {n_markers} markers but "
                               f"{sum(bool(lab) for lab in labels)} labels (POINT:LABELS)")
     if len(set(labels)) != len(labels):
         dup = sorted({lab for lab in labels if labels.count(lab) > 1})
         raise DataError(path, f"duplicate marker labels: {', '.join(dup)}")
-    rate = _param(c, "POINT", "RATE", [0.0])
     rate = float(rate[0]) if len(rate) else 0.0
     if not rate > 0:
         raise DataError(path, "C3D POINT:RATE is missing or not positive")
-    xyz = np.transpose(pts[:3], (2, 1, 0)).copy()  # (T, M, 3)
-    res = c["data"].get("meta_points", {}).get("residuals")
-    if res is not None and np.size(res):
-        missing = np.asarray(res)[0].T < 0  # (T, M); a truncated file: its whole frames only
+    xyz = pts[:, :, :3]
+    if missing is not None:
         if missing.shape[1] == xyz.shape[1]:
             n = min(len(missing), len(xyz))
             xyz[:n][missing[:n]] = np.nan
@@ -294,7 +325,7 @@ def read_c3d(path: str | Path) -> MarkerData:
             raise DataError(path, f"C3D residuals cover {missing.shape[1]} markers, the points "
                                   f"{xyz.shape[1]}")
     xyz[~np.isfinite(xyz)] = np.nan
-    units = [str(u).strip().lower() for u in (_param(c, "POINT", "UNITS", ["mm"]) or ["mm"])]
+    units = [str(u).strip().lower() for u in (units or ["mm"])]
     scale = np.ones(n_markers)
     for m in range(n_markers):
         u = units[m] if len(units) == n_markers else units[0]
@@ -303,6 +334,110 @@ def read_c3d(path: str | Path) -> MarkerData:
         scale[m] = _UNIT_TO_MM[u]
     xyz *= scale[None, :, None]
     return MarkerData(points=xyz, labels=labels, rate=rate)
+
+
+#: the raw pieces of a C3D file's markers: (T, M, 3+) float64 points (a fresh array), (T, M)
+#: bool missing samples (negative residual) or None, the label strings, POINT:RATE's values
+#: and POINT:UNITS's strings (None: absent)
+_RawPoints = tuple
+
+
+def _c3d_points_ezc3d(path: Path, layout: C3DLayout) -> _RawPoints:
+    """The markers of any C3D file ezc3d reads (the general path of :func:`read_c3d`)."""
+    import ezc3d
+
+    try:
+        c = ezc3d.c3d(str(path))
+    except Exception as exc:  # ezc3d raises plain RuntimeError/IOError on bad files
+        why = str(exc).strip() or type(exc).__name__
+        raise DataError(path, f"not a readable C3D file ({why})") from None
+    pts = np.asarray(c["data"]["points"], dtype=float)  # (4, M, T)
+    if layout.truncated and pts.ndim == 3:
+        pts = pts[:, :, :layout.complete]  # ezc3d reads what there is
+    if pts.ndim != 3 or pts.shape[0] < 3 or pts.shape[2] == 0:
+        raise DataError(path, "C3D file holds no 3-D point data")
+    labels = list(_param(c, "POINT", "LABELS", []) or [])
+    for extra in ("LABELS2", "LABELS3", "LABELS4"):
+        labels += list(_param(c, "POINT", extra, []) or [])
+    rate = _param(c, "POINT", "RATE", [0.0])
+    res = c["data"].get("meta_points", {}).get("residuals")
+    missing = np.asarray(res)[0].T < 0 if res is not None and np.size(res) else None
+    units = _param(c, "POINT", "UNITS", None)
+    return np.transpose(pts[:3], (2, 1, 0)).copy(), missing, labels, rate, units
+
+
+_C3D_DIRECT_KEYS = ("USED", "SCALE", "RATE", "FRAMES", "DATA_START", "UNITS", "LABELS",
+                    "LABELS2", "LABELS3", "LABELS4")
+
+
+def _c3d_points_direct(path: Path, scan: _C3DScan) -> _RawPoints | None:
+    """The markers of a plain float, Intel-order C3D file read with numpy; None where the file
+    is any other variant (then ezc3d reads it).
+
+    A frame is ``points x (x, y, z, residual word) x float32`` followed by the analog samples;
+    a sample is missing where its residual word, read as a float32, is negative (not -0.0,
+    not NaN), as ezc3d 1.7 reads it. Taken only where the header and the
+    POINT parameters agree on every number ezc3d uses (points, frames, data start, scale)
+    and the texts are printable ASCII, so that both readers see the same file.
+    """
+    w = scan.header_words
+    lay = scan.layout
+    n_points, n_analog, per_frame = w[1], w[2], w[9]
+    if (scan.processor != 84 or not (scan.header_scale < 0 and np.isfinite(scan.header_scale))
+            or not 0 < n_points < 32768 or lay.complete == 0 or w[8] < 2
+            or not 0 < w[3] <= w[4] < 32768  # counts ezc3d reads as signed words
+            or (n_analog and (not per_frame or n_analog % per_frame))):
+        return None
+    point: dict[str, tuple] = {}
+    for group, name, ptype, dims, data, exact in scan.records:
+        if group == "POINT" and name in _C3D_DIRECT_KEYS:
+            if name in point or not exact:
+                return None  # ezc3d might see another one
+            point[name] = (ptype, dims, data)
+    used, scale, rate = (_c3d_number(point.get(k), t) for k, t in
+                         (("USED", 2), ("SCALE", 4), ("RATE", 4)))
+    frames, start = _c3d_number(point.get("FRAMES"), 2), _c3d_number(point.get("DATA_START"), 2)
+    if (used != n_points or scale is None or not (scale < 0 and np.isfinite(scale))
+            or rate is None or ("FRAMES" in point and frames != w[4] - w[3] + 1)
+            or ("DATA_START" in point and start != w[8]) or lay.n_frames != w[4] - w[3] + 1):
+        return None
+    texts = {k: _c3d_texts(point[k]) for k in _C3D_DIRECT_KEYS[5:] if k in point}
+    if "LABELS" not in texts or any(t is None for t in texts.values()):
+        return None
+    with open(path, "rb") as fh:
+        fh.seek(scan.data_start)
+        raw = fh.read(lay.complete * scan.frame_bytes)
+    if len(raw) < lay.complete * scan.frame_bytes:
+        return None
+    frames_u8 = np.frombuffer(raw, np.uint8).reshape(lay.complete, scan.frame_bytes)
+    words = np.ascontiguousarray(frames_u8[:, :16 * n_points]).view("<f4").reshape(
+        lay.complete, n_points, 4)
+    with np.errstate(invalid="ignore"):  # signalling NaNs become quiet ones, as in ezc3d
+        pts = words[:, :, :3].astype(np.float64)
+    missing = words[:, :, 3] < 0  # -0.0 and NaN are not negative
+    labels = [lab for k in ("LABELS", "LABELS2", "LABELS3", "LABELS4") for lab in
+              texts.get(k, [])]
+    return pts, missing, labels, [rate], texts.get("UNITS")
+
+
+def _c3d_number(param: tuple | None, ptype: int) -> float | None:
+    """The one value of a scalar INT (2, read unsigned as ezc3d's counts) or FLOAT (4)
+    Intel-order parameter; None if absent, of another type or not one value."""
+    if param is None or param[0] != ptype or int(np.prod(param[1])) != 1:
+        return None
+    return struct.unpack("<H" if ptype == 2 else "<f", param[2])[0]
+
+
+def _c3d_texts(param: tuple) -> list[str] | None:
+    """A CHAR parameter of one or two dimensions as its strings (trailing blanks dropped);
+    None for any other shape, an empty dimension or bytes that are not printable ASCII."""
+    ptype, dims, data = param
+    if ptype != -1 or not 1 <= len(dims) <= 2 or 0 in dims or any(
+            b < 0x20 or b > 0x7e for b in data):
+        return None
+    text = data.decode("ascii")
+    n = dims[0]
+    return [text[i:i + n].rstrip() for i in range(0, len(text), n)]
 
 
 def write_c3d(path: str | Path, points: np.ndarray, labels: list[str], rate: float) -> Path:
