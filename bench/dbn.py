@@ -313,13 +313,14 @@ def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
             for (xa, xv), sa in zip(xs, sas, strict=True)]
     n_flat = model.arc_p.size
     ws = decoding.Workspace()
+    P, Na, Nv = model.arc_p.shape[0], model.topology.n_audio, model.topology.n_visual
+    totals = (np.zeros(P * Na), np.zeros((P * Na, D_A)), np.zeros((P * Na, D_A)),
+              np.zeros(P * Nv), np.zeros((P * Nv, D_V)), np.zeros((P * Nv, D_V)))
 
     def kernel(check: bool, backward: bool, stats: bool):
         def run() -> None:
             for sa, (xa, xv), (la, lv) in zip(sas, xs, tabs, strict=True):
-                mom = ((xa, xv, np.zeros((la.shape[1], xa.shape[1])),
-                        np.zeros((lv.shape[1], xv.shape[1])), np.zeros(la.shape[1]),
-                        np.zeros(lv.shape[1])) if stats else None)
+                mom = (xa, xv, *totals) if stats else None
                 decoding.run_scaled(sa, ws, la, lv, check=check, backward=backward,
                                     moments=mom, arc_counts=np.zeros(n_flat))
         return run

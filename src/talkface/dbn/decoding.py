@@ -197,10 +197,12 @@ def run_scaled(
 ) -> tuple[int, float]:
     """One call of :func:`talkface.dbn.kernels.scaled_fb` with workspace buffers.
 
-    ``moments`` = ``(xa, xv, mom_a, mom_v, sum_a, sum_v)``: the augmented features (T, 2D) and
-    the (zeroed) accumulators their Gaussian moments go to.  Returns the kernel's
-    ``(status, log_prob)``; its forward output stays in the workspace buffers ``alpha``, ``lo``,
-    ``hi``.
+    ``moments`` = ``(xa, xv, occ_a, sxx_a, sx_a, occ_v, sxx_v, sx_v)``: the augmented features
+    ``[x*x, x]`` (T, 2D) (zero width: no moments of that stream) and the chunk totals over the
+    model set's flat chain states ((P*N,), (P*N, D), (P*N, D)) the utterance's occupancies and
+    moments are added to, only if it passes the checks (``arc_counts`` likewise).  Returns the
+    kernel's ``(status, log_prob)``; its forward output stays in the workspace buffers
+    ``alpha``, ``lo``, ``hi``.
     """
     sen = sa.sentence
     T, S = la.shape[0], sa.n_states
@@ -212,12 +214,16 @@ def run_scaled(
     shift = ws.get("shift", (T,))
     lo = ws.get("lo", (T,), dtype=np.int64)
     hi = ws.get("hi", (T,), dtype=np.int64)
-    xa, xv, mom_a, mom_v, sum_a, sum_v = moments or (_EMPTY2,) * 4 + (_EMPTY1,) * 2
+    if moments is None:
+        xa = xv = _EMPTY2
+        totals = (_EMPTY1, _EMPTY2, _EMPTY2) * 2
+    else:
+        xa, xv, *totals = moments
     status, log_prob = kernels.scaled_fb(
         la, lv, xa, xv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.dia_lp,
         sa.start_p, sa.start_lp, sa.final_p, sa.final_lp, sen.dia_arc, sa.final_arc,
         alpha, B, bp, path, c, shift, lo, hi,
-        gamma, occ_a, occ_v, mom_a, mom_v, sum_a, sum_v, arc_counts,
+        gamma, occ_a, occ_v, sen.audio_states, sen.visual_states, *totals, arc_counts,
         check, backward, gamma.size > 0, occ_a.size > 0, moments is not None,
     )
     return int(status), float(log_prob)

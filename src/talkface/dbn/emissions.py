@@ -141,14 +141,20 @@ def gaussian_table(means: np.ndarray, variances: np.ndarray) -> tuple[np.ndarray
     return W, const
 
 
-def augment(X: np.ndarray) -> np.ndarray:
+def augment(X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """``(T, D) -> (T, 2D)``: ``[X * X, X]``, the features :func:`gaussian_table` expects.
 
     Also what the Gaussian moments are taken of: ``occ.T @ augment(X)`` gives the second and
-    first moments in one product.
+    first moments in one product.  ``out`` (T, 2D): written in place (the E-step reuses one
+    buffer per stream; a fresh array per utterance costs more than the products).
     """
     X = np.asarray(X, dtype=np.float64)
-    return np.concatenate([X * X, X], axis=1)
+    if out is None:
+        return np.concatenate([X * X, X], axis=1)
+    D = X.shape[1]
+    np.multiply(X, X, out=out[:, :D])
+    out[:, D:] = X
+    return out
 
 
 def table_log_likelihoods(

@@ -87,8 +87,8 @@ def scaled_fb(
     la, lv, xa, xv,
     acol, vcol, offsets, dia_p, dia_lp, start_p, start_lp, final_p, final_lp, dia_arc, final_arc,
     alpha, B, bp, path, c, shift, lo, hi,
-    gamma, occ_a, occ_v, mom_a, mom_v, sum_a, sum_v, arc_counts,
-    check, backward, store_gamma, occ_tables, moments,
+    gamma, occ_a, occ_v, a_glob, v_glob, occ_ga, sxx_ga, sx_ga, occ_gv, sxx_gv, sx_gv,
+    arc_counts, check, backward, store_gamma, occ_tables, moments,
 ):
     """The safe scaled forward-backward of one utterance, fused with its checks and the E-step sums.
 
@@ -118,10 +118,16 @@ def scaled_fb(
     **Backward** (``backward``): the scaled backward recursion over the same windows, fused with
     the statistics: ``gamma`` (T, S) if ``store_gamma`` (zeroed by the caller); chain-state
     posteriors added to the tables ``occ_a`` (T, Sa), ``occ_v`` if ``occ_tables``, or, if
-    ``moments``, to their sums ``sum_a`` (Sa,) and first and second moments
-    ``mom_a[k] += gamma_t(k) [x_t*x_t, x_t]`` (Sa, 2Da) (zeroed by the caller); expected arc
-    counts ``sum_t xi_t(s - d_m -> s)`` to ``arc_counts[dia_arc[m, s]]`` and the final exit to
-    ``arc_counts[final_arc]`` (if ``final_arc >= 0``) when either is accumulated.
+    ``moments``, summed over the utterance into the *chunk totals* of the model set's chain
+    states: ``occ_ga[a_glob[k]] += sum_t gamma_t(k)`` (``a_glob`` (Sa,): the flat chain state
+    of local column k), ``sxx_ga[a_glob[k]] += sum_t gamma_t(k) x_t*x_t`` and
+    ``sx_ga[a_glob[k]] += sum_t gamma_t(k) x_t`` (P*Na, Da), likewise for the visual stream
+    (nothing for a stream whose ``xa`` has zero width); expected arc counts
+    ``sum_t xi_t(s - d_m -> s)`` to ``arc_counts[dia_arc[m, s]]`` and the final exit to
+    ``arc_counts[final_arc]`` (if ``final_arc >= 0``) when either is accumulated.  The
+    utterance's sums are taken in local arrays and added to ``arc_counts`` and the chunk totals
+    only once the utterance has passed every check (an item that fails leaves them untouched,
+    so the caller can recompute it in the log domain and add that instead).
 
     Returns
     -------
@@ -301,6 +307,12 @@ def scaled_fb(
     xs = np.zeros((M, S)) if accumulate else np.zeros((0, 0))
     oa = np.zeros(Sa if moments else 0)  # one frame's chain-state posteriors (moments)
     ov = np.zeros(Sv if moments else 0)
+    # The utterance's sums (added to the chunk totals once every check has passed).
+    sum_a = np.zeros(Sa if moments else 0)
+    sum_v = np.zeros(Sv if moments else 0)
+    mom_a = np.zeros((Sa if moments else 0, xa.shape[1]))
+    mom_v = np.zeros((Sv if moments else 0, xv.shape[1]))
+    counts = np.zeros(arc_counts.size if accumulate else 0)
     touched_a = np.empty(Sa if moments else 0, dtype=np.int64)
     touched_v = np.empty(Sv if moments else 0, dtype=np.int64)
     stamp_a[:] = -1
@@ -436,13 +448,34 @@ def scaled_fb(
             for s in range(S):
                 k = dia_arc[m, s]
                 if k >= 0:
-                    arc_counts[k] += dia_p[m, s] * xs[m, s]
+                    counts[k] += dia_p[m, s] * xs[m, s]
         if final_arc >= 0:
-            arc_counts[final_arc] += 1.0  # every utterance leaves by its final exit
-        for k in range(arc_counts.size):
-            if not np.isfinite(arc_counts[k]):
+            counts[final_arc] += 1.0  # every utterance leaves by its final exit
+        for k in range(counts.size):
+            if not np.isfinite(counts[k]):
                 return NOT_FINITE, -np.inf
+        for k in range(counts.size):
+            arc_counts[k] += counts[k]
+    if moments:
+        _add_moments(a_glob, sum_a, mom_a, occ_ga, sxx_ga, sx_ga)
+        _add_moments(v_glob, sum_v, mom_v, occ_gv, sxx_gv, sx_gv)
     return OK, log_prob
+
+
+@njit(cache=True, nogil=True)
+def _add_moments(glob, occ, mom, occ_g, sxx_g, sx_g):
+    """Add one utterance's chain-state sums ``occ`` (S,), ``mom`` (S, 2D) = ``[sum g x*x, sum
+    g x]`` to the chunk totals of the flat chain states ``glob`` (S,) (none for a stream
+    without moments: zero width)."""
+    D = mom.shape[1] // 2
+    if D == 0:
+        return
+    for k in range(glob.size):
+        g = glob[k]
+        occ_g[g] += occ[k]
+        for d in range(D):
+            sxx_g[g, d] += mom[k, d]
+            sx_g[g, d] += mom[k, D + d]
 
 
 @njit(cache=True, nogil=True)

@@ -238,6 +238,7 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
     Wa, ca = gaussian_table(ma, va)
     Wv, cv = gaussian_table(mv, vv)
     ws = decoding.Workspace()
+    no_moments = np.empty((0, 0))  # zero width: a stream without moments (weight 0)
     arrays_cache: dict[tuple[int, ...], decoding.SentenceArrays] = {}
     for item in items:
         idx, audio, visual, ids = item[:4]
@@ -249,30 +250,29 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
             if len(key) == 1:
                 arrays_cache[key] = sa
         sen = sa.sentence
-        xa = augment(audio) if wa != 0.0 else None
-        xv = augment(visual) if wv != 0.0 else None
+        xa = augment(audio, ws.get("xa", (T, 2 * Da))) if wa != 0.0 else None
+        xv = augment(visual, ws.get("xv", (T, 2 * Dv))) if wv != 0.0 else None
         if mode == "bw":
             # The fused kernel: checked scaled forward-backward with the Gaussian moments
-            # accumulated over the active windows; the log domain recomputes what fails.
+            # accumulated over the active windows and added to the chunk totals (only if the
+            # item passes the checks); the log domain recomputes what fails.
             la, lv = _tables(xa, xv, Wa, ca, Wv, cv, wa, wv, sen, T, ws)
-            counts = np.zeros(P * n_arcs)
-            xm_a = xa if xa is not None else np.empty((T, 0))  # zero width: no moments
-            xm_v = xv if xv is not None else np.empty((T, 0))
-            mom = (xm_a, xm_v, np.zeros((la.shape[1], xm_a.shape[1])),
-                   np.zeros((lv.shape[1], xm_v.shape[1])), np.zeros(la.shape[1]),
-                   np.zeros(lv.shape[1]))
-            status, lp = decoding.run_scaled(sa, ws, la, lv, moments=mom, arc_counts=counts)
+            mom = (xa if xa is not None else no_moments, xv if xv is not None else no_moments,
+                   st.occ_a, st.sxx_a, st.sx_a, st.occ_v, st.sxx_v, st.sx_v)
+            status, lp = decoding.run_scaled(sa, ws, la, lv, moments=mom, arc_counts=st.arcs)
             if status == kernels.OK:
-                mom_a, mom_v, sum_a, sum_v = mom[2:]
-            else:
-                res = decoding.forward_backward(sa, la, lv, n_flat_arcs=P * n_arcs,
-                                                store_gamma=False, accumulate=True,
-                                                force_log=True, workspace=ws)
-                if not np.isfinite(res.log_prob):
-                    st.failed.append(idx)
-                    continue
-                lp, counts = res.log_prob, res.arc_counts
-                sum_a, mom_a, sum_v, mom_v = (*_moments(res.occ_a, xa), *_moments(res.occ_v, xv))
+                st.log_prob += lp
+                st.n_frames += T
+                st.n_items += 1
+                continue
+            res = decoding.forward_backward(sa, la, lv, n_flat_arcs=P * n_arcs,
+                                            store_gamma=False, accumulate=True, force_log=True,
+                                            workspace=ws)
+            if not np.isfinite(res.log_prob):
+                st.failed.append(idx)
+                continue
+            lp, counts = res.log_prob, res.arc_counts
+            sum_a, mom_a, sum_v, mom_v = (*_moments(res.occ_a, xa), *_moments(res.occ_v, xv))
         else:
             if mode == "uniform":
                 path = _uniform_path(topo, T)
