@@ -46,3 +46,21 @@ def test_lowpass_shapes_short_input_and_errors():
             lowpass(x, bad)
     with pytest.raises(ParameterError, match="order"):
         lowpass(x, 10.0, order=0)
+
+
+@pytest.mark.parametrize("order", [1, 2, 4, 5])
+def test_lowpass_equals_sosfiltfilt(rng, order):
+    """lowpass is scipy's sosfiltfilt with the odd extension of the documented length, bit
+    for bit and with the same memory layout (downstream products see the same operands): 1-,
+    2- and 3-D inputs, from 2 frames (padlen capped at T - 1) to 700, cut-offs 2-40 Hz."""
+    from talkface.signal import _butter_sos
+
+    for T, shape, cutoff in [(2, (), 4.0), (3, (5,), 12.0), (17, (4, 3), 2.0), (60, (20, 3), 4.0),
+                             (333, (16, 3), 12.0), (700, (7,), 40.0), (45, (3, 2, 2), 30.0)]:
+        x = rng.normal(1450.0, 30.0, (T, *shape))
+        sos = _butter_sos(order, cutoff, 120.0)[0].copy()
+        padlen = min(max(3 * (2 * len(sos) + 1), int(np.ceil(3 * 120.0 / cutoff))), T - 1)
+        want = scipy.signal.sosfiltfilt(sos, x, axis=0, padlen=padlen)
+        got = lowpass(x, cutoff, 120.0, order)
+        assert got.shape == want.shape and got.strides == want.strides
+        assert np.array_equal(got, want), (T, shape, cutoff)

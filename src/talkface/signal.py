@@ -63,15 +63,34 @@ def lowpass(
     x = np.asarray(x, dtype=np.float64)
     if x.shape[0] < 2:
         return x.copy()
-    sos = _butter_sos(int(order), float(cutoff_hz), float(frame_rate)).copy()
+    sos, zi = _butter_sos(int(order), float(cutoff_hz), float(frame_rate))
+    sos = sos.copy()
     padlen = min(max(3 * (2 * len(sos) + 1), int(np.ceil(3 * frame_rate / cutoff_hz))),
                  x.shape[0] - 1)
-    return scipy.signal.sosfiltfilt(sos, x, axis=0, padlen=padlen)
+    return _sosfiltfilt(sos, zi, x, padlen)
+
+
+def _sosfiltfilt(sos: np.ndarray, zi: np.ndarray, x: np.ndarray, padlen: int) -> np.ndarray:
+    """``scipy.signal.sosfiltfilt(sos, x, axis=0, padlen=padlen)`` (odd extension, 1 <=
+    padlen < T) step by step as scipy takes them, with its steady-state ``sosfilt_zi(sos)``
+    given: computing it solved a linear system per section on every call, a third of the
+    filter's time on an utterance (``tests/test_signal.py::test_lowpass_equals_sosfiltfilt``:
+    the same numbers bit for bit)."""
+    ext = np.concatenate((2 * x[:1] - x[padlen:0:-1], x, 2 * x[-1:] - x[-2:-(padlen + 2):-1]),
+                         axis=0)
+    zi = zi.reshape((len(sos), 2) + (1,) * (x.ndim - 1))
+    y, _ = scipy.signal.sosfilt(sos, ext, axis=0, zi=zi * ext[:1])
+    y, _ = scipy.signal.sosfilt(sos, y[::-1], axis=0, zi=zi * y[-1:])
+    return y[::-1][padlen:-padlen]
 
 
 @functools.lru_cache(maxsize=64)
-def _butter_sos(order: int, cutoff_hz: float, frame_rate: float) -> np.ndarray:
-    # designing the filter costs more than running it on an utterance; a few designs recur
+def _butter_sos(order: int, cutoff_hz: float, frame_rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """(sections, 6) and their steady-state initial conditions (sections, 2), read-only.
+
+    Designing the filter costs more than running it on an utterance; a few designs recur.
+    """
     sos = scipy.signal.butter(order, cutoff_hz, fs=frame_rate, output="sos")
-    sos.flags.writeable = False  # shared between calls; callers get a copy (scipy writes)
-    return sos
+    zi = scipy.signal.sosfilt_zi(sos)
+    sos.flags.writeable = zi.flags.writeable = False  # shared; callers copy sos (scipy writes)
+    return sos, zi

@@ -170,3 +170,28 @@ def test_roles_are_checked_without_labels_in_corpus_toml(tmp_path):
     (c / "corpus.toml").write_text(bad)
     with pytest.raises(DataError, match="head_reference must name at least 3"):
         load_corpus(c)
+
+
+@pytest.mark.parametrize("n_refs", [1, 2, 3, 4, 5, 8])
+def test_head_centre_median_equals_numpy_nanmedian(rng, n_refs):
+    """The screen's per-frame centre is ``np.nanmedian(axis=1)`` bit for bit: odd and even
+    counts of seen markers, frames with none, repeated values, coordinates of a lab frame far
+    from the origin and one of 1e308 (whose pair sum overflows in numpy too)."""
+    import warnings
+
+    from talkface.corpus.layout import _nanmedian_over_markers
+
+    p = rng.normal(1450.0, 80.0, (400, n_refs, 3))
+    p[rng.random(p.shape) < 0.3] = np.nan  # single coordinates: every count occurs
+    p[rng.random(400) < 0.1] = np.nan  # whole frames
+    p[5, :] = 7.0  # ties
+    p[6, 0, 0] = 1e308
+    p[6, 1:, 0] = 1e308
+    p[7] = np.round(p[7])
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        want = np.nanmedian(p, axis=1)
+    got = _nanmedian_over_markers(p)
+    assert got.shape == want.shape == (400, 3)
+    assert np.array_equal(got, want, equal_nan=True)
+    assert np.isnan(got).any() and np.isfinite(got).sum() > 600

@@ -326,9 +326,7 @@ def screen_markers(m: MarkerData, spec: CorpusSpec, path: str | Path
     ref = [m.labels.index(r) for r in spec.roles.get("head_reference", []) if r in m.labels]
     if not ref:
         return m, 0
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN frames: no centre
-        centre = np.nanmedian(m.points[:, ref], axis=1)  # (T, 3)
+    centre = _nanmedian_over_markers(m.points[:, ref])  # (T, 3); all-NaN frames: no centre
     dist = np.linalg.norm(m.points - centre[:, None], axis=2)  # (T, M)
     with np.errstate(invalid="ignore"):
         bad = dist > OUTLIER_HEAD_SIZES * size
@@ -338,6 +336,24 @@ def screen_markers(m: MarkerData, spec: CorpusSpec, path: str | Path
     pts = m.points.copy()
     pts[bad] = np.nan
     return MarkerData(pts, m.labels, m.rate), n_bad
+
+
+def _nanmedian_over_markers(p: np.ndarray) -> np.ndarray:
+    """(T, R, 3) -> (T, 3): ``np.nanmedian(p, axis=1)`` (NaN where a frame has no value), the
+    same numbers as numpy's small-array path (sort, then the mean (low + high) / 2 of the middle
+    pair, one element taken twice for an odd count) without its masked-array machinery, which
+    cost 1 ms per utterance."""
+    s = np.sort(p, axis=1)  # NaN sorts last
+    n = np.sum(~np.isnan(p), axis=1, keepdims=True)  # (T, 1, 3) values per frame
+    high = n // 2
+    low = np.where(n % 2 == 1, high, high - 1)
+    top = max(p.shape[1] - 1, 0)
+    with np.errstate(invalid="ignore", over="ignore"):  # as numpy: inf + -inf, 1e308 + 1e308
+        pair = (np.take_along_axis(s, np.clip(low, 0, top), axis=1)
+                + np.take_along_axis(s, np.clip(high, 0, top), axis=1))
+        med = (pair / 2.0)[:, 0]
+    med[n[:, 0] == 0] = np.nan
+    return med
 
 
 def _head_size(m: MarkerData, spec: CorpusSpec) -> float | None:
