@@ -80,3 +80,20 @@ def test_uncompressed_artefact_stores_its_members_and_reads_back_the_same(tmp_pa
     (tmp_path / "bad.npz").write_bytes(bytes(raw))
     with pytest.raises(ModelFormatError, match="bad.npz"):
         load_artifact(tmp_path / "bad.npz", kind="thing", versions=1)
+
+
+def test_only_a_durable_output_is_synced_to_the_disk(tmp_path, monkeypatch):
+    """atomic_output syncs the file and its folder before and after the rename; with
+    durable=False (the feature cache) it does neither and the file is written the same."""
+    synced = []
+    real = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: synced.append(fd) or real(fd))
+    with atomic_output(tmp_path / "d.txt") as tmp:
+        tmp.write_text("kept")
+    assert len(synced) == 2 and (tmp_path / "d.txt").read_text() == "kept"
+    synced.clear()
+    p = save_artifact(tmp_path / "c.npz", kind="t", version=1, arrays={"w": np.arange(3.0)},
+                      durable=False)
+    assert synced == []
+    np.testing.assert_array_equal(load_artifact(p, kind="t", versions=1)[0]["w"], np.arange(3.0))
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["c.npz", "d.txt"]

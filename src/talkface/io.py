@@ -46,16 +46,21 @@ HEADER_KEY = "__header__"
 
 
 @contextlib.contextmanager
-def atomic_output(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
+def atomic_output(path: str | Path, suffix: str | None = None, *,
+                  durable: bool = True) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds.
 
     Nothing half-written is ever left under the final name: the block writes the temporary
     file, which is flushed to the disk (fsync) before it is renamed onto ``path`` (and the
-    folder is synced so the rename survives a crash). On an exception the temporary file is
-    removed and the previous content of ``path`` (if any) is untouched. Only regular files are
-    written: an existing ``path`` that is a folder, a device node, a FIFO or a socket is refused
-    before anything is written. Every OSError (no space, permission, name too long, read-only
-    disk) becomes a :class:`DataError` naming ``path``.
+    folder is synced so the rename survives a crash).  ``durable=False`` skips both syncs
+    (about 6 ms of waiting per file on this project's disk): the rename is still atomic for
+    every reader while the machine runs, but a crash of the machine may leave the file empty or
+    torn, so it is only for files whose loss is harmless and detected, such as the feature
+    cache (a torn artefact fails its checksum and is recomputed).  On an exception the
+    temporary file is removed and the previous content of ``path`` (if any) is untouched.
+    Only regular files are written: an existing ``path`` that is a folder, a device node, a
+    FIFO or a socket is refused before anything is written. Every OSError (no space,
+    permission, name too long, read-only disk) becomes a :class:`DataError` naming ``path``.
     """
     path = check_output_file(path)
     try:
@@ -72,11 +77,13 @@ def atomic_output(path: str | Path, suffix: str | None = None) -> Iterator[Path]
         yield tmp_path
         if not tmp_path.is_file():
             raise DataError(path, "the writer produced no file")
-        _fsync_file(tmp_path)
+        if durable:
+            _fsync_file(tmp_path)
         os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes files private (0600)
         check_output_file(path)  # it may have become something else while we wrote
         os.replace(tmp_path, path)
-        _fsync_dir(path.parent)
+        if durable:
+            _fsync_dir(path.parent)
     except OSError as exc:
         raise _write_error(path, exc, tmp_path) from None
     finally:
@@ -332,6 +339,7 @@ def save_artifact(
     arrays: Mapping[str, np.ndarray],
     meta: Mapping[str, Any] | None = None,
     compress: bool = True,
+    durable: bool = True,
 ) -> Path:
     """Write ``arrays`` and JSON-serialisable ``meta`` to ``path`` atomically.
 
@@ -352,6 +360,9 @@ def save_artifact(
         (``numpy.savez``), for files written often and read back soon, such as the feature
         cache, whose float64 arrays deflate by about 13 % at the cost of most of the write
         time.  Either kind is read by :func:`load_artifact` (and by any npz reader).
+    durable : bool
+        False: not synced to the disk (:func:`atomic_output`), for a cache whose torn file
+        is detected by its checksum.
     """
     meta = dict(meta or {})
     clean: dict[str, np.ndarray] = {}
@@ -374,7 +385,7 @@ def save_artifact(
     }
     blob = np.frombuffer(json.dumps(header, sort_keys=True).encode("utf-8"), dtype=np.uint8)
     path = Path(path)
-    with atomic_output(path, suffix=".npz") as tmp:
+    with atomic_output(path, suffix=".npz", durable=durable) as tmp:
         with open(tmp, "wb") as fh:
             (np.savez_compressed if compress else np.savez)(fh, **{HEADER_KEY: blob}, **clean)
     return path

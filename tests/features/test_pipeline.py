@@ -130,6 +130,29 @@ def test_batched_workers_give_the_serial_features_and_plain_cache_files(tmp_path
     assert n_cached == 8 and list(again) == list(serial)
 
 
+def test_torn_or_emptied_cache_files_are_recomputed(tmp_path):
+    """The cache is written without syncing to the disk (io.atomic_output durable=False): what
+    a machine crash can leave, an empty file or one cut short or damaged, fails its checksum
+    and that utterance alone is computed again, to the same features, and rewritten."""
+    c = mini_corpus(tmp_path / "c", n=4)
+    cache = tmp_path / "cache"
+    first, _, _ = corpus_features(load_corpus(c), cache_dir=cache)
+    files = sorted(cache.glob("*.npz"))
+    assert len(files) == 4
+    files[0].write_bytes(b"")
+    files[1].write_bytes(files[1].read_bytes()[:3000])
+    raw = bytearray(files[2].read_bytes())
+    raw[len(raw) // 2] ^= 0x40
+    files[2].write_bytes(bytes(raw))
+    again, failures, n_cached = corpus_features(load_corpus(c), cache_dir=cache)
+    assert not failures and n_cached == 1 and list(again) == list(first)
+    for uid, f in first.items():
+        np.testing.assert_array_equal(again[uid].markers, f.markers)
+        np.testing.assert_array_equal(again[uid].lsp, f.lsp)
+    _, _, n_cached = corpus_features(load_corpus(c), cache_dir=cache)
+    assert n_cached == 4
+
+
 def test_a_cache_filled_by_other_feature_code_is_not_served(tmp_path, monkeypatch):
     """The cache key covers the source that computes the features, not a hand-bumped version:
     a cleaning change that moved markers by 0.09 mm once kept the same key and the old

@@ -214,7 +214,9 @@ def _save(path: Path, f: UtteranceFeatures, key: str) -> None:
         "lpcc": f.lpcc, "lsp": f.lsp, "markers": f.markers, "neutral": f.neutral,
         "filled": f.filled, "segment_frames": seg_frames,
     }, meta={"id": f.id, "key": key, "labels": f.labels, "phones": f.phones,
-             "audio_path": f.audio_path}, compress=False)  # deflating took 1/5 of the time
+             "audio_path": f.audio_path},
+        compress=False,  # deflating took 1/5 of the time
+        durable=False)  # a cache: a file torn by a crash fails its checksum and is recomputed
 
 
 def _load(path: Path, key: str) -> UtteranceFeatures | None:
