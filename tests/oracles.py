@@ -59,6 +59,30 @@ def all_paths(log_start, log_trans, log_final, log_b, *, final=True):
     return out
 
 
+def dense_viterbi(sa, la: np.ndarray, lv: np.ndarray) -> tuple[np.ndarray, float]:
+    """Best path and its log probability by the textbook max-plus recursion over the dense
+    ``(S, S)`` log transition matrix and the explicit ``(T, S)`` joint emissions, every state
+    at every frame (no band, no pruning; ties go to the lowest predecessor).  Sentences too long
+    to enumerate.  ``(path all -1, -inf)`` if no path of length T ends in a final state."""
+    ls, lt, lf = dense_tables(sa)
+    lb = joint_log_emissions(sa, la, lv)
+    T, S = lb.shape
+    delta = ls + lb[0]
+    back = np.zeros((T, S), dtype=np.int64)
+    for t in range(1, T):
+        cand = delta[:, None] + lt  # (from, to)
+        back[t] = np.argmax(cand, axis=0)
+        delta = cand[back[t], np.arange(S)] + lb[t]
+    end = delta + lf
+    if not np.isfinite(end.max()):
+        return np.full(T, -1), -np.inf
+    path = np.empty(T, dtype=np.int64)
+    path[-1] = int(np.argmax(end))
+    for t in range(T - 1, 0, -1):
+        path[t - 1] = back[t, path[t]]
+    return path, float(end.max())
+
+
 def brute_force(sa, la: np.ndarray, lv: np.ndarray) -> dict:
     """Log-likelihood, best path, posteriors and expected transition counts by enumeration.
 

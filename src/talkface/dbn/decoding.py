@@ -340,7 +340,7 @@ def viterbi_path(
     sen = sa.sentence
     T = la.shape[0]
     path = np.empty(T, dtype=np.int64)
-    bp = (workspace or Workspace()).get("bp", (T, sa.n_states), zero=True, dtype=np.int8)
+    bp = (workspace or Workspace()).get("bp", (T, sa.n_states), dtype=np.int8)
     lp = kernels.viterbi(
         la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_lp, sa.start_lp, sa.final_lp,
         bp, path,

@@ -12,6 +12,7 @@ chain_log_likelihoods  stream-weighted log densities of selected chain states of
 gaussian_table       means/variances -> linear form of the log densities (one product per table)
 augment              (T, D) -> (T, 2D) [x*x, x], for gaussian_table and the moments
 table_log_likelihoods  (T, 2D) x gaussian_table -> (T, S) log densities of chosen chain states
+chain_tables         both streams' (T, Sa), (T, Sv) tables of a sentence, in reusable buffers
 gaussian_mstep       moments -> means and floored variances, with a back-off report
 """
 
@@ -166,3 +167,34 @@ def table_log_likelihoods(
     if weight != 1.0:
         out *= weight
     return out
+
+
+def chain_tables(xa, xv, tables, wa, wv, T, ws=None):
+    """Chain-state log-likelihood tables ``(T, Sa), (T, Sv)`` of an utterance.
+
+    ``xa``, ``xv``: the augmented streams (:func:`augment`, (T, 2D)) or ``None`` for a
+    left-out stream (its table is zeros: an emission factor of one); ``tables`` =
+    ``(Wa, ca, Wv, cv)``: the columns of :func:`gaussian_table` of the sentence's chain
+    states ((2D, S) and (S,) per stream); ``wa``, ``wv``: stream weights.  One product per
+    stream, ``weight * ([x*x, x] @ W + const)``, written into the workspace buffers ``la`` /
+    ``lv`` of ``ws`` (a :class:`~talkface.dbn.decoding.Workspace`) when it is given: fresh
+    arrays per utterance cost page faults.  A C-contiguous ``W`` runs the product about 1.6x
+    faster than the F-ordered array a column gather ``W[:, states]`` gives (BLAS takes the
+    transposed path; (T, 30) x (30, 64): 19 against 30 us), and rounds differently in the
+    last bits.  The training E-step and :meth:`PhoneDBNSet.decode
+    <talkface.dbn.models.PhoneDBNSet.decode>` both use it.
+    """
+    out = []
+    for name, x, W, c, w in (("la", xa, tables[0], tables[1], wa),
+                             ("lv", xv, tables[2], tables[3], wv)):
+        S = c.size
+        buf = np.zeros((T, S)) if ws is None else ws.get(name, (T, S))
+        if x is None:
+            buf.fill(0.0)
+        else:
+            np.matmul(x, W, out=buf)
+            buf += c
+            if w != 1.0:
+                buf *= w
+        out.append(buf)
+    return out[0], out[1]

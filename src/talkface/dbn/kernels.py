@@ -48,31 +48,73 @@ _FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal ari
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _viterbi_step(delta, best, bpt, offsets, dia_lp, lat, lvt, acol, vcol, vhi):
-    """One max-plus step over the joint states ``0..vhi`` (those above are unreachable).
+    """One max-plus step over the joint states ``0..vhi`` (those above are unreachable)."""
+    _viterbi_window(delta, best, bpt, offsets, dia_lp, lat, lvt, acol, vcol, 0, vhi)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _viterbi_window(delta, best, bpt, offsets, dia_lp, lat, lvt, acol, vcol, lo, hi):
+    """One max-plus step over the joint states ``lo..hi``; ``delta`` must hold ``-inf`` below
+    ``lo`` (it is read there as a predecessor) and is written on ``lo..hi`` only.
 
     ``best[s] = max_m delta[s - d_m] + log a(s - d_m -> s)`` with the argmax diagonal in
     ``bpt[s]`` (the first on ties), then ``delta[s] = best[s] + la[acol[s]] + lv[vcol[s]]``.
-    ``offsets[0] == 0`` (the self loops) initialises the maximum.
+    ``offsets[0] == 0`` (the self loops) initialises the maximum.  Every loop runs over
+    slices with a plain counter from 0 (numba then emits no wraparound tests, and the
+    diagonal sweeps vectorise: masked compare-and-store, no branch per state).
     """
-    row0 = dia_lp[0]
-    for s in range(vhi + 1):
-        best[s] = delta[s] + row0[s]
-        bpt[s] = 0
+    n1 = hi + 1
+    width = n1 - lo
+    src = delta[lo:n1]
+    row = dia_lp[0, lo:n1]
+    bst = best[lo:n1]
+    bpm = bpt[lo:n1]
+    for i in range(width):
+        bst[i] = src[i] + row[i]
+        bpm[i] = 0
     for m in range(1, offsets.size):
-        # Slices and plain loop counters as indices keep numba from emitting wraparound tests.
         d = offsets[m]
-        n = vhi + 1 - d
-        row = dia_lp[m, d:vhi + 1]
-        src = delta[:n]
-        bst = best[d:vhi + 1]
-        bpm = bpt[d:vhi + 1]
+        a = max(lo, d)
+        n = n1 - a
+        if n <= 0:
+            continue
+        row = dia_lp[m, a:n1]
+        src = delta[a - d:n1 - d]
+        bst = best[a:n1]
+        bpm = bpt[a:n1]
         for i in range(n):
             v = src[i] + row[i]
             if v > bst[i]:
                 bst[i] = v
                 bpm[i] = m
-    for s in range(vhi + 1):
-        delta[s] = best[s] + lat[acol[s]] + lvt[vcol[s]]
+    bst = best[lo:n1]
+    dst = delta[lo:n1]
+    ac = acol[lo:n1]
+    vc = vcol[lo:n1]
+    for i in range(width):
+        dst[i] = bst[i] + lat[ac[i]] + lvt[vc[i]]
+
+
+@njit(cache=True, nogil=True)
+def _frames_to_end(offsets, dia_lp, final_lp, need):
+    """``need[s]``: the fewest frames after the current one in which *some* joint state
+    ``<= s`` can still reach a final state (0 for a final state itself; an arc is any
+    diagonal entry that is not ``-inf``, NaN included).  A prefix minimum, so at a frame with
+    ``r`` frames to go every state below the first ``s`` with ``need[s] <= r`` is dead: no
+    path through it ends in a final state.  ``S + 1`` where no final state is reachable."""
+    S = need.size
+    never = S + 1
+    for s in range(S - 1, -1, -1):
+        best = 0 if final_lp[s] > -np.inf else never
+        if best:
+            for m in range(1, offsets.size):
+                nxt = s + offsets[m]
+                if nxt < S and not (dia_lp[m, nxt] == -np.inf) and need[nxt] + 1 < best:
+                    best = need[nxt] + 1
+        need[s] = best
+    for s in range(1, S):
+        if need[s - 1] < need[s]:
+            need[s] = need[s - 1]
 
 
 # Return codes of scaled_fb (anything but OK: the caller recomputes in the log domain).
@@ -576,8 +618,11 @@ def viterbi(la, lv, acol, vcol, offsets, dia_lp, start_lp, final_lp, bp, path):
 
     Log domain (max-plus needs no scaling), transitions in diagonal form
     (``log a(s - offsets[m] -> s) = dia_lp[m, s]``); back-pointers ``bp`` (T, S) are the
-    diagonal (int8, a workspace the caller provides).  Frame t only visits the joint states
-    reachable in t steps (the rest are -inf).
+    diagonal (int8, a workspace the caller provides; only the entries of live states are
+    written).  Frame t visits the joint states reachable from the start in t steps that can
+    still reach a final state in the ``T - 1 - t`` frames left (:func:`_frames_to_end`); the
+    others cannot lie on a complete path, so they are held at ``-inf`` and never read back.
+    That changes no score and no path: a live state's predecessors are live one frame earlier.
 
     Returns
     -------
@@ -589,15 +634,27 @@ def viterbi(la, lv, acol, vcol, offsets, dia_lp, start_lp, final_lp, bp, path):
     dmax = offsets[offsets.size - 1]
     delta = np.full(S, -np.inf)
     best = np.empty(S)
+    need = np.empty(S, dtype=np.int64)
+    _frames_to_end(offsets, dia_lp, final_lp, need)
     vhi = -1
     for s in range(S):
         if start_lp[s] > -np.inf:
             vhi = s
-    for s in range(vhi + 1):
+    lo = 0
+    while lo < S and need[lo] > T - 1:
+        lo += 1
+    for s in range(lo, vhi + 1):
         delta[s] = start_lp[s] + la[0, acol[s]] + lv[0, vcol[s]]
     for t in range(1, T):
         vhi = min(S - 1, vhi + dmax)
-        _viterbi_step(delta, best, bp[t], offsets, dia_lp, la[t], lv[t], acol, vcol, vhi)
+        lo_before = lo
+        while lo < S and need[lo] > T - 1 - t:
+            lo += 1
+        if lo <= vhi:
+            _viterbi_window(delta, best, bp[t], offsets, dia_lp, la[t], lv[t], acol, vcol, lo,
+                            vhi)
+        for s in range(lo_before, min(lo, vhi + 1)):
+            delta[s] = -np.inf  # dead from this frame on (the window no longer writes it)
     top = -np.inf
     arg = -1
     for s in range(S):

@@ -28,8 +28,9 @@ chmm_transition_mstep, chmm_row_mstep   the exact C-HMM transition M-step (docs/
 from __future__ import annotations
 
 import dataclasses
-import hashlib
+import functools
 import logging
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from talkface.dbn import decoding
-from talkface.dbn.emissions import chain_log_likelihoods
+from talkface.dbn.emissions import augment, chain_tables, gaussian_table
 from talkface.dbn.topology import SentenceModel, Topology, build_sentence
 from talkface.errors import DataError, ModelFormatError, ParameterError
 from talkface.io import load_artifact, save_artifact
@@ -125,7 +126,7 @@ class DBNConfig:
 
     @property
     def topology(self) -> Topology:
-        return Topology(self.n_states[0], self.n_states[1], self.max_async)
+        return _topology(self.n_states[0], self.n_states[1], self.max_async)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -142,6 +143,13 @@ class DBNConfig:
 # ---------------------------------------------------------------------------------------------
 # Transition parameterisations
 # ---------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=64)
+def _topology(n_audio: int, n_visual: int, max_async: int) -> Topology:
+    """One (immutable) :class:`Topology` per shape: its joint states and templates are cached
+    properties, and decoding reads them for every utterance."""
+    return Topology(n_audio, n_visual, max_async)
 
 
 def floored_normalise(
@@ -565,6 +573,25 @@ class PosteriorResult:
 _SENTENCE_CACHE = 1024
 
 
+#: Scratch buffers of :meth:`PhoneDBNSet.decode` (augmented features, emission tables,
+#: back-pointers), one set per thread: decodes may run in threads that share a model set.
+_DECODE_BUFFERS = threading.local()
+
+
+def _decode_workspace() -> decoding.Workspace:
+    ws = getattr(_DECODE_BUFFERS, "workspace", None)
+    if ws is None:
+        ws = _DECODE_BUFFERS.workspace = decoding.Workspace()
+    return ws
+
+
+def _fingerprint(*arrays: np.ndarray) -> tuple:
+    """Shapes, dtypes and bytes of arrays: equal iff they hold the same numbers.  The model
+    set's caches are keyed by it (its arrays are mutable, and rebinding them is allowed too);
+    comparing bytes costs about a microsecond per array, a hash ten."""
+    return tuple((a.shape, a.dtype.str, np.ascontiguousarray(a).tobytes()) for a in arrays)
+
+
 def _as_frames(name: str, X: Any, dim: int) -> np.ndarray:
     X = np.asarray(X)
     if X.ndim != 2 or X.shape[1] != dim:
@@ -620,6 +647,9 @@ class PhoneDBNSet:
         self._cache: dict[tuple[int, ...], SentenceModel] = {}
         self._arcs_cache: dict[tuple[tuple[int, ...], bool], decoding.SentenceArrays] = {}
         self._arcs_stamp: tuple | None = None
+        self._gauss_stamp: tuple | None = None
+        self._gauss_cache: dict[tuple[int, ...], tuple[np.ndarray, ...]] = {}
+        self._gauss_full: tuple[np.ndarray, ...] = ()
 
     # -- structure ---------------------------------------------------------------------------
     @property
@@ -655,13 +685,18 @@ class PhoneDBNSet:
 
     def sentence(self, phones: Sequence[str]) -> SentenceModel:
         """The sentence model (structure) of a phone sequence."""
-        ids = self.phone_ids(phones)
-        key = tuple(int(i) for i in ids)
-        if key not in self._cache:
+        return self._sentence(self._key(phones))
+
+    def _key(self, phones: Sequence[str]) -> tuple[int, ...]:
+        return tuple(self.phone_ids(phones).tolist())
+
+    def _sentence(self, key: tuple[int, ...]) -> SentenceModel:
+        sen = self._cache.get(key)
+        if sen is None:
             if len(self._cache) > _SENTENCE_CACHE:
                 self._cache.clear()
-            self._cache[key] = build_sentence(self.topology, ids)
-        return self._cache[key]
+            sen = self._cache[key] = build_sentence(self.topology, np.array(key, dtype=np.int64))
+        return sen
 
     def sentence_arrays(
         self, phones: Sequence[str], *, free_end: bool = False
@@ -671,18 +706,42 @@ class PhoneDBNSet:
         Cached, keyed by the phone sequence; the cache is dropped whenever :attr:`arc_p`
         changed since it was filled (the array is mutable, and rebinding it is allowed too).
         """
-        sen = self.sentence(phones)
-        stamp = (id(self.arc_p), self.arc_p.shape, hashlib.blake2b(
-            np.ascontiguousarray(self.arc_p).tobytes(), digest_size=16).digest())
+        return self._sentence_arrays(self._key(phones), free_end)
+
+    def _sentence_arrays(self, key: tuple[int, ...], free_end: bool) -> decoding.SentenceArrays:
+        stamp = _fingerprint(self.arc_p)
         if stamp != self._arcs_stamp:
             self._arcs_cache.clear()
             self._arcs_stamp = stamp
-        key = (tuple(int(i) for i in sen.phone_ids), free_end)
-        if key not in self._arcs_cache:
+        sa = self._arcs_cache.get((key, free_end))
+        if sa is None:
             if len(self._arcs_cache) > _SENTENCE_CACHE:
                 self._arcs_cache.clear()
-            self._arcs_cache[key] = decoding.sentence_arrays(sen, self.arc_p, free_end=free_end)
-        return self._arcs_cache[key]
+            sa = decoding.sentence_arrays(self._sentence(key), self.arc_p, free_end=free_end)
+            self._arcs_cache[(key, free_end)] = sa
+        return sa
+
+    def _sentence_gaussians(self, sen: SentenceModel) -> tuple[np.ndarray, ...]:
+        """``(Wa, ca, Wv, cv)``: the columns of :func:`~talkface.dbn.emissions.gaussian_table`
+        of a sentence's chain states, C-contiguous (the fast operand of
+        :func:`~talkface.dbn.emissions.chain_tables`).  Cached per sentence; the cache is
+        dropped whenever a mean or variance changed."""
+        stamp = _fingerprint(self.means_a, self.vars_a, self.means_v, self.vars_v)
+        if stamp != self._gauss_stamp:
+            self._gauss_cache.clear()
+            self._gauss_full = (*gaussian_table(self.means_a, self.vars_a),
+                                *gaussian_table(self.means_v, self.vars_v))
+            self._gauss_stamp = stamp
+        key = tuple(sen.phone_ids.tolist())
+        tables = self._gauss_cache.get(key)
+        if tables is None:
+            if len(self._gauss_cache) > _SENTENCE_CACHE:
+                self._gauss_cache.clear()
+            Wa, ca, Wv, cv = self._gauss_full
+            a, v = sen.audio_states, sen.visual_states
+            tables = self._gauss_cache[key] = (np.ascontiguousarray(Wa[:, a]), ca[a],
+                                               np.ascontiguousarray(Wv[:, v]), cv[v])
+        return tables
 
     def emission_tables(
         self, sen: SentenceModel, audio: np.ndarray | None, visual: np.ndarray | None
@@ -691,6 +750,14 @@ class PhoneDBNSet:
 
         A missing stream (``None``) or a zero stream weight contributes a factor of one (zeros).
         """
+        return self._emission_tables(sen, audio, visual, None)
+
+    def _emission_tables(
+        self, sen: SentenceModel, audio: np.ndarray | None, visual: np.ndarray | None,
+        ws: decoding.Workspace | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`emission_tables`, in the buffers of ``ws`` when it is given (views valid
+        until its next use)."""
         Da, Dv = self.dims
         wa, wv = self.config.stream_weights
         T = None
@@ -709,9 +776,12 @@ class PhoneDBNSet:
             raise ParameterError("at least one of audio and visual is needed")
         if T == 0:
             raise ParameterError("the utterance has no frames")
-        la = chain_log_likelihoods(audio, self.means_a, self.vars_a, sen.audio_states, wa, T)
-        lv = chain_log_likelihoods(visual, self.means_v, self.vars_v, sen.visual_states, wv, T)
-        return la, lv
+        xa = xv = None
+        if audio is not None and wa != 0.0:
+            xa = augment(audio, None if ws is None else ws.get("xa", (T, 2 * Da)))
+        if visual is not None and wv != 0.0:
+            xv = augment(visual, None if ws is None else ws.get("xv", (T, 2 * Dv)))
+        return chain_tables(xa, xv, self._sentence_gaussians(sen), wa, wv, T, ws)
 
     def _check_feasible(self, sen: SentenceModel, T: int) -> None:
         if T < sen.min_duration:
@@ -752,11 +822,13 @@ class PhoneDBNSet:
         self, audio: np.ndarray | None, phones: Sequence[str], visual: np.ndarray | None = None
     ) -> DecodeResult:
         """Viterbi path using the streams given (audio + visual when ``visual`` is passed)."""
-        sen = self.sentence(phones)
-        sa = self.sentence_arrays(phones)
-        la, lv = self.emission_tables(sen, audio, visual)
+        key = self._key(phones)
+        sen = self._sentence(key)
+        sa = self._sentence_arrays(key, False)
+        ws = _decode_workspace()
+        la, lv = self._emission_tables(sen, audio, visual, ws)
         self._check_feasible(sen, la.shape[0])
-        path, lp = decoding.viterbi_path(sa, la, lv)
+        path, lp = decoding.viterbi_path(sa, la, lv, workspace=ws)
         return self._result(sen, path, lp, phones)
 
     def decode_causal(self, audio: np.ndarray, phones: Sequence[str]) -> DecodeResult:

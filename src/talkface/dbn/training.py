@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from talkface.dbn import decoding, kernels
-from talkface.dbn.emissions import augment, gaussian_mstep, gaussian_table
+from talkface.dbn.emissions import augment, chain_tables, gaussian_mstep, gaussian_table
 from talkface.dbn.models import (
     DBNConfig,
     PhoneDBNSet,
@@ -194,19 +194,8 @@ def _estep_shared(payload: dict[str, Any], refs: Sequence[tuple], mode: str) -> 
 def _tables(xa, xv, Wa, ca, Wv, cv, wa, wv, sen, T, ws=None):
     """Chain-state log-likelihood tables ``(T, Sa), (T, Sv)`` (zeros for a left-out stream);
     in workspace buffers when ``ws`` is given (fresh arrays per utterance cost page faults)."""
-    out = []
-    for name, x, W, c, w, states in (("la", xa, Wa, ca, wa, sen.audio_states),
-                                     ("lv", xv, Wv, cv, wv, sen.visual_states)):
-        buf = np.zeros((T, states.size)) if ws is None else ws.get(name, (T, states.size))
-        if x is None:
-            buf.fill(0.0)
-        else:
-            np.matmul(x, W[:, states], out=buf)
-            buf += c[states]
-            if w != 1.0:
-                buf *= w
-        out.append(buf)
-    return out[0], out[1]
+    a, v = sen.audio_states, sen.visual_states
+    return chain_tables(xa, xv, (Wa[:, a], ca[a], Wv[:, v], cv[v]), wa, wv, T, ws)
 
 
 def _moments(occ, x):
