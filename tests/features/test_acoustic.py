@@ -322,6 +322,38 @@ def test_batched_path_matches_an_exact_frame_by_frame_oracle(which, fixtures_dir
     assert np.all(np.abs(fast["lpcc"] - exact["lpcc"]) <= tol)
 
 
+@pytest.mark.parametrize("which", ["builtin", "arctic-noisy", "arctic-8k", "short", "long-T"])
+def test_framed_autocorrelation_equals_the_autocorrelation_of_the_frames(which, fixtures_dir):
+    """acoustic_features correlates each frame in a reused buffer instead of building the (T, L)
+    frames: the same numbers bit for bit as autocorrelation() of the pre-emphasised,
+    windowed frames that numpy builds here (frame_signal of the pre-emphasised signal times
+    the window), at 44.1, 16 and 8 kHz, for a signal shorter than one window and for frames
+    past the end of the signal."""
+    from talkface.features.acoustic import _framed_autocorrelation_kernel
+
+    n_frames = None
+    if which in ("short", "long-T"):
+        y, sr = sf.read(fixtures_dir / "arctic" / "arctic_a0009.wav")
+        y, n_frames = (y[:300], 5) if which == "short" else (y[:8000], 90)
+    else:
+        y, sr = _speech(which, fixtures_dir)
+    cfg = AcousticConfig()
+    n = n_frames or default_n_frames(len(y), sr)
+    centres = frame_centres(n, sr)
+    length = window_length(sr, cfg.window_s)
+    win = scipy.signal.get_window("hamming", length, fftbins=False)
+    pre = np.append(y[0], y[1:] - cfg.preemphasis * y[:-1])
+    frames = frame_signal(pre, centres, length) * win
+    want = autocorrelation(frames, cfg.lpc_order)
+    got = _framed_autocorrelation_kernel(pre, centres, win, cfg.lpc_order)
+    assert got.shape == (n, cfg.lpc_order + 1) and np.array_equal(got, want)
+    assert want[:, 0].max() > 0 and (which != "long-T" or np.all(want[-5:] == 0))
+    feats = acoustic_features(y, sr, n_frames=n_frames, config=cfg)
+    r = regularise_autocorrelation(want, win, cfg)
+    a, err = levinson_durbin(r)
+    np.testing.assert_array_equal(feats["lsp"][:, 0], np.sqrt(np.abs(err)))
+
+
 def test_analysis_rate_resamples_but_keeps_the_frame_times(fixtures_dir):
     y, sr = sf.read(fixtures_dir / "arctic" / "arctic_a0009.wav")
     import soxr

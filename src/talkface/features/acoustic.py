@@ -208,17 +208,41 @@ def _analysis_window(name: str, length: int) -> np.ndarray:
 
 
 # fastmath only reassociates the dot products (SIMD); inputs are checked finite beforehand
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _lags(x: np.ndarray, order: int, out: np.ndarray) -> None:  # pragma: no cover
+    # out[k] = sum_i x[i] x[i + k], k = 0..order: the one loop both kernels below inline
+    length = x.shape[0]
+    for k in range(order + 1):
+        acc = 0.0
+        for i in range(length - k):
+            acc += x[i] * x[i + k]
+        out[k] = acc
+
+
 @numba.njit(cache=True, nogil=True, fastmath=True)
 def _autocorrelation_kernel(frames: np.ndarray, order: int) -> np.ndarray:  # pragma: no cover
-    n_frames, length = frames.shape
-    r = np.zeros((n_frames, order + 1))
-    for t in range(n_frames):
-        x = frames[t]
-        for k in range(order + 1):
-            acc = 0.0
-            for i in range(length - k):
-                acc += x[i] * x[i + k]
-            r[t, k] = acc
+    r = np.zeros((frames.shape[0], order + 1))
+    for t in range(frames.shape[0]):
+        _lags(frames[t], order, r[t])
+    return r
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _framed_autocorrelation_kernel(e: np.ndarray, centres: np.ndarray, window: np.ndarray,
+                                   order: int) -> np.ndarray:  # pragma: no cover
+    # autocorrelation(frame_signal(e, centres, len(window)) * window) one frame at a time in
+    # a reused buffer: the (T, L) frames (3 MB for an utterance at 44.1 kHz) are never built
+    n = e.shape[0]
+    length = window.shape[0]
+    half = length // 2
+    r = np.zeros((centres.shape[0], order + 1))
+    x = np.zeros(length)
+    for t in range(centres.shape[0]):
+        start = centres[t] - half
+        for i in range(length):
+            k = start + i
+            x[i] = e[k] * window[i] if 0 <= k < n else 0.0
+        _lags(x, order, r[t])
     return r
 
 
@@ -585,6 +609,15 @@ def _prepare(
     y: np.ndarray, sr: float, n_frames: int | None, config: AcousticConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Resample, pre-emphasise and frame: (raw frames, emphasised frames, window, centres)."""
+    y, raw, window, centres = _prepare_signal(y, sr, n_frames, config)
+    emphasised = _emphasised_frames(y, centres, len(window), float(config.preemphasis), window)
+    return raw, emphasised, window, centres
+
+
+def _prepare_signal(
+    y: np.ndarray, sr: float, n_frames: int | None, config: AcousticConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Resample and place the frames: (signal, raw frames, window, centres)."""
     y = _check_signal(y, sr)
     if config.analysis_sr is not None and config.analysis_sr != sr:
         import soxr
@@ -598,8 +631,7 @@ def _prepare(
     length = window_length(sr, config.window_s)
     window = _analysis_window(config.window, length)
     raw = frame_signal(y, centres, length) if config.log_energy else np.zeros((0, length))
-    emphasised = _emphasised_frames(y, centres, length, float(config.preemphasis), window)
-    return raw, emphasised, window, centres
+    return y, raw, window, centres
 
 
 @numba.njit(cache=True, nogil=True)
@@ -673,8 +705,12 @@ def acoustic_features(
     >>> feats["lsp"].shape, feats["lpcc"].shape
     ((121, 17), (121, 15))
     """
-    raw, frames, window, _ = _prepare(y, sr, n_frames, config)
-    r = regularise_autocorrelation(autocorrelation(frames, config.lpc_order), window, config)
+    y, raw, window, centres = _prepare_signal(y, sr, n_frames, config)
+    # = autocorrelation(_prepare(...)[1]), the same bits (test_framed_autocorrelation_...)
+    r = _framed_autocorrelation_kernel(_preemphasise(y, float(config.preemphasis)),
+                                       np.asarray(centres, dtype=np.int64), window,
+                                       int(config.lpc_order))
+    r = regularise_autocorrelation(r, window, config)
     lpc, lsp = _lpc_and_lsp(r)
     return _assemble(lpc2lpcc(lpc, config.n_lpcc), lsp, raw, window, config)
 
