@@ -162,3 +162,27 @@ def test_decode_in_threads_equals_serial():
             ref = serial[(k + j) % len(utts)]
             np.testing.assert_array_equal(r.joint_state, ref.joint_state)
             assert r.log_prob == ref.log_prob
+
+
+def test_decode_rejects_non_finite_frames_and_reads_any_layout():
+    """Validation of both streams (one clear error, no traceback from the kernels), and
+    inputs that are strided views or Fortran-ordered decode exactly like their copies."""
+    from talkface.errors import ParameterError
+
+    model, rng = _model("chmm", (3, 3), 2, seed=8)
+    phones = ["a", "c", "b"]
+    T = 35
+    audio, visual = rng.normal(size=(T, 2)), rng.normal(size=(T, 3))
+    ref = model.decode(audio, phones, visual)
+    for stream, t, d, value in (("audio", 0, 1, np.nan), ("audio", T - 1, 0, np.inf),
+                                ("visual", 17, 2, -np.inf), ("visual", 3, 0, np.nan)):
+        a, v = audio.copy(), visual.copy()
+        (a if stream == "audio" else v)[t, d] = value
+        with pytest.raises(ParameterError, match=f"{stream} contains NaN or infinite values"):
+            model.decode(a, phones, v)
+    wide = np.zeros((T, 7))
+    wide[:, 1:3], wide[:, 4:7] = audio, visual
+    for a, v in ((wide[:, 1:3], wide[:, 4:7]), (np.asfortranarray(audio), visual[::-1][::-1])):
+        res = model.decode(a, phones, v)
+        np.testing.assert_array_equal(res.joint_state, ref.joint_state)
+        assert res.log_prob == ref.log_prob

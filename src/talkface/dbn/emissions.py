@@ -19,6 +19,7 @@ gaussian_mstep       moments -> means and floored variances, with a back-off rep
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -146,16 +147,26 @@ def augment(X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """``(T, D) -> (T, 2D)``: ``[X * X, X]``, the features :func:`gaussian_table` expects.
 
     Also what the Gaussian moments are taken of: ``occ.T @ augment(X)`` gives the second and
-    first moments in one product.  ``out`` (T, 2D): written in place (the E-step reuses one
-    buffer per stream; a fresh array per utterance costs more than the products).
+    first moments in one product.  ``out`` (T, 2D), or the first 2D columns of a wider buffer:
+    written in place (the E-step reuses one buffer per stream; a fresh array per utterance
+    costs more than the products).
     """
     X = np.asarray(X, dtype=np.float64)
     if out is None:
-        return np.concatenate([X * X, X], axis=1)
-    D = X.shape[1]
-    np.multiply(X, X, out=out[:, :D])
-    out[:, D:] = X
+        out = np.empty((X.shape[0], 2 * X.shape[1]))
+    _augment_into(X, out)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _augment_into(X, out):
+    # One pass (numpy's two strided half-width writes cost 8 us for 300 x 15 frames).
+    D = X.shape[1]
+    for t in range(X.shape[0]):
+        for d in range(D):
+            x = X[t, d]
+            out[t, d] = x * x
+            out[t, D + d] = x
 
 
 def table_log_likelihoods(
@@ -178,10 +189,10 @@ def chain_tables(xa, xv, tables, wa, wv, T, ws=None):
     states ((2D, S) and (S,) per stream); ``wa``, ``wv``: stream weights.  One product per
     stream, ``weight * ([x*x, x] @ W + const)``, written into the workspace buffers ``la`` /
     ``lv`` of ``ws`` (a :class:`~talkface.dbn.decoding.Workspace`) when it is given: fresh
-    arrays per utterance cost page faults.  A C-contiguous ``W`` runs the product about 1.6x
-    faster than the F-ordered array a column gather ``W[:, states]`` gives (BLAS takes the
-    transposed path; (T, 30) x (30, 64): 19 against 30 us), and rounds differently in the
-    last bits.  The training E-step and :meth:`PhoneDBNSet.decode
+    arrays per utterance cost page faults.  A C-contiguous ``W`` runs the product about
+    1.6x faster than the F-ordered array a column gather ``W[:, states]`` gives (BLAS takes
+    the transposed path; (T, 30) x (30, 64): 19 against 30 us), and rounds differently in
+    the last bits.  The training E-step and :meth:`PhoneDBNSet.decode
     <talkface.dbn.models.PhoneDBNSet.decode>` both use it.
     """
     out = []
@@ -193,8 +204,18 @@ def chain_tables(xa, xv, tables, wa, wv, T, ws=None):
             buf.fill(0.0)
         else:
             np.matmul(x, W, out=buf)
-            buf += c
+            _add_row(buf, c)  # buf += c
             if w != 1.0:
                 buf *= w
         out.append(buf)
     return out[0], out[1]
+
+
+@njit(cache=True, nogil=True)
+def _add_row(table, row):
+    # table += row, the same additions; numpy's broadcast add over (300, 64) took 7.5 us, as
+    # much as half the product before it.
+    S = row.size
+    for t in range(table.shape[0]):
+        for j in range(S):
+            table[t, j] += row[j]

@@ -32,6 +32,7 @@ OK, UNDERFLOW, CHECK_FAILED, NOT_FINITE   its status codes
 forward_log           log-domain forward pass (causal decoding fallback)
 fb_log                the same in the log domain (slow, robust fallback and cross-check)
 viterbi               best joint-state path and its log probability
+all_finite            whether every entry of an array is finite (input validation)
 """
 
 from __future__ import annotations
@@ -48,51 +49,41 @@ _FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal ari
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _viterbi_step(delta, best, bpt, offsets, dia_lp, lat, lvt, acol, vcol, vhi):
-    """One max-plus step over the joint states ``0..vhi`` (those above are unreachable)."""
-    _viterbi_window(delta, best, bpt, offsets, dia_lp, lat, lvt, acol, vcol, 0, vhi)
+    """One max-plus step over the joint states ``0..vhi`` (those above are unreachable), with
+    the frame's rows ``bpt``, ``lat``, ``lvt`` (:func:`_viterbi_window` as frame 0 of them)."""
+    _viterbi_window(delta, best, bpt.reshape((1, bpt.size)), 0, offsets, dia_lp,
+                    lat.reshape((1, lat.size)), lvt.reshape((1, lvt.size)), acol, vcol, 0, vhi)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _viterbi_window(delta, best, bpt, offsets, dia_lp, lat, lvt, acol, vcol, lo, hi):
-    """One max-plus step over the joint states ``lo..hi``; ``delta`` must hold ``-inf`` below
-    ``lo`` (it is read there as a predecessor) and is written on ``lo..hi`` only.
+def _viterbi_window(delta, best, bp, t, offsets, dia_lp, la, lv, acol, vcol, lo, hi):
+    """Max-plus step of frame ``t`` over the joint states ``lo..hi``; ``delta`` must hold
+    ``-inf`` below ``lo`` (it is read there as a predecessor) and is written on ``lo..hi`` only.
 
     ``best[s] = max_m delta[s - d_m] + log a(s - d_m -> s)`` with the argmax diagonal in
-    ``bpt[s]`` (the first on ties), then ``delta[s] = best[s] + la[acol[s]] + lv[vcol[s]]``.
-    ``offsets[0] == 0`` (the self loops) initialises the maximum.  Every loop runs over
-    slices with a plain counter from 0 (numba then emits no wraparound tests, and the
-    diagonal sweeps vectorise: masked compare-and-store, no branch per state).
+    ``bp[t, s]`` (the first on ties), then ``delta[s] = best[s] + la[t, acol[s]] +
+    lv[t, vcol[s]]``.  ``offsets[0] == 0`` (the self loops) initialises the maximum.  Every
+    index is unsigned (numba then emits no wraparound test, and the diagonal sweeps vectorise:
+    masked compare-and-store, no branch per state), and nothing is sliced: a view per sweep
+    cost a reference count each, a quarter of the kernel's time.
     """
-    n1 = hi + 1
-    width = n1 - lo
-    src = delta[lo:n1]
-    row = dia_lp[0, lo:n1]
-    bst = best[lo:n1]
-    bpm = bpt[lo:n1]
-    for i in range(width):
-        bst[i] = src[i] + row[i]
-        bpm[i] = 0
+    ulo = np.uint64(lo)
+    end = np.uint64(hi + 1)
+    ut = np.uint64(t)
+    for s in range(ulo, end):
+        best[s] = delta[s] + dia_lp[0, s]
+        bp[ut, s] = 0
     for m in range(1, offsets.size):
-        d = offsets[m]
-        a = max(lo, d)
-        n = n1 - a
-        if n <= 0:
-            continue
-        row = dia_lp[m, a:n1]
-        src = delta[a - d:n1 - d]
-        bst = best[a:n1]
-        bpm = bpt[a:n1]
-        for i in range(n):
-            v = src[i] + row[i]
-            if v > bst[i]:
-                bst[i] = v
-                bpm[i] = m
-    bst = best[lo:n1]
-    dst = delta[lo:n1]
-    ac = acol[lo:n1]
-    vc = vcol[lo:n1]
-    for i in range(width):
-        dst[i] = bst[i] + lat[ac[i]] + lvt[vc[i]]
+        d = np.uint64(offsets[m])
+        row = np.uint64(m)
+        code = np.int8(m)
+        for s in range(max(ulo, d), end):
+            v = delta[s - d] + dia_lp[row, s]
+            if v > best[s]:
+                best[s] = v
+                bp[ut, s] = code
+    for s in range(ulo, end):
+        delta[s] = best[s] + la[ut, np.uint64(acol[s])] + lv[ut, np.uint64(vcol[s])]
 
 
 @njit(cache=True, nogil=True)
@@ -651,8 +642,7 @@ def viterbi(la, lv, acol, vcol, offsets, dia_lp, start_lp, final_lp, bp, path):
         while lo < S and need[lo] > T - 1 - t:
             lo += 1
         if lo <= vhi:
-            _viterbi_window(delta, best, bp[t], offsets, dia_lp, la[t], lv[t], acol, vcol, lo,
-                            vhi)
+            _viterbi_window(delta, best, bp, t, offsets, dia_lp, la, lv, acol, vcol, lo, vhi)
         for s in range(lo_before, min(lo, vhi + 1)):
             delta[s] = -np.inf  # dead from this frame on (the window no longer writes it)
     top = -np.inf
@@ -672,3 +662,14 @@ def viterbi(la, lv, acol, vcol, offsets, dia_lp, start_lp, final_lp, bp, path):
         if t > 0:
             s = s - offsets[bp[t, s]]
     return top
+
+
+@njit(cache=True, nogil=True)
+def all_finite(X):
+    """``np.isfinite(X).all()`` for a 2-D array without the boolean temporary (decoding
+    validates both streams of every utterance)."""
+    for t in range(X.shape[0]):
+        for d in range(X.shape[1]):
+            if not np.isfinite(X[t, d]):
+                return False
+    return True

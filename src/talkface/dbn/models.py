@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from talkface.dbn import decoding
+from talkface.dbn import decoding, kernels
 from talkface.dbn.emissions import augment, chain_tables, gaussian_table
 from talkface.dbn.topology import SentenceModel, Topology, build_sentence
 from talkface.errors import DataError, ModelFormatError, ParameterError
@@ -599,7 +599,7 @@ def _as_frames(name: str, X: Any, dim: int) -> np.ndarray:
     if not np.issubdtype(X.dtype, np.floating) and not np.issubdtype(X.dtype, np.integer):
         raise ParameterError(f"{name} must be numeric; got dtype {X.dtype}")
     X = X.astype(np.float64, copy=False)
-    if not np.all(np.isfinite(X)):
+    if not kernels.all_finite(X):
         raise ParameterError(f"{name} contains NaN or infinite values")
     return X
 
