@@ -199,6 +199,12 @@ MUTANTS = [
        "E-step: the utterance's arc counts never added to the chunk totals", "estep"),
     _m("M82", "dbn/kernels.py", "    D = mom.shape[1] // 2\n    if D == 0:\n        return\n", "    D = mom.shape[1] // 2\n",
        "E-step: a stream without moments (weight 0) still adds occupancies", "estep"),
+    _m("M83", "dbn/kernels.py", "                while vlo < S and need[vlo] > T - 1 - t:\n                    vlo += 1\n                if vlo <= vhi:",
+       "                while vlo < S and need[vlo] >= T - 1 - t:\n                    vlo += 1\n                if vlo <= vhi:",
+       "scaled kernel: the check's Viterbi drops joint states that can still just reach the end", "stability", "estep"),
+    _m("M84", "dbn/kernels.py", "        while vlo < S and need[vlo] > T - 1:\n            vlo += 1\n    for t in range(T):",
+       "        while vlo < S and need[vlo] > T - 2:\n            vlo += 1\n    for t in range(T):",
+       "scaled kernel: the check's Viterbi starts without the states that need every frame", "stability", "estep"),
     # --- training -------------------------------------------------------------------------
     _m("M41", "dbn/training.py", "        return self.fixed.setdefault(name, mask)", "        return mask",
        "back-off sets decided anew every M-step", TR + "test_em_never_lowers_the_training_likelihood"),

@@ -45,6 +45,30 @@ def test_long_utterance_with_extreme_log_likelihoods(kind):
     np.testing.assert_allclose(lpc, slow.log_prob, rtol=1e-13)
 
 
+@pytest.mark.parametrize("extra", [0, 1, 3, 40])
+def test_ordinary_utterances_keep_the_scaled_answer_down_to_the_minimum_duration(extra):
+    """The checks send nothing to the log domain that does not need it: on ordinary data the
+    scaled answer is kept and equals the log domain's, also at and just above the sentence's
+    minimum duration, where the check's Viterbi recursion may visit only the few joint states
+    that can still reach a final state in the frames left (one path at the minimum)."""
+    rng = np.random.default_rng(23 + extra)
+    model = random_model("chmm", ("a", "b", "c"), (3, 3), 2, rng=rng)
+    phones = list(rng.choice(model.phones, size=8))
+    sen = model.sentence(phones)
+    sa = model.sentence_arrays(phones)
+    T = sen.min_duration + extra
+    Da, Dv = model.dims
+    la, lv = model.emission_tables(sen, rng.normal(size=(T, Da)), rng.normal(size=(T, Dv)))
+    n_flat = model.arc_p.size
+    fast = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True)
+    slow = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True,
+                                     force_log=True)
+    assert not fast.log_domain
+    np.testing.assert_allclose(fast.log_prob, slow.log_prob, rtol=1e-12)
+    np.testing.assert_allclose(fast.gamma, slow.gamma, atol=1e-9)
+    np.testing.assert_allclose(fast.arc_counts, slow.arc_counts, rtol=1e-9, atol=1e-9)
+
+
 def test_beyond_the_scaled_dynamic_range_the_answer_is_the_log_domain_one():
     """Spreads of thousands of nats per frame: competing paths more than ~e^667 apart at a
     frame are beyond the scaled recursion; its checks send the item to the log domain, and

@@ -208,7 +208,7 @@ def run_scaled(
     T, S = la.shape[0], sa.n_states
     alpha = ws.get("alpha", (T, S))
     B = ws.get("B", (T, S))
-    bp = ws.get("bp", (T, S), zero=True, dtype=np.int8)  # unwritten entries: valid diagonals
+    bp = ws.get("bp", (T, S), dtype=np.int8)  # read only along the path (live states)
     path = ws.get("path", (T,), dtype=np.int64)
     c = ws.get("c", (T,))
     shift = ws.get("shift", (T,))

@@ -48,14 +48,6 @@ _FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal ari
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _viterbi_step(delta, best, bpt, offsets, dia_lp, lat, lvt, acol, vcol, vhi):
-    """One max-plus step over the joint states ``0..vhi`` (those above are unreachable), with
-    the frame's rows ``bpt``, ``lat``, ``lvt`` (:func:`_viterbi_window` as frame 0 of them)."""
-    _viterbi_window(delta, best, bpt.reshape((1, bpt.size)), 0, offsets, dia_lp,
-                    lat.reshape((1, lat.size)), lvt.reshape((1, lvt.size)), acol, vcol, 0, vhi)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
 def _viterbi_window(delta, best, bp, t, offsets, dia_lp, la, lv, acol, vcol, lo, hi):
     """Max-plus step of frame ``t`` over the joint states ``lo..hi``; ``delta`` must hold
     ``-inf`` below ``lo`` (it is read there as a predecessor) and is written on ``lo..hi`` only.
@@ -192,16 +184,34 @@ def scaled_fb(
             plo = min(plo, s)
             phi = max(phi, s)
     vhi = phi
+    # The check's Viterbi recursion visits, as kernels.viterbi does, only the joint states
+    # reachable from the start that can still reach a final state in the frames left
+    # (``vlo..vhi``): the others lie on no complete path, so they change neither the bound
+    # ``max_q log p(O, q)`` nor its path (a live state's predecessors are live one frame
+    # earlier); they are held at ``-inf``.
+    need = np.empty(S if check else 0, dtype=np.int64)
+    vlo = 0
+    if check:
+        _frames_to_end(offsets, dia_lp, final_lp, need)
+        while vlo < S and need[vlo] > T - 1:
+            vlo += 1
     for t in range(T):
         lat = la[t]
         lvt = lv[t]
         if check:
             if t == 0:
-                for s in range(vhi + 1):
+                for s in range(vlo, vhi + 1):
                     delta[s] = start_lp[s] + lat[acol[s]] + lvt[vcol[s]]
             else:
                 vhi = min(S - 1, vhi + dmax)
-                _viterbi_step(delta, best, bp[t], offsets, dia_lp, lat, lvt, acol, vcol, vhi)
+                lo_before = vlo
+                while vlo < S and need[vlo] > T - 1 - t:
+                    vlo += 1
+                if vlo <= vhi:
+                    _viterbi_window(delta, best, bp, t, offsets, dia_lp, la, lv, acol, vcol,
+                                    vlo, vhi)
+                for s in range(lo_before, min(vlo, vhi + 1)):
+                    delta[s] = -np.inf  # dead from this frame on
         if t == 0:
             wlo, whi = plo, phi
             for s in range(wlo, whi + 1):
