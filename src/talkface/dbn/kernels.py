@@ -677,9 +677,10 @@ def viterbi(la, lv, acol, vcol, offsets, dia_lp, start_lp, final_lp, bp, path):
 @njit(cache=True, nogil=True)
 def all_finite(X):
     """``np.isfinite(X).all()`` for a 2-D array without the boolean temporary (decoding
-    validates both streams of every utterance)."""
+    validates both streams of every utterance).  A count, so that the loop vectorises
+    (``|x| < inf`` is false for NaN and both infinities)."""
+    n = 0
     for t in range(X.shape[0]):
         for d in range(X.shape[1]):
-            if not np.isfinite(X[t, d]):
-                return False
-    return True
+            n += abs(X[t, d]) < np.inf
+    return n == X.shape[0] * X.shape[1]

@@ -152,6 +152,14 @@ def _topology(n_audio: int, n_visual: int, max_async: int) -> Topology:
     return Topology(n_audio, n_visual, max_async)
 
 
+@functools.lru_cache(maxsize=64)
+def _chain_states(topology: Topology) -> tuple[np.ndarray, np.ndarray]:
+    """``(i_a (K,), i_v (K,))`` of a topology's joint states, contiguous (decode results
+    take them per frame)."""
+    return (np.ascontiguousarray(topology.states[:, 0]),
+            np.ascontiguousarray(topology.states[:, 1]))
+
+
 def floored_normalise(
     counts: np.ndarray, groups: np.ndarray, n_groups: int, floor: float
 ) -> np.ndarray:
@@ -688,6 +696,14 @@ class PhoneDBNSet:
         return self._sentence(self._key(phones))
 
     def _key(self, phones: Sequence[str]) -> tuple[int, ...]:
+        """:meth:`phone_ids` as a tuple (the caches' key); its checks and messages apply."""
+        if not isinstance(phones, str):
+            try:
+                key = tuple(map(self._index.__getitem__, phones))
+            except (KeyError, TypeError):
+                key = ()
+            if key:
+                return key
         return tuple(self.phone_ids(phones).tolist())
 
     def _sentence(self, key: tuple[int, ...]) -> SentenceModel:
@@ -793,12 +809,12 @@ class PhoneDBNSet:
     def _result(
         self, sen: SentenceModel, path: np.ndarray, lp: float, phones: Sequence[str]
     ) -> DecodeResult:
-        K = self.topology.n_states
-        st = self.topology.states
-        local = path % K
+        topo = self.topology
+        phone_index, local = np.divmod(path, topo.n_states)
+        a_of, v_of = _chain_states(topo)
         return DecodeResult(
-            joint_state=path, phone_index=path // K, audio_state=st[local, 0],
-            visual_state=st[local, 1], log_prob=lp, phones=tuple(phones),
+            joint_state=path, phone_index=phone_index, audio_state=a_of.take(local),
+            visual_state=v_of.take(local), log_prob=lp, phones=tuple(phones),
         )
 
     # -- inference ---------------------------------------------------------------------------
