@@ -302,7 +302,8 @@ def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
     tables are the training code's products; ``estep_chunk`` minus tables and kernel is the
     per-utterance Python around them.
     """
-    from talkface.dbn.emissions import augment, gaussian_table, table_log_likelihoods
+    from talkface.dbn.emissions import augment, chain_tables, gaussian_table, table_log_likelihoods
+    from talkface.dbn.training import _columns
 
     Wa, ca = gaussian_table(model.means_a, model.vars_a)
     Wv, cv = gaussian_table(model.means_v, model.vars_v)
@@ -325,10 +326,14 @@ def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
                                     moments=mom, arc_counts=np.zeros(n_flat))
         return run
 
-    def tables() -> None:
+    tws = decoding.Workspace()
+
+    def tables() -> None:  # what estep_chunk does per utterance: [x*x, x], columns, products
         for (a, v, _, _), sa in zip(utts, sas, strict=True):
-            table_log_likelihoods(augment(a), Wa, ca, sa.sentence.audio_states, 1.0)
-            table_log_likelihoods(augment(v), Wv, cv, sa.sentence.visual_states, 1.0)
+            T = a.shape[0]
+            xa = augment(a, tws.get("xa", (T, 2 * D_A)))
+            xv = augment(v, tws.get("xv", (T, 2 * D_V)))
+            chain_tables(xa, xv, _columns(Wa, ca, Wv, cv, sa.sentence), 1.0, 1.0, T, tws)
 
     items = [(i, a, v, ids) for i, (a, v, _, ids) in enumerate(utts)]
     pl = payload(model)

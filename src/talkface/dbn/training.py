@@ -191,11 +191,12 @@ def _estep_shared(payload: dict[str, Any], refs: Sequence[tuple], mode: str) -> 
     return estep_chunk(payload, items, mode)
 
 
-def _tables(xa, xv, Wa, ca, Wv, cv, wa, wv, sen, T, ws=None):
-    """Chain-state log-likelihood tables ``(T, Sa), (T, Sv)`` (zeros for a left-out stream);
-    in workspace buffers when ``ws`` is given (fresh arrays per utterance cost page faults)."""
+def _columns(Wa, ca, Wv, cv, sen):
+    """The sentence's chain-state columns of the :func:`gaussian_table` forms, for
+    :func:`chain_tables`: C-contiguous, because a column gather ``W[:, states]`` is F-ordered
+    and runs the product 1.3-1.6x slower (the E-step tables 93 -> 71 us per utterance)."""
     a, v = sen.audio_states, sen.visual_states
-    return chain_tables(xa, xv, (Wa[:, a], ca[a], Wv[:, v], cv[v]), wa, wv, T, ws)
+    return (np.ascontiguousarray(Wa[:, a]), ca[a], np.ascontiguousarray(Wv[:, v]), cv[v])
 
 
 def _moments(occ, x):
@@ -228,16 +229,18 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
     Wv, cv = gaussian_table(mv, vv)
     ws = decoding.Workspace()
     no_moments = np.empty((0, 0))  # zero width: a stream without moments (weight 0)
-    arrays_cache: dict[tuple[int, ...], decoding.SentenceArrays] = {}
+    arrays_cache: dict[tuple[int, ...], tuple[decoding.SentenceArrays, tuple]] = {}
     for item in items:
         idx, audio, visual, ids = item[:4]
         T = audio.shape[0]
         key = ids if isinstance(ids, tuple) else tuple(np.asarray(ids).tolist())
-        sa = arrays_cache.get(key)
-        if sa is None:  # one-phone segments of the same phone share their arrays
+        cached = arrays_cache.get(key)
+        if cached is None:  # one-phone segments of the same phone share their arrays
             sa = decoding.sentence_arrays(_sentence(Na, Nv, K_async, key), arc_p)
+            cached = (sa, _columns(Wa, ca, Wv, cv, sa.sentence))
             if len(key) == 1:
-                arrays_cache[key] = sa
+                arrays_cache[key] = cached
+        sa, columns = cached
         sen = sa.sentence
         xa = augment(audio, ws.get("xa", (T, 2 * Da))) if wa != 0.0 else None
         xv = augment(visual, ws.get("xv", (T, 2 * Dv))) if wv != 0.0 else None
@@ -245,7 +248,7 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
             # The fused kernel: checked scaled forward-backward with the Gaussian moments
             # accumulated over the active windows and added to the chunk totals (only if the
             # item passes the checks); the log domain recomputes what fails.
-            la, lv = _tables(xa, xv, Wa, ca, Wv, cv, wa, wv, sen, T, ws)
+            la, lv = chain_tables(xa, xv, columns, wa, wv, T, ws)
             mom = (xa if xa is not None else no_moments, xv if xv is not None else no_moments,
                    st.occ_a, st.sxx_a, st.sx_a, st.occ_v, st.sxx_v, st.sx_v)
             status, lp = decoding.run_scaled(sa, ws, la, lv, moments=mom, arc_counts=st.arcs)
@@ -267,7 +270,7 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
                 path = _uniform_path(topo, T)
                 lp = 0.0
             else:
-                la, lv = _tables(xa, xv, Wa, ca, Wv, cv, wa, wv, sen, T, ws)
+                la, lv = chain_tables(xa, xv, columns, wa, wv, T, ws)
                 path, lp = decoding.viterbi_path(sa, la, lv, workspace=ws)
                 if not np.isfinite(lp):
                     st.failed.append(idx)
