@@ -46,10 +46,11 @@ measured parts): the kernel only visits each frame's *active window* of the forw
 joint states whose scaled forward mass is above 1e-290; a few phones wide, the script prints
 the share) and the support of beta inside it, so the recursion itself does far fewer flops than
 the bound counts; but the safe kernel's exact check runs the log-domain Viterbi recursion over
-every reachable joint state (it may prune nothing), which needs the full emission tables, and
-those are (T, 2D) x (2D, ~80) products with D = 15-20, which a BLAS runs at a fraction of the
-1024 x 1024 peak.  What remains is latency- and gather-bound (per-state gathers of the tied
-emissions, an exp per active chain state, loops a few dozen states long), far from FMA speed.
+every live joint state (it may prune nothing that could lie on a complete path), which needs
+the full emission tables, and those are (T, 2D) x (2D, ~70) products with D = 15-20, which a
+BLAS runs at a fraction of the 1024 x 1024 peak.  What remains is latency- and gather-bound
+(per-state gathers of the tied emissions, an exp per active chain state, loops a few dozen
+states long), far from FMA speed.
 
 Output ends with exactly the five lines the team's checks read (numbers measured)::
 
@@ -297,7 +298,7 @@ def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
     """CPU seconds of the E-step's parts over ``utts`` (best of REPEATS each, interleaved).
 
     The kernel runs with its flags switched: forward alone, forward + the exact check (the
-    log-domain Viterbi over every reachable joint state), forward + backward (beta only),
+    log-domain Viterbi over every live joint state), forward + backward (beta only),
     forward + backward + statistics (arc counts, Gaussian moments), everything.  The emission
     tables are the training code's products; ``estep_chunk`` minus tables and kernel is the
     per-utterance Python around them.

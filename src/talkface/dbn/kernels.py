@@ -130,8 +130,10 @@ def scaled_fb(
     ``c[t]`` the normaliser, so that
     ``log p(O) = sum_t log c[t] + shift[t] + log sum_s alpha[T-1, s] final_p[s]``.  A frame whose
     normaliser falls below ``_TINY`` is recomputed with an exact shift (its best reachable
-    state).  With ``check``, the same loop runs the log-domain Viterbi recursion over *every*
-    reachable joint state (it prunes nothing: the exact bound ``log p(O) >= max_q log p(O, q)``).
+    state).  With ``check``, the same loop runs the log-domain Viterbi recursion over every
+    joint state that is reachable from the start and can still reach a final state in the
+    frames left (it prunes nothing that could lie on a complete path: the exact bound
+    ``log p(O) >= max_q log p(O, q)`` and its path).
 
     **Checks** (``check``): the scaled recursion flushes states whose share of the forward mass
     is below 1e-290, which loses the true path after an outlier frame.  The answer must satisfy
