@@ -180,6 +180,15 @@ def test_decode_rejects_non_finite_frames_and_reads_any_layout():
         (a if stream == "audio" else v)[t, d] = value
         with pytest.raises(ParameterError, match=f"{stream} contains NaN or infinite values"):
             model.decode(a, phones, v)
+    # A stream of weight zero is not evaluated, but it is still checked.
+    import dataclasses
+
+    model.config = dataclasses.replace(model.config, stream_weights=(1.0, 0.0))
+    v = visual.copy()
+    v[5, 1] = np.nan
+    with pytest.raises(ParameterError, match="visual contains NaN or infinite values"):
+        model.decode(audio, phones, v)
+    model.config = dataclasses.replace(model.config, stream_weights=(1.0, 1.0))
     wide = np.zeros((T, 7))
     wide[:, 1:3], wide[:, 4:7] = audio, visual
     for a, v in ((wide[:, 1:3], wide[:, 4:7]), (np.asfortranarray(audio), visual[::-1][::-1])):

@@ -11,6 +11,7 @@ log_gaussian_diag    (T, D) frames x (S, D) means/variances -> (T, S) log densit
 chain_log_likelihoods  stream-weighted log densities of selected chain states of a model set
 gaussian_table       means/variances -> linear form of the log densities (one product per table)
 augment              (T, D) -> (T, 2D) [x*x, x], for gaussian_table and the moments
+augment_checked      the same into a buffer, reporting whether the frames were finite
 table_log_likelihoods  (T, 2D) x gaussian_table -> (T, S) log densities of chosen chain states
 chain_tables         both streams' (T, Sa), (T, Sv) tables of a sentence, in reusable buffers
 gaussian_mstep       moments -> means and floored variances, with a back-off report
@@ -158,15 +159,25 @@ def augment(X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     return out
 
 
+def augment_checked(X: np.ndarray, out: np.ndarray) -> bool:
+    """:func:`augment` into ``out``; returns whether every entry of ``X`` is finite (decoding
+    validates its input in the same pass)."""
+    return _augment_into(np.asarray(X, dtype=np.float64), out)
+
+
 @njit(cache=True, nogil=True)
 def _augment_into(X, out):
-    # One pass (numpy's two strided half-width writes cost 8 us for 300 x 15 frames).
+    # One pass (numpy's two strided half-width writes cost 8 us for 300 x 15 frames), which
+    # also counts the finite entries (|x| < inf is false for NaN and both infinities).
     D = X.shape[1]
+    n = 0
     for t in range(X.shape[0]):
         for d in range(D):
             x = X[t, d]
             out[t, d] = x * x
             out[t, D + d] = x
+            n += abs(x) < np.inf
+    return n == X.shape[0] * D
 
 
 def table_log_likelihoods(

@@ -62,10 +62,23 @@ def _viterbi_window(delta, best, bp, t, offsets, dia_lp, la, lv, acol, vcol, lo,
     ulo = np.uint64(lo)
     end = np.uint64(hi + 1)
     ut = np.uint64(t)
-    for s in range(ulo, end):
+    # The self loops and the first diagonal in one sweep (one pass over best and bp less):
+    # the same comparison as the sweeps below, as a select.
+    first = min(max(ulo, np.uint64(offsets[1])), end) if offsets.size > 1 else end
+    for s in range(ulo, first):
         best[s] = delta[s] + dia_lp[0, s]
         bp[ut, s] = 0
-    for m in range(1, offsets.size):
+    if offsets.size > 1:
+        d = np.uint64(offsets[1])
+        one = np.int8(1)
+        zero = np.int8(0)
+        for s in range(first, end):
+            b = delta[s] + dia_lp[0, s]
+            v = delta[s - d] + dia_lp[1, s]
+            up = v > b
+            best[s] = v if up else b
+            bp[ut, s] = one if up else zero
+    for m in range(2, offsets.size):
         d = np.uint64(offsets[m])
         row = np.uint64(m)
         code = np.int8(m)

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from talkface.dbn import decoding, kernels
-from talkface.dbn.emissions import augment, chain_tables, gaussian_table
+from talkface.dbn.emissions import augment_checked, chain_tables, gaussian_table
 from talkface.dbn.topology import SentenceModel, Topology, build_sentence
 from talkface.errors import DataError, ModelFormatError, ParameterError
 from talkface.io import load_artifact, save_artifact
@@ -600,16 +600,29 @@ def _fingerprint(*arrays: np.ndarray) -> tuple:
     return tuple((a.shape, a.dtype.str, np.ascontiguousarray(a).tobytes()) for a in arrays)
 
 
-def _as_frames(name: str, X: Any, dim: int) -> np.ndarray:
+def _as_frames(name: str, X: Any, dim: int, check_finite: bool = True) -> np.ndarray:
+    """``X`` as (T, dim) float64 frames; ParameterError naming the stream and the problem.
+    ``check_finite=False``: the caller checks finiteness (:func:`_augmented`)."""
     X = np.asarray(X)
     if X.ndim != 2 or X.shape[1] != dim:
         raise ParameterError(f"{name} must have shape (T, {dim}); got {X.shape}")
     if not np.issubdtype(X.dtype, np.floating) and not np.issubdtype(X.dtype, np.integer):
         raise ParameterError(f"{name} must be numeric; got dtype {X.dtype}")
     X = X.astype(np.float64, copy=False)
-    if not kernels.all_finite(X):
+    if check_finite and not kernels.all_finite(X):
         raise ParameterError(f"{name} contains NaN or infinite values")
     return X
+
+
+def _augmented(name: str, X: np.ndarray, ws: decoding.Workspace | None) -> np.ndarray:
+    """``[X*X, X]`` (T, 2D) (in the workspace buffer ``name`` if ``ws``), checking in the same
+    pass that the frames are finite (the check :func:`_as_frames` was told to skip)."""
+    T, D = X.shape
+    out = np.empty((T, 2 * D)) if ws is None else ws.get(name, (T, 2 * D))
+    if not augment_checked(X, out):
+        raise ParameterError(f"{'audio' if name == 'xa' else 'visual'} contains NaN or infinite"
+                             " values")
+    return out
 
 
 @dataclass(eq=False)
@@ -778,10 +791,10 @@ class PhoneDBNSet:
         wa, wv = self.config.stream_weights
         T = None
         if audio is not None:
-            audio = _as_frames("audio", audio, Da)
+            audio = _as_frames("audio", audio, Da, check_finite=wa == 0.0)
             T = audio.shape[0]
         if visual is not None:
-            visual = _as_frames("visual", visual, Dv)
+            visual = _as_frames("visual", visual, Dv, check_finite=wv == 0.0)
             if T is not None and visual.shape[0] != T:
                 raise ParameterError(
                     f"audio and visual must have the same number of frames; got {T} and"
@@ -792,11 +805,8 @@ class PhoneDBNSet:
             raise ParameterError("at least one of audio and visual is needed")
         if T == 0:
             raise ParameterError("the utterance has no frames")
-        xa = xv = None
-        if audio is not None and wa != 0.0:
-            xa = augment(audio, None if ws is None else ws.get("xa", (T, 2 * Da)))
-        if visual is not None and wv != 0.0:
-            xv = augment(visual, None if ws is None else ws.get("xv", (T, 2 * Dv)))
+        xa = None if audio is None or wa == 0.0 else _augmented("xa", audio, ws)
+        xv = None if visual is None or wv == 0.0 else _augmented("xv", visual, ws)
         return chain_tables(xa, xv, self._sentence_gaussians(sen), wa, wv, T, ws)
 
     def _check_feasible(self, sen: SentenceModel, T: int) -> None:
