@@ -123,6 +123,10 @@ def test_decode_follows_parameters_changed_in_place():
         res = model.decode(audio, phones, visual)
         np.testing.assert_allclose(res.log_prob, ref_lp, rtol=1e-12)
         np.testing.assert_array_equal(res.joint_state, ref_path)
+        K, st = model.topology.n_states, model.topology.states
+        np.testing.assert_array_equal(res.phone_index, ref_path // K)
+        np.testing.assert_array_equal(res.audio_state, st[ref_path % K, 0])
+        np.testing.assert_array_equal(res.visual_state, st[ref_path % K, 1])
         return res.log_prob
 
     lps = [check()]

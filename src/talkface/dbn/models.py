@@ -152,12 +152,13 @@ def _topology(n_audio: int, n_visual: int, max_async: int) -> Topology:
     return Topology(n_audio, n_visual, max_async)
 
 
-@functools.lru_cache(maxsize=64)
-def _chain_states(topology: Topology) -> tuple[np.ndarray, np.ndarray]:
-    """``(i_a (K,), i_v (K,))`` of a topology's joint states, contiguous (decode results
-    take them per frame)."""
-    return (np.ascontiguousarray(topology.states[:, 0]),
-            np.ascontiguousarray(topology.states[:, 1]))
+@functools.lru_cache(maxsize=256)
+def _chain_states(topology: Topology, n_states: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(i_a (S,), i_v (S,))``: the chain states of each joint state of a sentence model of
+    ``n_states`` joint states (decode results take them per frame; an integer division per
+    frame cost as much)."""
+    L = n_states // topology.n_states
+    return np.tile(topology.states[:, 0], L), np.tile(topology.states[:, 1], L)
 
 
 def floored_normalise(
@@ -606,7 +607,7 @@ def _as_frames(name: str, X: Any, dim: int, check_finite: bool = True) -> np.nda
     X = np.asarray(X)
     if X.ndim != 2 or X.shape[1] != dim:
         raise ParameterError(f"{name} must have shape (T, {dim}); got {X.shape}")
-    if not np.issubdtype(X.dtype, np.floating) and not np.issubdtype(X.dtype, np.integer):
+    if X.dtype.kind not in "fiu":  # floating or integer (np.issubdtype, ten times cheaper)
         raise ParameterError(f"{name} must be numeric; got dtype {X.dtype}")
     X = X.astype(np.float64, copy=False)
     if check_finite and not kernels.all_finite(X):
@@ -819,12 +820,10 @@ class PhoneDBNSet:
     def _result(
         self, sen: SentenceModel, path: np.ndarray, lp: float, phones: Sequence[str]
     ) -> DecodeResult:
-        topo = self.topology
-        phone_index, local = np.divmod(path, topo.n_states)
-        a_of, v_of = _chain_states(topo)
+        a_of, v_of = _chain_states(self.topology, sen.n_states)
         return DecodeResult(
-            joint_state=path, phone_index=phone_index, audio_state=a_of.take(local),
-            visual_state=v_of.take(local), log_prob=lp, phones=tuple(phones),
+            joint_state=path, phone_index=sen.position.take(path), audio_state=a_of.take(path),
+            visual_state=v_of.take(path), log_prob=lp, phones=tuple(phones),
         )
 
     # -- inference ---------------------------------------------------------------------------
