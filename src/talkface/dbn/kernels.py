@@ -211,12 +211,10 @@ def scaled_fb(
         while vlo < S and need[vlo] > T - 1:
             vlo += 1
     for t in range(T):
-        lat = la[t]
-        lvt = lv[t]
         if check:
             if t == 0:
                 for s in range(vlo, vhi + 1):
-                    delta[s] = start_lp[s] + lat[acol[s]] + lvt[vcol[s]]
+                    delta[s] = start_lp[s] + la[t, acol[s]] + lv[t, vcol[s]]
             else:
                 vhi = min(S - 1, vhi + dmax)
                 lo_before = vlo
@@ -232,24 +230,20 @@ def scaled_fb(
             for s in range(wlo, whi + 1):
                 pre[s] = start_p[s]
         else:
-            prev = alpha[t - 1]
             wlo = plo
             whi = min(S - 1, phi + dmax)
-            # One contiguous multiply-add sweep per diagonal over the window (this vectorises).
-            row0 = dia_p[0]
+            # One contiguous multiply-add sweep per diagonal over the window.  No views in the
+            # frame loops (``alpha[t]`` and the like): each costs a reference count.
             for s in range(wlo, phi + 1):
-                pre[s] = row0[s] * prev[s]
+                pre[s] = dia_p[0, s] * alpha[t - 1, s]
             for s in range(phi + 1, whi + 1):
                 pre[s] = 0.0
             for m in range(1, M):
                 d = offsets[m]
                 s0 = plo + d
                 s1 = min(phi + d, whi)
-                row = dia_p[m]
                 for s in range(s0, s1 + 1):
-                    pre[s] += row[s] * prev[s - d]
-        Bt = B[t]
-        at = alpha[t]
+                    pre[s] += dia_p[m, s] * alpha[t - 1, s - d]
         # The chain states the window needs (exp only of those), shifted by their maxima.
         na = 0
         nv = 0
@@ -262,26 +256,26 @@ def scaled_fb(
                 stamp_a[ka] = t
                 cols_a[na] = ka
                 na += 1
-                ma = max(ma, lat[ka])
+                ma = max(ma, la[t, ka])
             if stamp_v[kv] != t:
                 stamp_v[kv] = t
                 cols_v[nv] = kv
                 nv += 1
-                mv = max(mv, lvt[kv])
+                mv = max(mv, lv[t, kv])
         if not (np.isfinite(ma) and np.isfinite(mv)):
             return UNDERFLOW, -np.inf
         for i in range(na):
-            ea[cols_a[i]] = math.exp(lat[cols_a[i]] - ma)
+            ea[cols_a[i]] = math.exp(la[t, cols_a[i]] - ma)
         for i in range(nv):
-            ev[cols_v[i]] = math.exp(lvt[cols_v[i]] - mv)
+            ev[cols_v[i]] = math.exp(lv[t, cols_v[i]] - mv)
         tot = 0.0
         for s in range(wlo, whi + 1):
             ka = acol[s]
             kv = vcol[s]
             bb = ea[ka] * ev[kv]
-            Bt[s] = bb
+            B[t, s] = bb
             x = bb * pre[s]
-            at[s] = x
+            alpha[t, s] = x
             tot += x
         sh = ma + mv
         if tot < _TINY:
@@ -289,7 +283,7 @@ def scaled_fb(
             mx = -np.inf
             for s in range(wlo, whi + 1):
                 if pre[s] > 0.0:
-                    v = math.log(pre[s]) + lat[acol[s]] + lvt[vcol[s]]
+                    v = math.log(pre[s]) + la[t, acol[s]] + lv[t, vcol[s]]
                     if v > mx:
                         mx = v
             if not np.isfinite(mx):
@@ -297,15 +291,15 @@ def scaled_fb(
             tot = 0.0
             for s in range(wlo, whi + 1):
                 if pre[s] > 0.0:
-                    e = lat[acol[s]] + lvt[vcol[s]] - mx
+                    e = la[t, acol[s]] + lv[t, vcol[s]] - mx
                     bb = math.exp(min(e, _MAX_EXP))
-                    Bt[s] = bb
+                    B[t, s] = bb
                     x = bb * pre[s]
-                    at[s] = x
+                    alpha[t, s] = x
                     tot += x
                 else:
-                    Bt[s] = 0.0
-                    at[s] = 0.0
+                    B[t, s] = 0.0
+                    alpha[t, s] = 0.0
             sh = mx
         inv = 1.0 / tot
         nlo = S
@@ -314,14 +308,14 @@ def scaled_fb(
             # Flush mass below _FLUSH to zero: denormal arithmetic is ~100x slower.  Usually
             # such states are decaying out of reach; when one was not (it wins later), the
             # checks catch it and the log domain recomputes the item.
-            x = at[s] * inv
+            x = alpha[t, s] * inv
             if x > _FLUSH:
-                at[s] = x
+                alpha[t, s] = x
                 nhi = s
             else:
-                at[s] = 0.0
+                alpha[t, s] = 0.0
         for s in range(wlo, whi + 1):
-            if at[s] > 0.0:
+            if alpha[t, s] > 0.0:
                 nlo = s
                 break
         c[t] = tot
@@ -371,6 +365,8 @@ def scaled_fb(
     mom_a = np.zeros((Sa if moments else 0, xa.shape[1]))
     mom_v = np.zeros((Sv if moments else 0, xv.shape[1]))
     counts = np.zeros(arc_counts.size if accumulate else 0)
+    Wa = xa.shape[1]  # widths of [x*x, x]
+    Wv = xv.shape[1]
     touched_a = np.empty(Sa if moments else 0, dtype=np.int64)
     touched_v = np.empty(Sv if moments else 0, dtype=np.int64)
     stamp_a[:] = -1
@@ -388,34 +384,30 @@ def scaled_fb(
             blo = min(blo, s)
             bhi = s
     for t in range(T - 1, -1, -1):
-        at = alpha[t]
         tot = 0.0
         if store_gamma:
-            gt = gamma[t]
             for s in range(blo, bhi + 1):
-                gm = at[s] * beta[s]
-                gt[s] = gm
+                gm = alpha[t, s] * beta[s]
+                gamma[t, s] = gm
                 tot += gm
-            if check_post and not gt[path[t]] > 0.0:
+            if check_post and not gamma[t, path[t]] > 0.0:
                 return CHECK_FAILED, -np.inf
         if occ_tables:
-            ta = occ_a[t]
-            tv = occ_v[t]
             tot = 0.0
             for s in range(blo, bhi + 1):
-                gm = at[s] * beta[s]
-                ta[acol[s]] += gm
-                tv[vcol[s]] += gm
+                gm = alpha[t, s] * beta[s]
+                occ_a[t, acol[s]] += gm
+                occ_v[t, vcol[s]] += gm
                 tot += gm
             if check_post and not store_gamma and not (
-                    ta[acol[path[t]]] > 0.0 and tv[vcol[path[t]]] > 0.0):
+                    occ_a[t, acol[path[t]]] > 0.0 and occ_v[t, vcol[path[t]]] > 0.0):
                 return CHECK_FAILED, -np.inf
         if moments:
             na = 0
             nv = 0
             tot = 0.0
             for s in range(blo, bhi + 1):
-                gm = at[s] * beta[s]
+                gm = alpha[t, s] * beta[s]
                 if gm == 0.0:
                     continue
                 ka = acol[s]
@@ -434,24 +426,20 @@ def scaled_fb(
             if check_post and not store_gamma and not (
                     oa[acol[path[t]]] > 0.0 and ov[vcol[path[t]]] > 0.0):
                 return CHECK_FAILED, -np.inf
-            xat = xa[t]
-            xvt = xv[t]
             for i in range(na):
                 k = touched_a[i]
                 o = oa[k]
                 oa[k] = 0.0
                 sum_a[k] += o
-                mk = mom_a[k]
-                for d in range(xat.size):
-                    mk[d] += o * xat[d]
+                for d in range(Wa):
+                    mom_a[k, d] += o * xa[t, d]
             for i in range(nv):
                 k = touched_v[i]
                 o = ov[k]
                 ov[k] = 0.0
                 sum_v[k] += o
-                mk = mom_v[k]
-                for d in range(xvt.size):
-                    mk[d] += o * xvt[d]
+                for d in range(Wv):
+                    mom_v[k, d] += o * xv[t, d]
         if check_post and not abs(tot - 1.0) <= 1e-6:
             return CHECK_FAILED, -np.inf
         if not np.isfinite(tot):
@@ -459,12 +447,11 @@ def scaled_fb(
         if t == 0:
             break
         inv = 1.0 / c[t]
-        Bt = B[t]
         plo, phi = lo[t - 1], hi[t - 1]
         glo = S
         ghi = -1
         for s in range(blo, bhi + 1):
-            x = Bt[s] * beta[s] * inv
+            x = B[t, s] * beta[s] * inv
             if x > _FLUSH:  # as in the forward pass: no denormals
                 g[s] = x
                 glo = min(glo, s)
@@ -477,21 +464,18 @@ def scaled_fb(
         j1 = min(phi, ghi)
         for j in range(j0, j1 + 1):
             nb[j] = 0.0
-        prev = alpha[t - 1]
         for m in range(M):
             d = offsets[m]
             s0 = max(plo + d, glo)
             s1 = min(phi + d, ghi)
-            row = dia_p[m]
             if accumulate:
-                xrow = xs[m]
                 for s in range(s0, s1 + 1):
                     gi = g[s]
-                    nb[s - d] += row[s] * gi
-                    xrow[s] += prev[s - d] * gi
+                    nb[s - d] += dia_p[m, s] * gi
+                    xs[m, s] += alpha[t - 1, s - d] * gi
             else:
                 for s in range(s0, s1 + 1):
-                    nb[s - d] += row[s] * g[s]
+                    nb[s - d] += dia_p[m, s] * g[s]
         blo = S
         bhi = -1
         for j in range(j0, j1 + 1):
