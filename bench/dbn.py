@@ -12,8 +12,9 @@ this process, ``time.process_time``, so that other jobs on a shared machine do n
 of 3 runs for talkface, of 2 for hmmlearn):
 
 * **E-step**: talkface's training E-step (``talkface.dbn.training.estep_chunk``: emission
-  tables, the *safe* scaled banded forward-backward, i.e. checked against the log-domain
-  Viterbi bound and recomputed in the log domain where a check fails (docs/dbn.md),
+  tables, the *safe* scaled banded forward-backward, i.e. with an upper bound of the forward
+  mass it dropped checked and the item recomputed in the log domain where the bound exceeds
+  1e-12 of p(O) (docs/dbn.md),
   occupancies, expected arc counts, Gaussian moments)
   over every utterance of the job, against hmmlearn's ``GaussianHMM._do_estep`` with
   ``implementation="log"`` on the same sentence models written as dense 270 x 270 joint HMMs
@@ -45,12 +46,13 @@ What the bounds leave out, and why the ratios stay well above 1 (docs/performanc
 measured parts): the kernel only visits each frame's *active window* of the forward pass (the
 joint states whose scaled forward mass is above 1e-290; a few phones wide, the script prints
 the share) and the support of beta inside it, so the recursion itself does far fewer flops than
-the bound counts; but the safe kernel's exact check runs the log-domain Viterbi recursion over
-every live joint state (it may prune nothing that could lie on a complete path), which needs
-the full emission tables, and those are (T, 2D) x (2D, ~70) products with D = 15-20, which a
-BLAS runs at a fraction of the 1024 x 1024 peak.  What remains is latency- and gather-bound
-(per-state gathers of the tied emissions, an exp per active chain state, loops a few dozen
-states long), far from FMA speed.
+the bound counts; but the safe kernel's check (the bound of the forward mass it dropped)
+needs every frame's largest chain-state log-likelihood and, where that coarse bound is not
+enough, a max-plus recursion over every reachable joint state (it may prune nothing), so the
+emission tables must be full, and those are (T, 2D) x (2D, ~70) products with D = 15-20,
+which a BLAS runs at a fraction of the 1024 x 1024 peak.  What remains is latency- and
+gather-bound (per-state gathers of the tied emissions, an exp per active chain state, loops a
+few dozen states long), far from FMA speed.
 
 Output ends with exactly the five lines the team's checks read (numbers measured)::
 
@@ -297,8 +299,9 @@ def active_fraction(model: PhoneDBNSet, utts) -> float:
 def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
     """CPU seconds of the E-step's parts over ``utts`` (best of REPEATS each, interleaved).
 
-    The kernel runs with its flags switched: forward alone, forward + the exact check (the
-    log-domain Viterbi over every live joint state), forward + backward (beta only),
+    The kernel runs with its flags switched: forward alone, forward + the check (the bound of
+    the dropped forward mass: its records and, where needed, a max-plus sweep over the
+    reachable joint states), forward + backward (beta only),
     forward + backward + statistics (arc counts, Gaussian moments), everything.  The emission
     tables are the training code's products; ``estep_chunk`` minus tables and kernel is the
     per-utterance Python around them.

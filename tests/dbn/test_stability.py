@@ -4,9 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from oracles import put_outlier_frame, random_model, sample_utterance
+from oracles import (
+    all_paths,
+    brute_force,
+    dense_tables,
+    joint_log_emissions,
+    put_outlier_frame,
+    random_model,
+    sample_utterance,
+)
+from scipy.special import logsumexp
 
-from talkface.dbn import decoding
+from talkface.dbn import decoding, kernels
 
 
 @pytest.mark.parametrize("kind", ["chmm", "phmm"])
@@ -49,8 +58,8 @@ def test_long_utterance_with_extreme_log_likelihoods(kind):
 def test_ordinary_utterances_keep_the_scaled_answer_down_to_the_minimum_duration(extra):
     """The checks send nothing to the log domain that does not need it: on ordinary data the
     scaled answer is kept and equals the log domain's, also at and just above the sentence's
-    minimum duration, where the check's Viterbi recursion may visit only the few joint states
-    that can still reach a final state in the frames left (one path at the minimum)."""
+    minimum duration, where only the few joint states that can still reach a final state in
+    the frames left carry mass (one path at the minimum)."""
     rng = np.random.default_rng(23 + extra)
     model = random_model("chmm", ("a", "b", "c"), (3, 3), 2, rng=rng)
     phones = list(rng.choice(model.phones, size=8))
@@ -143,3 +152,91 @@ def test_impossible_utterance_is_reported_not_nan(rng):
     assert res.log_prob == -np.inf and res.gamma is None
     path, lp = decoding.viterbi_path(sa, la, lv)
     assert lp == -np.inf and np.all(path == -1)
+
+
+def _dropped_case(shortfall: float):
+    """One C-HMM phone, seven frames, visual stream flat.  At frame 1 the states of the second
+    audio state are 700 nats below the first's (their forward share, ~e^-700, is dropped);
+    at frame 2 the first two audio states are ``700 + shortfall`` nats below the third.  The
+    paths that took the second audio state at frame 1 then reach the third at frame 2 at no
+    further cost: what was dropped is as large as what was kept (``shortfall`` ~ 0)."""
+    model = random_model("chmm", ("a",), (3, 3), 1, rng=np.random.default_rng(1))
+    sa = model.sentence_arrays(["a"])
+    sen = sa.sentence
+    T = 7
+    la = np.zeros((T, sen.audio_states.size))
+    lv = np.zeros((T, sen.visual_states.size))
+    la[1, 1] = la[1, 2] = -700.0
+    la[2, 0] = la[2, 1] = -700.0 - shortfall
+    return sa, la, lv
+
+
+@pytest.mark.parametrize("shortfall", [-0.5, 0.0, 0.5])
+def test_dropped_mass_the_best_path_does_not_carry_is_caught(shortfall):
+    """The dropped paths are worse one by one than the best kept one, so the best path keeps
+    its forward mass and the scaled answer is above the Viterbi score, yet their sum is a
+    good part of p(O): only a bound on the dropped mass itself sees it."""
+    sa, la, lv = _dropped_case(shortfall)
+    exact = brute_force(sa, la, lv)
+    ws = decoding.Workspace()
+    status, unchecked = decoding.run_scaled(sa, ws, la, lv, check=False, backward=False)
+    assert status == kernels.OK
+    assert unchecked < exact["log_prob"] - 0.05  # the scaled pass alone is wrong
+    assert unchecked > exact["best_log_prob"]  # ... though above the best path's score
+    alpha = ws.get("alpha", la.shape[:1] + (sa.n_states,))
+    assert np.all(alpha[np.arange(la.shape[0]), exact["best_path"]] > 0)  # ... which it keeps
+    assert decoding.log_likelihood(sa, la, lv) == pytest.approx(exact["log_prob"], rel=1e-13)
+    fb = decoding.forward_backward(sa, la, lv)
+    assert fb.log_domain
+    np.testing.assert_allclose(fb.gamma, exact["gamma"], atol=1e-10)
+    _, lp_causal = decoding.causal_path(sa, la, lv)
+    assert lp_causal == pytest.approx(exact["log_prob"], rel=1e-13)
+
+
+def test_the_dropped_mass_bound_is_an_upper_bound():
+    """On small models with swings of 650-750 nats (forward mass is dropped, and what is
+    dropped may come back level), the kernel's bound is never below the dropped share of p(O)
+    measured by enumerating every path, and a bound at or below the tolerance means an exact
+    answer."""
+    rng = np.random.default_rng(5)
+    n_dropped = n_tight = 0
+    for case in range(90):
+        kind = ("chmm", "phmm", "ihmm")[case % 3]
+        phones = ("a", "b")
+        model = random_model(kind, phones, (3, 3) if case % 2 else (2, 2), 1, rng=rng)
+        seq = list(rng.choice(phones, size=1 + case % 2))
+        sa = model.sentence_arrays(seq)
+        sen = sa.sentence
+        T = int(rng.integers(6, 9))
+        # Densities are not probabilities: log-likelihoods far above or below 0 per frame.
+        la = rng.normal(rng.uniform(-200.0, 200.0), 1.0, size=(T, sen.audio_states.size))
+        lv = rng.normal(0.0, 1.0, size=(T, sen.visual_states.size))
+        # Two frames that penalise complementary sets of audio states by about the same
+        # 650-750 nats: what one frame drops, the other may bring back level.
+        t1 = int(rng.integers(1, T - 2))
+        t2 = int(rng.integers(t1 + 1, T - 1))
+        hit = rng.random(la.shape[1]) < 0.5
+        swing = rng.uniform(650.0, 750.0)
+        la[t1, hit] -= swing
+        la[t2, ~hit] -= swing + rng.normal(0.0, 2.0)
+        exact = logsumexp([lp for _, lp in all_paths(*dense_tables(sa),
+                                                     joint_log_emissions(sa, la, lv))])
+        ws = decoding.Workspace()
+        status, unchecked = decoding.run_scaled(sa, ws, la, lv, check=False, backward=False)
+        if status != kernels.OK:
+            continue
+        decoding.run_scaled(sa, ws, la, lv, check=True, backward=False)  # records the drops
+        S = sa.n_states
+        bound = kernels.dropped_mass_bound(
+            la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.final_lp,
+            ws.get("c", (T,)), ws.get("shift", (T,)), unchecked,
+            ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_lx", (T * S,)),
+            ws.get("ev_ptr", (T + 1,), dtype=np.int64), int(np.flatnonzero(sa.start_p).max()))
+        share = np.expm1(exact - unchecked)  # dropped / kept
+        rounding = 1e-14 * abs(exact)  # two float64 sums over the paths
+        assert share <= bound * (1 + 1e-9) + rounding, (case, bound, share)
+        if bound <= 1e-12:
+            assert abs(exact - unchecked) <= 1e-12 * abs(exact) + 1e-12
+            n_tight += 1
+        n_dropped += share > 1e-6
+    assert n_dropped >= 10 and n_tight >= 10  # both kinds of case were exercised

@@ -208,8 +208,9 @@ def run_scaled(
     T, S = la.shape[0], sa.n_states
     alpha = ws.get("alpha", (T, S))
     B = ws.get("B", (T, S))
-    bp = ws.get("bp", (T, S), dtype=np.int8)  # read only along the path (live states)
-    path = ws.get("path", (T,), dtype=np.int64)
+    ev_s = ws.get("ev_s", (T * S,), dtype=np.int64)  # drop events (the check's records)
+    ev_lx = ws.get("ev_lx", (T * S,))
+    ev_ptr = ws.get("ev_ptr", (T + 1,), dtype=np.int64)
     c = ws.get("c", (T,))
     shift = ws.get("shift", (T,))
     lo = ws.get("lo", (T,), dtype=np.int64)
@@ -222,7 +223,7 @@ def run_scaled(
     status, log_prob = kernels.scaled_fb(
         la, lv, xa, xv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.dia_lp,
         sa.start_p, sa.start_lp, sa.final_p, sa.final_lp, sen.dia_arc, sa.final_arc,
-        alpha, B, bp, path, c, shift, lo, hi,
+        alpha, B, ev_s, ev_lx, ev_ptr, c, shift, lo, hi,
         gamma, occ_a, occ_v, sen.audio_states, sen.visual_states, *totals, arc_counts,
         check, backward, gamma.size > 0, occ_a.size > 0, moments is not None,
     )

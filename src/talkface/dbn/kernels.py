@@ -19,10 +19,11 @@ per-frame maxima of the chain tables), that frame is recomputed with the log val
 exact shift; if no reachable state remains at all the kernel reports failure and the caller
 falls back to :func:`fb_log`, the log-domain implementation.  Mass below ``_FLUSH`` of a frame's
 total is dropped, which loses a path that falls that far behind at one frame and wins later
-(one outlier frame suffices): :func:`scaled_fb` checks its answer against exact bounds (the
-log-domain Viterbi recursion runs in the same frame loop) and reports failure, and the callers
-(:func:`talkface.dbn.decoding.forward_backward`, the training E-step) recompute the item with
-:func:`fb_log`.
+(one outlier frame suffices, and so does a set of paths that are each worse than the best but
+together a good part of p(O)): :func:`scaled_fb` records every drop and bounds what the
+dropped mass could have added to p(O) (:func:`dropped_mass_bound`); above 1e-12 of the
+answer it reports failure, and the callers (:func:`talkface.dbn.decoding.forward_backward`,
+the training E-step) recompute the item with :func:`fb_log`.
 
 Public API (all arrays float64 / int64, C-contiguous)
 ----------
@@ -45,6 +46,14 @@ from numba import njit
 _TINY = 1e-200  # below this a frame's normaliser is recomputed from the log values
 _MAX_EXP = 700.0  # exp() argument cap in recomputed frames (exp(709) overflows)
 _FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal arithmetic)
+# What the products summed into a frame's ``pre`` can lose to underflow (the terms are
+# normalised, so each lost one is below the smallest normal double; at most 8 diagonals).
+_PRE_FLOOR = 8 * 2.3e-308
+_DROPPED_TOL = 1e-12  # the dropped forward mass may be at most this share of p(O)
+_COARSE_ENOUGH = -40.0  # log of an event's share below which the coarse bound is used
+# Per-frame posterior sums: exactly 1 in exact arithmetic; what the backward pass drops shows
+# here (the rounding of a scaled recursion over thousands of frames stays below 1e-12).
+_POSTERIOR_TOL = 1e-9
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -121,10 +130,116 @@ NOT_FINITE = 3  # a non-finite statistic
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, log_prob,
+                       ev_s, ev_lx, ev_ptr, phi0):
+    """An upper bound of the forward mass the scaled pass dropped, as a share of its answer.
+
+    Every path the scaled forward pass lost was first dropped at one *drop event* ``(t, s)``
+    (a state of frame t whose share of the frame's mass fell to ``_FLUSH`` or below); the
+    events of frame t are ``ev_s[ev_ptr[t]:ev_ptr[t + 1]]``, with ``ev_lx`` the log of (an upper
+    bound of) the share dropped.  With ``A_t = sum_{u <= t} log c_u + shift_u`` the log of the
+    frame's total forward mass, the mass dropped at ``(t, s)`` is at most
+    ``exp(ev_lx + A_t)``, and what it would have added to ``p(O)`` is that times the backward
+    value ``beta_t(s)``.  The rows of the transition matrix sum to at most one, so
+    ``beta_t(s) = sum_j a(s -> j) b_{t+1}(j) beta_{t+1}(j) <= max_j b_{t+1}(j) beta_{t+1}(j)``,
+    and by induction ``beta_t(s) <= exp(eta_t(s))`` with the max-plus recursion over the arcs
+    that exist, emissions only (no transition probabilities)::
+
+        eta_{T-1}(s) = log final_p(s),
+        eta_t(s) = max_{j : a(s -> j) > 0} la[t+1, acol[j]] + lv[t+1, vcol[j]] + eta_{t+1}(j).
+
+    Returns ``sum over events exp(ev_lx + A_t + eta_t(s) - log_prob)``, which bounds the
+    relative error of the scaled ``p(O)`` (``inf`` if ``log_prob`` is not finite).  Nothing is
+    pruned: ``eta_t`` is computed over every state from the lowest event state of frames
+    ``<= t`` to the highest state reachable at t.  It ignores transition probabilities, so it
+    is loose by their product along the remaining frames (about 0.3-1 nat per frame), far
+    below the e^667 by which a dropped share is smaller than its frame.
+    """
+    T = la.shape[0]
+    S = dia_p.shape[1]
+    M = offsets.size
+    dmax = offsets[M - 1]
+    if not np.isfinite(log_prob):
+        return np.inf
+    a_t = np.empty(T)
+    acc = 0.0
+    for t in range(T):
+        acc += math.log(c[t]) + shift[t]
+        a_t[t] = acc
+    # A coarser bound first: eta_t(s) <= g_t, the sum of the later frames' largest chain-state
+    # log-likelihoods (and the largest final weight).  Events it already shows negligible
+    # count with that bound; only the others need the recursion.
+    g_t = np.empty(T)
+    g = -np.inf
+    for s in range(S):
+        g = max(g, final_lp[s])
+    for t in range(T - 1, -1, -1):
+        g_t[t] = g
+        g += np.max(la[t]) + np.max(lv[t])
+    total = 0.0
+    need = np.zeros(ev_ptr[T], dtype=np.bool_)
+    # The lowest state of the events of frames <= t that need eta: eta_t is computed from there.
+    low = np.empty(T, dtype=np.int64)
+    cur = S
+    for t in range(T):
+        base = a_t[t] - log_prob + g_t[t]
+        for i in range(ev_ptr[t], ev_ptr[t + 1]):
+            e = ev_lx[i] + base
+            if e <= _COARSE_ENOUGH:
+                total += math.exp(e)
+            else:
+                need[i] = True
+                cur = min(cur, ev_s[i])
+        low[t] = cur
+    if cur == S:
+        return total
+    # 0 where the arc s - offsets[m] -> s exists, -inf where not (offsets[0] == 0: self loops).
+    arc0 = np.empty((M, S))
+    for m in range(M):
+        for s in range(S):
+            arc0[m, s] = 0.0 if dia_p[m, s] > 0.0 else -np.inf
+    eta = final_lp.copy()
+    nxt = np.empty(S)
+    for t in range(T - 1, -1, -1):
+        if t < T - 1:
+            # eta_{t+1} plus frame t+1's emission, then the max over the arcs out of each
+            # state; one contiguous sweep per diagonal.
+            s_lo = low[t]
+            s_hi = min(S - 1, phi0 + (t + 1) * dmax)
+            top = min(S - 1, phi0 + t * dmax)
+            lat = la[t + 1]
+            lvt = lv[t + 1]
+            for j in range(s_lo, s_hi + 1):
+                nxt[j] = eta[j] + lat[acol[j]] + lvt[vcol[j]]
+            for s in range(s_lo, top + 1):
+                eta[s] = nxt[s] + arc0[0, s]
+            for m in range(1, M):
+                d = offsets[m]
+                n = min(top, s_hi - d) + 1 - s_lo
+                if n <= 0:
+                    continue
+                src = nxt[s_lo + d:s_lo + d + n]
+                msk = arc0[m, s_lo + d:s_lo + d + n]
+                dst = eta[s_lo:s_lo + n]
+                for i in range(n):
+                    dst[i] = max(dst[i], src[i] + msk[i])
+        base = a_t[t] - log_prob
+        for i in range(ev_ptr[t], ev_ptr[t + 1]):
+            if need[i]:
+                e = ev_lx[i] + base + eta[ev_s[i]]
+                if e > 0.0:
+                    return np.inf
+                total += math.exp(e)
+        if t <= 0 or low[t - 1] == S:
+            break  # no earlier event needs eta
+    return total
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def scaled_fb(
     la, lv, xa, xv,
     acol, vcol, offsets, dia_p, dia_lp, start_p, start_lp, final_p, final_lp, dia_arc, final_arc,
-    alpha, B, bp, path, c, shift, lo, hi,
+    alpha, B, ev_s, ev_lx, ev_ptr, c, shift, lo, hi,
     gamma, occ_a, occ_v, a_glob, v_glob, occ_ga, sxx_ga, sx_ga, occ_gv, sxx_gv, sx_gv,
     arc_counts, check, backward, store_gamma, occ_tables, moments,
 ):
@@ -143,17 +258,17 @@ def scaled_fb(
     ``c[t]`` the normaliser, so that
     ``log p(O) = sum_t log c[t] + shift[t] + log sum_s alpha[T-1, s] final_p[s]``.  A frame whose
     normaliser falls below ``_TINY`` is recomputed with an exact shift (its best reachable
-    state).  With ``check``, the same loop runs the log-domain Viterbi recursion over every
-    joint state that is reachable from the start and can still reach a final state in the
-    frames left (it prunes nothing that could lie on a complete path: the exact bound
-    ``log p(O) >= max_q log p(O, q)`` and its path).
+    state).  With ``check``, every state the flush drops is recorded as a drop event
+    (``ev_s``, ``ev_lx``, ``ev_ptr``: its state and the log of its share of the frame's mass).
 
     **Checks** (``check``): the scaled recursion flushes states whose share of the forward mass
-    is below 1e-290, which loses the true path after an outlier frame.  The answer must satisfy
-    ``log p(O) >= max_q log p(O, q) - (1e-12 |.| + 1e-9)``; the Viterbi path must stay inside the
-    active windows with non-zero forward mass and (when posteriors are computed) non-zero
-    posterior (of its joint state with ``store_gamma``, else of its chain states); the
-    posteriors of every frame must sum to one within 1e-6.
+    is below 1e-290, which loses the true path after an outlier frame, or a crowd of paths
+    that each lose to the best one but together weigh.  :func:`dropped_mass_bound` bounds the
+    share of p(O) the drop events could have carried (an upper bound, pruning nothing); the
+    answer is accepted only if that share is at most 1e-12.  What the backward pass flushes
+    cannot weigh: a path dropped there has a kept prefix of mass at most 1 (alpha is
+    normalised) times a scaled suffix below 1e-290.  Posteriors of every frame must still sum
+    to one within 1e-9 (a consistency check).
 
     **Backward** (``backward``): the scaled backward recursion over the same windows, fused with
     the statistics: ``gamma`` (T, S) if ``store_gamma`` (zeroed by the caller); chain-state
@@ -190,41 +305,16 @@ def scaled_fb(
     cols_a = np.empty(Sa, dtype=np.int64)
     cols_v = np.empty(Sv, dtype=np.int64)
     pre = np.zeros(S)
-    delta = np.full(S, -np.inf)
-    best = np.empty(S)
     plo = S
     phi = -1
     for s in range(S):
         if start_p[s] > 0.0:
             plo = min(plo, s)
             phi = max(phi, s)
-    vhi = phi
-    # The check's Viterbi recursion visits, as kernels.viterbi does, only the joint states
-    # reachable from the start that can still reach a final state in the frames left
-    # (``vlo..vhi``): the others lie on no complete path, so they change neither the bound
-    # ``max_q log p(O, q)`` nor its path (a live state's predecessors are live one frame
-    # earlier); they are held at ``-inf``.
-    need = np.empty(S if check else 0, dtype=np.int64)
-    vlo = 0
-    if check:
-        _frames_to_end(offsets, dia_lp, final_lp, need)
-        while vlo < S and need[vlo] > T - 1:
-            vlo += 1
+    phi0 = phi
+    n_ev = 0
+    ev_ptr[0] = 0
     for t in range(T):
-        if check:
-            if t == 0:
-                for s in range(vlo, vhi + 1):
-                    delta[s] = start_lp[s] + la[t, acol[s]] + lv[t, vcol[s]]
-            else:
-                vhi = min(S - 1, vhi + dmax)
-                lo_before = vlo
-                while vlo < S and need[vlo] > T - 1 - t:
-                    vlo += 1
-                if vlo <= vhi:
-                    _viterbi_window(delta, best, bp, t, offsets, dia_lp, la, lv, acol, vcol,
-                                    vlo, vhi)
-                for s in range(lo_before, min(vlo, vhi + 1)):
-                    delta[s] = -np.inf  # dead from this frame on
         if t == 0:
             wlo, whi = plo, phi
             for s in range(wlo, whi + 1):
@@ -302,18 +392,28 @@ def scaled_fb(
                     alpha[t, s] = 0.0
             sh = mx
         inv = 1.0 / tot
+        ltot = math.log(tot)
         nlo = S
         nhi = -1
         for s in range(wlo, whi + 1):
             # Flush mass below _FLUSH to zero: denormal arithmetic is ~100x slower.  Usually
             # such states are decaying out of reach; when one was not (it wins later), the
-            # checks catch it and the log domain recomputes the item.
+            # check below catches it and the log domain recomputes the item.
             x = alpha[t, s] * inv
             if x > _FLUSH:
                 alpha[t, s] = x
                 nhi = s
             else:
                 alpha[t, s] = 0.0
+                if check:
+                    # The dropped share of the frame's mass, from the log values (the exp of
+                    # the emission or the products in ``pre`` may have underflowed to 0):
+                    # an upper bound of it, by the floor on what ``pre`` can have lost.
+                    ev_s[n_ev] = s
+                    ev_lx[n_ev] = (math.log(pre[s] + _PRE_FLOOR) + la[t, acol[s]]
+                                   + lv[t, vcol[s]] - sh - ltot)
+                    n_ev += 1
+        ev_ptr[t + 1] = n_ev
         for s in range(wlo, whi + 1):
             if alpha[t, s] > 0.0:
                 nlo = s
@@ -331,25 +431,10 @@ def scaled_fb(
     log_prob = math.log(cf)
     for t in range(T):
         log_prob += math.log(c[t]) + shift[t]
-    if check:
-        top = -np.inf
-        arg = -1
-        for s in range(S):
-            v = delta[s] + final_lp[s]
-            if v > top:
-                top = v
-                arg = s
-        if arg < 0 or not np.isfinite(top):
-            return CHECK_FAILED, -np.inf
-        if log_prob < top - (1e-12 * abs(top) + 1e-9):
-            return CHECK_FAILED, -np.inf
-        s = arg
-        for t in range(T - 1, -1, -1):
-            path[t] = s
-            if not (lo[t] <= s <= hi[t] and alpha[t, s] > 0.0):
-                return CHECK_FAILED, -np.inf
-            if t > 0:
-                s = s - offsets[bp[t, s]]
+    if check and not (dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift,
+                                         log_prob, ev_s, ev_lx, ev_ptr, phi0)
+                      <= _DROPPED_TOL):
+        return CHECK_FAILED, -np.inf
     if not backward:
         return OK, log_prob
     check_post = check and (store_gamma or accumulate)
@@ -390,8 +475,6 @@ def scaled_fb(
                 gm = alpha[t, s] * beta[s]
                 gamma[t, s] = gm
                 tot += gm
-            if check_post and not gamma[t, path[t]] > 0.0:
-                return CHECK_FAILED, -np.inf
         if occ_tables:
             tot = 0.0
             for s in range(blo, bhi + 1):
@@ -399,9 +482,6 @@ def scaled_fb(
                 occ_a[t, acol[s]] += gm
                 occ_v[t, vcol[s]] += gm
                 tot += gm
-            if check_post and not store_gamma and not (
-                    occ_a[t, acol[path[t]]] > 0.0 and occ_v[t, vcol[path[t]]] > 0.0):
-                return CHECK_FAILED, -np.inf
         if moments:
             na = 0
             nv = 0
@@ -423,9 +503,6 @@ def scaled_fb(
                 oa[ka] += gm
                 ov[kv] += gm
                 tot += gm
-            if check_post and not store_gamma and not (
-                    oa[acol[path[t]]] > 0.0 and ov[vcol[path[t]]] > 0.0):
-                return CHECK_FAILED, -np.inf
             for i in range(na):
                 k = touched_a[i]
                 o = oa[k]
@@ -440,7 +517,7 @@ def scaled_fb(
                 sum_v[k] += o
                 for d in range(Wv):
                     mom_v[k, d] += o * xv[t, d]
-        if check_post and not abs(tot - 1.0) <= 1e-6:
+        if check_post and not abs(tot - 1.0) <= _POSTERIOR_TOL:
             return CHECK_FAILED, -np.inf
         if not np.isfinite(tot):
             return NOT_FINITE, -np.inf
