@@ -169,15 +169,17 @@ def augment_checked(X: np.ndarray, out: np.ndarray) -> bool:
 def _augment_into(X, out):
     # One pass (numpy's two strided half-width writes cost 8 us for 300 x 15 frames), which
     # also counts the finite entries (|x| < inf is false for NaN and both infinities).
-    D = X.shape[1]
+    # Unsigned indices: no wraparound tests (1.5x faster).
+    T, D = X.shape
+    uD = np.uint64(D)
     n = 0
-    for t in range(X.shape[0]):
-        for d in range(D):
+    for t in range(np.uint64(T)):
+        for d in range(uD):
             x = X[t, d]
             out[t, d] = x * x
-            out[t, D + d] = x
+            out[t, uD + d] = x
             n += abs(x) < np.inf
-    return n == X.shape[0] * D
+    return n == T * D
 
 
 def table_log_likelihoods(
@@ -226,7 +228,7 @@ def chain_tables(xa, xv, tables, wa, wv, T, ws=None):
 def _add_row(table, row):
     # table += row, the same additions; numpy's broadcast add over (300, 64) took 7.5 us, as
     # much as half the product before it.
-    S = row.size
-    for t in range(table.shape[0]):
+    S = np.uint64(row.size)
+    for t in range(np.uint64(table.shape[0])):
         for j in range(S):
             table[t, j] += row[j]

@@ -598,7 +598,7 @@ def _fingerprint(*arrays: np.ndarray) -> tuple:
     """Shapes, dtypes and bytes of arrays: equal iff they hold the same numbers.  The model
     set's caches are keyed by it (its arrays are mutable, and rebinding them is allowed too);
     comparing bytes costs about a microsecond per array, a hash ten."""
-    return tuple((a.shape, a.dtype.str, np.ascontiguousarray(a).tobytes()) for a in arrays)
+    return tuple((a.shape, a.dtype, a.tobytes()) for a in arrays)  # tobytes: C order
 
 
 def _as_frames(name: str, X: Any, dim: int, check_finite: bool = True) -> np.ndarray:
@@ -751,7 +751,9 @@ class PhoneDBNSet:
             self._arcs_cache[(key, free_end)] = sa
         return sa
 
-    def _sentence_gaussians(self, sen: SentenceModel) -> tuple[np.ndarray, ...]:
+    def _sentence_gaussians(
+        self, sen: SentenceModel, key: tuple[int, ...] | None = None
+    ) -> tuple[np.ndarray, ...]:
         """``(Wa, ca, Wv, cv)``: the columns of :func:`~talkface.dbn.emissions.gaussian_table`
         of a sentence's chain states, C-contiguous (the fast operand of
         :func:`~talkface.dbn.emissions.chain_tables`).  Cached per sentence; the cache is
@@ -762,7 +764,7 @@ class PhoneDBNSet:
             self._gauss_full = (*gaussian_table(self.means_a, self.vars_a),
                                 *gaussian_table(self.means_v, self.vars_v))
             self._gauss_stamp = stamp
-        key = tuple(sen.phone_ids.tolist())
+        key = tuple(sen.phone_ids.tolist()) if key is None else key
         tables = self._gauss_cache.get(key)
         if tables is None:
             if len(self._gauss_cache) > _SENTENCE_CACHE:
@@ -784,10 +786,10 @@ class PhoneDBNSet:
 
     def _emission_tables(
         self, sen: SentenceModel, audio: np.ndarray | None, visual: np.ndarray | None,
-        ws: decoding.Workspace | None,
+        ws: decoding.Workspace | None, key: tuple[int, ...] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`emission_tables`, in the buffers of ``ws`` when it is given (views valid
-        until its next use)."""
+        until its next use); ``key``: the sentence's phone key if the caller has it."""
         Da, Dv = self.dims
         wa, wv = self.config.stream_weights
         T = None
@@ -808,7 +810,7 @@ class PhoneDBNSet:
             raise ParameterError("the utterance has no frames")
         xa = None if audio is None or wa == 0.0 else _augmented("xa", audio, ws)
         xv = None if visual is None or wv == 0.0 else _augmented("xv", visual, ws)
-        return chain_tables(xa, xv, self._sentence_gaussians(sen), wa, wv, T, ws)
+        return chain_tables(xa, xv, self._sentence_gaussians(sen, key), wa, wv, T, ws)
 
     def _check_feasible(self, sen: SentenceModel, T: int) -> None:
         if T < sen.min_duration:
@@ -851,7 +853,7 @@ class PhoneDBNSet:
         sen = self._sentence(key)
         sa = self._sentence_arrays(key, False)
         ws = _decode_workspace()
-        la, lv = self._emission_tables(sen, audio, visual, ws)
+        la, lv = self._emission_tables(sen, audio, visual, ws, key)
         self._check_feasible(sen, la.shape[0])
         path, lp = decoding.viterbi_path(sa, la, lv, workspace=ws)
         return self._result(sen, path, lp, phones)
