@@ -324,16 +324,18 @@ def scaled_fb(
             whi = min(S - 1, phi + dmax)
             # One contiguous multiply-add sweep per diagonal over the window.  No views in the
             # frame loops (``alpha[t]`` and the like): each costs a reference count.
-            for s in range(wlo, phi + 1):
-                pre[s] = dia_p[0, s] * alpha[t - 1, s]
+            # Unsigned indices in the sweeps: numba then emits no wraparound test (s - d >= 0).
+            ut1 = np.uint64(t - 1)
+            for s in range(np.uint64(wlo), np.uint64(phi + 1)):
+                pre[s] = dia_p[0, s] * alpha[ut1, s]
             for s in range(phi + 1, whi + 1):
                 pre[s] = 0.0
             for m in range(1, M):
                 d = offsets[m]
-                s0 = plo + d
-                s1 = min(phi + d, whi)
-                for s in range(s0, s1 + 1):
-                    pre[s] += dia_p[m, s] * alpha[t - 1, s - d]
+                ud = np.uint64(d)
+                um = np.uint64(m)
+                for s in range(np.uint64(plo + d), np.uint64(min(phi + d, whi) + 1)):
+                    pre[s] += dia_p[um, s] * alpha[ut1, s - ud]
         # The chain states the window needs (exp only of those), shifted by their maxima.
         na = 0
         nv = 0
@@ -359,13 +361,12 @@ def scaled_fb(
         for i in range(nv):
             ev[cols_v[i]] = math.exp(lv[t, cols_v[i]] - mv)
         tot = 0.0
-        for s in range(wlo, whi + 1):
-            ka = acol[s]
-            kv = vcol[s]
-            bb = ea[ka] * ev[kv]
-            B[t, s] = bb
+        ut = np.uint64(t)
+        for s in range(np.uint64(wlo), np.uint64(whi + 1)):
+            bb = ea[np.uint64(acol[s])] * ev[np.uint64(vcol[s])]
+            B[ut, s] = bb
             x = bb * pre[s]
-            alpha[t, s] = x
+            alpha[ut, s] = x
             tot += x
         sh = ma + mv
         if tot < _TINY:
@@ -450,8 +451,8 @@ def scaled_fb(
     mom_a = np.zeros((Sa if moments else 0, xa.shape[1]))
     mom_v = np.zeros((Sv if moments else 0, xv.shape[1]))
     counts = np.zeros(arc_counts.size if accumulate else 0)
-    Wa = xa.shape[1]  # widths of [x*x, x]
-    Wv = xv.shape[1]
+    Wa = np.uint64(xa.shape[1])  # widths of [x*x, x]
+    Wv = np.uint64(xv.shape[1])
     touched_a = np.empty(Sa if moments else 0, dtype=np.int64)
     touched_v = np.empty(Sv if moments else 0, dtype=np.int64)
     stamp_a[:] = -1
@@ -469,6 +470,7 @@ def scaled_fb(
             blo = min(blo, s)
             bhi = s
     for t in range(T - 1, -1, -1):
+        ut = np.uint64(t)
         tot = 0.0
         if store_gamma:
             for s in range(blo, bhi + 1):
@@ -508,15 +510,17 @@ def scaled_fb(
                 o = oa[k]
                 oa[k] = 0.0
                 sum_a[k] += o
+                uk = np.uint64(k)
                 for d in range(Wa):
-                    mom_a[k, d] += o * xa[t, d]
+                    mom_a[uk, d] += o * xa[ut, d]
             for i in range(nv):
                 k = touched_v[i]
                 o = ov[k]
                 ov[k] = 0.0
                 sum_v[k] += o
+                uk = np.uint64(k)
                 for d in range(Wv):
-                    mom_v[k, d] += o * xv[t, d]
+                    mom_v[uk, d] += o * xv[ut, d]
         if check_post and not abs(tot - 1.0) <= _POSTERIOR_TOL:
             return CHECK_FAILED, -np.inf
         if not np.isfinite(tot):
@@ -545,14 +549,19 @@ def scaled_fb(
             d = offsets[m]
             s0 = max(plo + d, glo)
             s1 = min(phi + d, ghi)
+            if s0 > s1:
+                continue
+            ud = np.uint64(d)
+            um = np.uint64(m)
+            ut1 = np.uint64(t - 1)
             if accumulate:
-                for s in range(s0, s1 + 1):
+                for s in range(np.uint64(s0), np.uint64(s1 + 1)):
                     gi = g[s]
-                    nb[s - d] += dia_p[m, s] * gi
-                    xs[m, s] += alpha[t - 1, s - d] * gi
+                    nb[s - ud] += dia_p[um, s] * gi
+                    xs[um, s] += alpha[ut1, s - ud] * gi
             else:
-                for s in range(s0, s1 + 1):
-                    nb[s - d] += dia_p[m, s] * g[s]
+                for s in range(np.uint64(s0), np.uint64(s1 + 1)):
+                    nb[s - ud] += dia_p[um, s] * g[s]
         blo = S
         bhi = -1
         for j in range(j0, j1 + 1):
