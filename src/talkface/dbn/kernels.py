@@ -56,7 +56,7 @@ _COARSE_ENOUGH = -40.0  # log of an event's share below which the coarse bound i
 _POSTERIOR_TOL = 1e-9
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _viterbi_window(delta, best, bp, t, offsets, dia_lp, la, lv, acol, vcol, lo, hi):
     """Max-plus step of frame ``t`` over the joint states ``lo..hi``; ``delta`` must hold
     ``-inf`` below ``lo`` (it is read there as a predecessor) and is written on ``lo..hi`` only.
@@ -66,7 +66,8 @@ def _viterbi_window(delta, best, bp, t, offsets, dia_lp, la, lv, acol, vcol, lo,
     lv[t, vcol[s]]``.  ``offsets[0] == 0`` (the self loops) initialises the maximum.  Every
     index is unsigned (numba then emits no wraparound test, and the diagonal sweeps vectorise:
     masked compare-and-store, no branch per state), and nothing is sliced: a view per sweep
-    cost a reference count each, a quarter of the kernel's time.
+    cost a reference count each, a quarter of the kernel's time.  Inlined into the frame loop
+    (``inline="always"``: the call, a dozen exploded array arguments per frame, cost 7 %).
     """
     ulo = np.uint64(lo)
     end = np.uint64(hi + 1)
