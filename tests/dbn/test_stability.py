@@ -195,9 +195,9 @@ def test_dropped_mass_the_best_path_does_not_carry_is_caught(shortfall):
 
 def test_the_dropped_mass_bound_is_an_upper_bound():
     """On small models with swings of 650-750 nats (forward mass is dropped, and what is
-    dropped may come back level), the kernel's bound is never below the dropped share of p(O)
-    measured by enumerating every path, and a bound at or below the tolerance means an exact
-    answer."""
+    dropped may come back level), neither of the kernel's two bounds is ever below the dropped
+    share of p(O) measured by enumerating every path, and a bound at or below the tolerance
+    means an exact answer."""
     rng = np.random.default_rng(5)
     n_dropped = n_tight = 0
     for case in range(90):
@@ -232,11 +232,52 @@ def test_the_dropped_mass_bound_is_an_upper_bound():
             ws.get("c", (T,)), ws.get("shift", (T,)), unchecked,
             ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_lx", (T * S,)),
             ws.get("ev_ptr", (T + 1,), dtype=np.int64), int(np.flatnonzero(sa.start_p).max()))
+        shadow = kernels.shadow_mass_bound(
+            la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_lp, sa.final_lp,
+            ws.get("alpha", (T, S)), ws.get("lo", (T,), dtype=np.int64),
+            ws.get("hi", (T,), dtype=np.int64), ws.get("c", (T,)), ws.get("shift", (T,)),
+            unchecked, ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_lx", (T * S,)),
+            ws.get("ev_ptr", (T + 1,), dtype=np.int64))
         share = np.expm1(exact - unchecked)  # dropped / kept
         rounding = 1e-14 * abs(exact)  # two float64 sums over the paths
         assert share <= bound * (1 + 1e-9) + rounding, (case, bound, share)
+        assert share <= shadow * (1 + 1e-9) + rounding, (case, shadow, share)
+        bound = min(bound, shadow)
         if bound <= 1e-12:
             assert abs(exact - unchecked) <= 1e-12 * abs(exact) + 1e-12
             n_tight += 1
         n_dropped += share > 1e-6
     assert n_dropped >= 10 and n_tight >= 10  # both kinds of case were exercised
+
+
+def test_a_long_utterance_keeps_the_scaled_answer_through_the_shadow_bound():
+    """Over thousands of frames the coarse bounds, which let dropped mass follow the best
+    emissions and pay no transition, exceed the tolerance; the shadow bound, which follows the
+    dropped mass exactly until it meets kept mass, does not, so the scaled answer is kept, and
+    it equals the log domain's."""
+    rng = np.random.default_rng(29)
+    model = random_model("chmm", ("a", "b", "c", "d"), (3, 3), 2, dims=(6, 8), rng=rng)
+    phones = list(rng.choice(model.phones, size=400))
+    audio, visual, _, _ = sample_utterance(model, phones, rng)
+    sen = model.sentence(phones)
+    sa = model.sentence_arrays(phones)
+    la, lv = model.emission_tables(sen, audio, visual)
+    T, S = la.shape[0], sa.n_states
+    assert T > 3000
+    ws = decoding.Workspace()
+    status, lp = decoding.run_scaled(sa, ws, la, lv, backward=False)
+    assert status == kernels.OK
+    coarse = kernels.dropped_mass_bound(
+        la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.final_lp,
+        ws.get("c", (T,)), ws.get("shift", (T,)), lp,
+        ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_lx", (T * S,)),
+        ws.get("ev_ptr", (T + 1,), dtype=np.int64), int(np.flatnonzero(sa.start_p).max()))
+    assert coarse > 1e-12  # the first bound alone would send it to the log domain
+    n_flat = model.arc_p.size
+    fast = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True)
+    exact = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True,
+                                      force_log=True)
+    assert not fast.log_domain
+    np.testing.assert_allclose(fast.log_prob, exact.log_prob, rtol=1e-12)
+    np.testing.assert_allclose(fast.gamma, exact.gamma, atol=1e-9)
+    np.testing.assert_allclose(fast.arc_counts, exact.arc_counts, rtol=1e-9, atol=1e-9)

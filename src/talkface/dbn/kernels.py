@@ -237,6 +237,122 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_lp, final_lp, alpha, lo, hi, c, shift,
+                      log_prob, ev_s, ev_lx, ev_ptr):
+    """A second, tighter upper bound of the dropped forward mass's share of p(O): the dropped
+    mass followed forward exactly, until it meets mass the scaled pass kept.
+
+    :func:`dropped_mass_bound` lets dropped mass follow the best emissions at every later frame
+    and pay no transition, so over many frames it is loose by the alignment's cost (0.4-0.6
+    nat per frame on the built-in corpus).  Here the *shadow* ``D_t(j)`` (log, absolute units)
+    is the mass of the paths dropped at some frame ``<= t`` that are in state j at frame t, by
+    the forward recursion in the log domain (nothing is flushed):
+
+        D_t(j) = log sum_m exp(D_{t-1}(j - d_m) + log a(j - d_m -> j)) + log b_t(j),
+
+    plus the drop events of frame t.  Where the scaled pass kept mass ``alpha_t(j)`` (absolute:
+    ``alpha[t, j] exp(A_t)``), the shadow's future is that of the kept mass, so it adds at most
+    ``D_t(j) / alpha_t(j)`` of p(O); anywhere, it adds at most its coarse bound
+    ``exp(D_t(j) + g_t) / p(O)`` (``g_t`` the later frames' largest log-likelihoods, as in
+    :func:`dropped_mass_bound`).  A shadow state where the smaller of the two is below
+    ``e^-40`` is charged it and leaves the shadow; the others are followed on (a kept state
+    with little mass is a poor yardstick); what is left at the last frame is charged exactly.
+    Returns the
+    sum of the charges, a bound of the relative error of the scaled ``p(O)`` to first order
+    (``inf`` if the shadow grows beyond p(O)).  The shadow is a few states wide on real data
+    (what is dropped at a window's edge either meets kept mass within a frame or two, or falls
+    away by tens of nats per frame), so this costs a fraction of the log-domain recursion.
+    """
+    T = la.shape[0]
+    S = alpha.shape[1]
+    M = offsets.size
+    dmax = offsets[M - 1]
+    if not np.isfinite(log_prob):
+        return np.inf
+    a_t = np.empty(T)
+    acc = 0.0
+    for t in range(T):
+        acc += math.log(c[t]) + shift[t]
+        a_t[t] = acc
+    g_t = np.empty(T)
+    g = -np.inf
+    for s in range(S):
+        g = max(g, final_lp[s])
+    for t in range(T - 1, -1, -1):
+        g_t[t] = g
+        g += np.max(la[t]) + np.max(lv[t])
+    shadow = np.full(S, -np.inf)
+    nxt = np.full(S, -np.inf)
+    dlo = S
+    dhi = -1
+    total = 0.0
+    for t in range(T):
+        if t > 0 and dhi >= 0:
+            # The recursion over the shadow's range and one step beyond it.
+            top = min(S - 1, dhi + dmax)
+            for j in range(dlo, top + 1):
+                mx = -np.inf
+                for m in range(M):
+                    i = j - offsets[m]
+                    if dlo <= i <= dhi:
+                        v = shadow[i] + dia_lp[m, j]
+                        if v > mx:
+                            mx = v
+                if mx == -np.inf:
+                    nxt[j] = -np.inf
+                    continue
+                acc = 0.0
+                for m in range(M):
+                    i = j - offsets[m]
+                    if dlo <= i <= dhi:
+                        acc += math.exp(shadow[i] + dia_lp[m, j] - mx)
+                nxt[j] = mx + math.log(acc) + la[t, acol[j]] + lv[t, vcol[j]]
+            for j in range(dlo, dhi + 1):
+                shadow[j] = -np.inf
+            for j in range(dlo, top + 1):
+                shadow[j] = nxt[j]
+            dhi = top
+        elif t > 0:
+            dlo = S
+        for i in range(ev_ptr[t], ev_ptr[t + 1]):
+            j = ev_s[i]
+            v = ev_lx[i] + a_t[t]
+            w = shadow[j]
+            if j < dlo or j > dhi or w == -np.inf:
+                shadow[j] = v
+            else:
+                shadow[j] = max(v, w) + math.log1p(math.exp(-abs(v - w)))
+            dlo = min(dlo, j)
+            dhi = max(dhi, j)
+        # Charge what meets kept mass, what the coarse bound shows negligible, and at the end
+        # everything; then trim the range.
+        nlo = S
+        nhi = -1
+        for j in range(dlo, dhi + 1):
+            v = shadow[j]
+            if v == -np.inf:
+                continue
+            if t == T - 1:
+                e = v + final_lp[j] - log_prob
+            else:
+                e = v + g_t[t] - log_prob
+                if lo[t] <= j <= hi[t] and alpha[t, j] > 0.0:
+                    e = min(e, v - (math.log(alpha[t, j]) + a_t[t]))
+                if e > _COARSE_ENOUGH:
+                    nlo = min(nlo, j)
+                    nhi = j
+                    continue
+            if e > 0.0:
+                return np.inf
+            total += math.exp(e)
+            shadow[j] = -np.inf
+        for j in range(dlo, nlo):
+            shadow[j] = -np.inf
+        dlo, dhi = nlo, nhi
+    return total
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def scaled_fb(
     la, lv, xa, xv,
     acol, vcol, offsets, dia_p, dia_lp, start_p, start_lp, final_p, final_lp, dia_arc, final_arc,
@@ -434,7 +550,9 @@ def scaled_fb(
     for t in range(T):
         log_prob += math.log(c[t]) + shift[t]
     if check and not (dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift,
-                                         log_prob, ev_s, ev_lx, ev_ptr, phi0)
+                                         log_prob, ev_s, ev_lx, ev_ptr, phi0) <= _DROPPED_TOL
+                      or shadow_mass_bound(la, lv, acol, vcol, offsets, dia_lp, final_lp, alpha,
+                                           lo, hi, c, shift, log_prob, ev_s, ev_lx, ev_ptr)
                       <= _DROPPED_TOL):
         return CHECK_FAILED, -np.inf
     if not backward:
