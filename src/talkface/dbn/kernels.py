@@ -131,6 +131,28 @@ NOT_FINITE = 3  # a non-finite statistic
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift):
+    """``A_t = sum_{u <= t} log c_u + shift_u`` (T,), the log of frame t's total forward mass
+    as the scaled pass kept it, and ``g_t`` (T,), the sum of the later frames' largest audio
+    and visual chain-state log-likelihoods plus the largest final weight: every backward value
+    is at most ``exp(g_t)`` (transition rows sum to at most one)."""
+    T = la.shape[0]
+    a_t = np.empty(T)
+    acc = 0.0
+    for t in range(T):
+        acc += math.log(c[t]) + shift[t]
+        a_t[t] = acc
+    g_t = np.empty(T)
+    g = -np.inf
+    for s in range(final_lp.size):
+        g = max(g, final_lp[s])
+    for t in range(T - 1, -1, -1):
+        g_t[t] = g
+        g += np.max(la[t]) + np.max(lv[t])
+    return a_t, g_t
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, log_prob,
                        ev_s, ev_lx, ev_ptr, phi0):
     """An upper bound of the forward mass the scaled pass dropped, as a share of its answer.
@@ -162,21 +184,9 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
     dmax = offsets[M - 1]
     if not np.isfinite(log_prob):
         return np.inf
-    a_t = np.empty(T)
-    acc = 0.0
-    for t in range(T):
-        acc += math.log(c[t]) + shift[t]
-        a_t[t] = acc
-    # A coarser bound first: eta_t(s) <= g_t, the sum of the later frames' largest chain-state
-    # log-likelihoods (and the largest final weight).  Events it already shows negligible
-    # count with that bound; only the others need the recursion.
-    g_t = np.empty(T)
-    g = -np.inf
-    for s in range(S):
-        g = max(g, final_lp[s])
-    for t in range(T - 1, -1, -1):
-        g_t[t] = g
-        g += np.max(la[t]) + np.max(lv[t])
+    # A coarser bound first: eta_t(s) <= g_t.  Events it already shows negligible count with
+    # that bound; only the others need the recursion.
+    a_t, g_t = _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift)
     total = 0.0
     need = np.zeros(ev_ptr[T], dtype=np.bool_)
     # The lowest state of the events of frames <= t that need eta: eta_t is computed from there.
@@ -259,9 +269,11 @@ def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_lp, final_lp, alpha, lo, 
     with little mass is a poor yardstick); what is left at the last frame is charged exactly.
     Returns the
     sum of the charges, a bound of the relative error of the scaled ``p(O)`` to first order
-    (``inf`` if the shadow grows beyond p(O)).  The shadow is a few states wide on real data
-    (what is dropped at a window's edge either meets kept mass within a frame or two, or falls
-    away by tens of nats per frame), so this costs a fraction of the log-domain recursion.
+    (``inf`` if the shadow grows beyond p(O)).  What is dropped at a window's edge mostly
+    meets kept mass within a frame or two or falls away, but the coarse bound cannot prune
+    what a long suffix still lets it hope for: on a 13 s item of the built-in corpus the shadow
+    is about 200 states wide, and the check costs 8x the unchecked kernel, still 4-5x less
+    than the log-domain recursion.
     """
     T = la.shape[0]
     S = alpha.shape[1]
@@ -269,18 +281,7 @@ def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_lp, final_lp, alpha, lo, 
     dmax = offsets[M - 1]
     if not np.isfinite(log_prob):
         return np.inf
-    a_t = np.empty(T)
-    acc = 0.0
-    for t in range(T):
-        acc += math.log(c[t]) + shift[t]
-        a_t[t] = acc
-    g_t = np.empty(T)
-    g = -np.inf
-    for s in range(S):
-        g = max(g, final_lp[s])
-    for t in range(T - 1, -1, -1):
-        g_t[t] = g
-        g += np.max(la[t]) + np.max(lv[t])
+    a_t, g_t = _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift)
     shadow = np.full(S, -np.inf)
     nxt = np.full(S, -np.inf)
     dlo = S
