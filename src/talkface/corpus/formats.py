@@ -416,7 +416,7 @@ def _c3d_points_direct(path: Path, scan: _C3DScan) -> _RawPoints | None:
         pts = words[:, :, :3].astype(np.float64)
     missing = words[:, :, 3] < 0  # -0.0 and NaN are not negative
     labels = [lab for k in ("LABELS", "LABELS2", "LABELS3", "LABELS4") for lab in
-              texts.get(k, [])]
+              (texts.get(k) or [])]
     return pts, missing, labels, [rate], texts.get("UNITS")
 
 

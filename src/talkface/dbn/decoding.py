@@ -216,15 +216,16 @@ def run_scaled(
     lo = ws.get("lo", (T,), dtype=np.int64)
     hi = ws.get("hi", (T,), dtype=np.int64)
     if moments is None:
-        xa = xv = _EMPTY2
-        totals = (_EMPTY1, _EMPTY2, _EMPTY2) * 2
+        xa = xv = sxx_a = sx_a = sxx_v = sx_v = _EMPTY2
+        occ_ga = occ_gv = _EMPTY1
     else:
-        xa, xv, *totals = moments
+        xa, xv, occ_ga, sxx_a, sx_a, occ_gv, sxx_v, sx_v = moments
     status, log_prob = kernels.scaled_fb(
         la, lv, xa, xv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.dia_lp,
         sa.start_p, sa.start_lp, sa.final_p, sa.final_lp, sen.dia_arc, sa.final_arc,
         alpha, B, ev_s, ev_lx, ev_ptr, c, shift, lo, hi,
-        gamma, occ_a, occ_v, sen.audio_states, sen.visual_states, *totals, arc_counts,
+        gamma, occ_a, occ_v, sen.audio_states, sen.visual_states,
+        occ_ga, sxx_a, sx_a, occ_gv, sxx_v, sx_v, arc_counts,
         check, backward, gamma.size > 0, occ_a.size > 0, moments is not None,
     )
     return int(status), float(log_prob)
