@@ -101,9 +101,11 @@ def dense_viterbi(log_a: np.ndarray, log_start: np.ndarray, log_final: np.ndarra
 
 
 def dense_peer(model, lpcc, phones):
-    """The same audio-only decoding with dense matrices (the peer)."""
+    """The same audio-only decoding with dense matrices (the peer), on the LPCC as the model's
+    front end hands them to its decoder (the shipped model normalises them: CMVN)."""
     from talkface.dbn.emissions import log_gaussian_diag
 
+    lpcc = model.front_end.lpcc(lpcc)
     dbn = model.dbn
     sen = dbn.sentence(phones)
     st = sen.local_states()
