@@ -82,9 +82,12 @@ def main() -> int:
         f = feats[uid]
         ref = f.phones
         n_ref += len(ref)
-        segs, _ = recognize_phones(model.dbn, f.lpcc, model.bigram)
+        # The decoder reads the LPCC as the model's front end hands them over (as animate's
+        # recognize_loop does); synthesize applies the front end itself.
+        lpcc = model.front_end.lpcc(f.lpcc)
+        segs, _ = recognize_phones(model.dbn, lpcc, model.bigram)
         errs["bigram"] += edit_distance(ref, [p for p, _, _ in segs])
-        useg, _ = recognize_phones(model.dbn, f.lpcc, uniform)
+        useg, _ = recognize_phones(model.dbn, lpcc, uniform)
         errs["uniform"] += edit_distance(ref, [p for p, _, _ in useg])
         for src, phones in (("true", ref), ("recognised", [p for p, _, _ in segs])):
             for tr in ("spline", "posterior"):
@@ -99,12 +102,13 @@ def main() -> int:
         print(f"face from {src:10s} phones, {tr:9s}: mean r {r:.3f}, mean NE {ne:.3f}")
 
     f = feats[ids[0]]
+    lpcc = model.front_end.lpcc(f.lpcc)
     t0 = time.perf_counter()
     for _ in range(5):
-        _, fast = recognize_phones(model.dbn, f.lpcc, model.bigram)
+        _, fast = recognize_phones(model.dbn, lpcc, model.bigram)
     t_fast = (time.perf_counter() - t0) / 5
     t0 = time.perf_counter()
-    slow = dense_loop_score(model.dbn, f.lpcc, model.bigram, 5.0)
+    slow = dense_loop_score(model.dbn, lpcc, model.bigram, 5.0)
     t_slow = time.perf_counter() - t0
     if abs(fast - slow) > 1e-6 * abs(slow):
         raise SystemExit(f"phone loop and dense Viterbi disagree: {fast} vs {slow}")
