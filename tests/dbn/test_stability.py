@@ -18,6 +18,37 @@ from scipy.special import logsumexp
 from talkface.dbn import decoding, kernels
 
 
+def _assert_scaled_answer_kept_and_exact(model, sa, la, lv):
+    """The checked scaled forward-backward keeps its answer (no log domain) and it equals the
+    log-domain kernel's: log p(O), posteriors, expected arc counts."""
+    n_flat = model.arc_p.size
+    fast = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True)
+    exact = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True,
+                                      force_log=True)
+    assert not fast.log_domain
+    np.testing.assert_allclose(fast.log_prob, exact.log_prob, rtol=1e-12)
+    np.testing.assert_allclose(fast.gamma, exact.gamma, atol=1e-9)
+    np.testing.assert_allclose(fast.arc_counts, exact.arc_counts, rtol=1e-9, atol=1e-9)
+
+
+def _both_bounds(sa, ws, la, lv, log_prob):
+    """The kernel's two bounds of the dropped share, from the records a checked forward pass
+    left in ``ws``: ``(dropped_mass_bound, shadow_mass_bound)``."""
+    sen = sa.sentence
+    T, S = la.shape[0], sa.n_states
+    ev = (ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_lx", (T * S,)),
+          ws.get("ev_ptr", (T + 1,), dtype=np.int64))
+    c, shift = ws.get("c", (T,)), ws.get("shift", (T,))
+    head = (la, lv, sen.audio_col, sen.visual_col, sen.offsets)
+    coarse = kernels.dropped_mass_bound(*head, sa.dia_p, sa.final_lp, c, shift, log_prob, *ev,
+                                        int(np.flatnonzero(sa.start_p).max()))
+    shadow = kernels.shadow_mass_bound(*head, sa.dia_lp, sa.final_lp, ws.get("alpha", (T, S)),
+                                       ws.get("lo", (T,), dtype=np.int64),
+                                       ws.get("hi", (T,), dtype=np.int64), c, shift, log_prob,
+                                       *ev)
+    return coarse, shadow
+
+
 @pytest.mark.parametrize("kind", ["chmm", "phmm"])
 def test_long_utterance_with_extreme_log_likelihoods(kind):
     rng = np.random.default_rng(17)
@@ -68,14 +99,7 @@ def test_ordinary_utterances_keep_the_scaled_answer_down_to_the_minimum_duration
     T = sen.min_duration + extra
     Da, Dv = model.dims
     la, lv = model.emission_tables(sen, rng.normal(size=(T, Da)), rng.normal(size=(T, Dv)))
-    n_flat = model.arc_p.size
-    fast = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True)
-    slow = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True,
-                                     force_log=True)
-    assert not fast.log_domain
-    np.testing.assert_allclose(fast.log_prob, slow.log_prob, rtol=1e-12)
-    np.testing.assert_allclose(fast.gamma, slow.gamma, atol=1e-9)
-    np.testing.assert_allclose(fast.arc_counts, slow.arc_counts, rtol=1e-9, atol=1e-9)
+    _assert_scaled_answer_kept_and_exact(model, sa, la, lv)
 
 
 def test_beyond_the_scaled_dynamic_range_the_answer_is_the_log_domain_one():
@@ -226,18 +250,7 @@ def test_the_dropped_mass_bound_is_an_upper_bound():
         if status != kernels.OK:
             continue
         decoding.run_scaled(sa, ws, la, lv, check=True, backward=False)  # records the drops
-        S = sa.n_states
-        bound = kernels.dropped_mass_bound(
-            la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.final_lp,
-            ws.get("c", (T,)), ws.get("shift", (T,)), unchecked,
-            ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_lx", (T * S,)),
-            ws.get("ev_ptr", (T + 1,), dtype=np.int64), int(np.flatnonzero(sa.start_p).max()))
-        shadow = kernels.shadow_mass_bound(
-            la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_lp, sa.final_lp,
-            ws.get("alpha", (T, S)), ws.get("lo", (T,), dtype=np.int64),
-            ws.get("hi", (T,), dtype=np.int64), ws.get("c", (T,)), ws.get("shift", (T,)),
-            unchecked, ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_lx", (T * S,)),
-            ws.get("ev_ptr", (T + 1,), dtype=np.int64))
+        bound, shadow = _both_bounds(sa, ws, la, lv, unchecked)
         share = np.expm1(exact - unchecked)  # dropped / kept
         rounding = 1e-14 * abs(exact)  # two float64 sums over the paths
         assert share <= bound * (1 + 1e-9) + rounding, (case, bound, share)
@@ -262,22 +275,10 @@ def test_a_long_utterance_keeps_the_scaled_answer_through_the_shadow_bound():
     sen = model.sentence(phones)
     sa = model.sentence_arrays(phones)
     la, lv = model.emission_tables(sen, audio, visual)
-    T, S = la.shape[0], sa.n_states
-    assert T > 3000
+    assert la.shape[0] > 3000
     ws = decoding.Workspace()
     status, lp = decoding.run_scaled(sa, ws, la, lv, backward=False)
     assert status == kernels.OK
-    coarse = kernels.dropped_mass_bound(
-        la, lv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.final_lp,
-        ws.get("c", (T,)), ws.get("shift", (T,)), lp,
-        ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_lx", (T * S,)),
-        ws.get("ev_ptr", (T + 1,), dtype=np.int64), int(np.flatnonzero(sa.start_p).max()))
+    coarse, _ = _both_bounds(sa, ws, la, lv, lp)
     assert coarse > 1e-12  # the first bound alone would send it to the log domain
-    n_flat = model.arc_p.size
-    fast = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True)
-    exact = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True,
-                                      force_log=True)
-    assert not fast.log_domain
-    np.testing.assert_allclose(fast.log_prob, exact.log_prob, rtol=1e-12)
-    np.testing.assert_allclose(fast.gamma, exact.gamma, atol=1e-9)
-    np.testing.assert_allclose(fast.arc_counts, exact.arc_counts, rtol=1e-9, atol=1e-9)
+    _assert_scaled_answer_kept_and_exact(model, sa, la, lv)
