@@ -42,7 +42,8 @@ def _both_bounds(sa, ws, la, lv, log_prob):
     head = (la, lv, sen.audio_col, sen.visual_col, sen.offsets)
     coarse = kernels.dropped_mass_bound(*head, sa.dia_p, sa.final_lp, c, shift, log_prob, *ev,
                                         int(np.flatnonzero(sa.start_p).max()))
-    shadow = kernels.shadow_mass_bound(*head, sa.dia_lp, sa.final_lp, ws.get("alpha", (T, S)),
+    shadow = kernels.shadow_mass_bound(*head, sa.dia_p, sa.dia_lp, sa.final_lp,
+                                       ws.get("alpha", (T, S)),
                                        ws.get("lo", (T,), dtype=np.int64),
                                        ws.get("hi", (T,), dtype=np.int64), c, shift, log_prob,
                                        *ev)
@@ -282,3 +283,28 @@ def test_a_long_utterance_keeps_the_scaled_answer_through_the_shadow_bound():
     coarse, _ = _both_bounds(sa, ws, la, lv, lp)
     assert coarse > 1e-12  # the first bound alone would send it to the log domain
     _assert_scaled_answer_kept_and_exact(model, sa, la, lv)
+
+
+def test_an_outlier_far_from_the_end_of_a_long_utterance_gives_the_log_domain_answer():
+    """The shadow bound on a long item (its suffix bounds kept by segments): mass that matters
+    is dropped at an outlier frame with thousands of frames still to come; the shadow carries
+    it on, the check fails, and the answer is the log domain's."""
+    rng = np.random.default_rng(8)
+    model = random_model("chmm", ("a", "b", "c", "d"), (3, 3), 1, dims=(15, 20), rng=rng,
+                         spread=1.0, var_range=(0.01, 0.02))
+    phones = list(rng.choice(model.phones, size=600))
+    audio, visual, path, _ = sample_utterance(model, phones, rng)
+    sen = model.sentence(phones)
+    sa = model.sentence_arrays(phones)
+    T = audio.shape[0]
+    assert T * sa.n_states > 4_000_000  # beyond what the bound keeps whole: segments
+    put_outlier_frame(model, phones, audio, visual, path)
+    la, lv = model.emission_tables(sen, audio, visual)
+    n_flat = model.arc_p.size
+    unchecked = decoding.forward_backward(sa, la, lv, check=False, store_gamma=False)
+    fast = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True)
+    exact = decoding.forward_backward(sa, la, lv, n_flat_arcs=n_flat, accumulate=True,
+                                      force_log=True)
+    assert unchecked.log_prob < exact.log_prob - 0.1  # the scaled pass alone is short
+    assert fast.log_domain
+    np.testing.assert_allclose(fast.log_prob, exact.log_prob, rtol=1e-12)

@@ -51,6 +51,8 @@ _FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal ari
 _PRE_FLOOR = 8 * 2.3e-308
 _DROPPED_TOL = 1e-12  # the dropped forward mass may be at most this share of p(O)
 _COARSE_ENOUGH = -40.0  # log of an event's share below which the coarse bound is used
+_ETA_SEGMENT = 64  # frames per segment of the shadow bound's suffix bounds
+_ETA_STORE = 4_000_000  # up to this many (32 MB) the shadow bound keeps all of them
 # Per-frame posterior sums: exactly 1 in exact arithmetic; what the backward pass drops shows
 # here (the rounding of a scaled recursion over thousands of frames stays below 1e-12).
 _POSTERIOR_TOL = 1e-9
@@ -152,6 +154,39 @@ def _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift):
     return a_t, g_t
 
 
+@njit(cache=True, nogil=True)
+def _arc_mask(dia_p):
+    """(M, S): 0 where the arc ``s - offsets[m] -> s`` exists, -inf where not."""
+    M, S = dia_p.shape
+    arc0 = np.empty((M, S))
+    for m in range(M):
+        for s in range(S):
+            arc0[m, s] = 0.0 if dia_p[m, s] > 0.0 else -np.inf
+    return arc0
+
+
+@njit(cache=True, nogil=True)
+def _eta_step(eta, nxt, la, lv, t1, acol, vcol, offsets, arc0, s_lo, s_hi, top):
+    """``eta`` from ``eta_{t1}`` to ``eta_{t1 - 1}`` in place over the states ``s_lo..top``
+    (reading ``eta_{t1}`` over ``s_lo..s_hi``): frame t1's emission added, then the max over
+    the arcs out of each state, one contiguous sweep per diagonal (``offsets[0] == 0``)."""
+    M = offsets.size
+    for j in range(s_lo, s_hi + 1):
+        nxt[j] = eta[j] + la[t1, acol[j]] + lv[t1, vcol[j]]
+    for s in range(s_lo, top + 1):
+        eta[s] = nxt[s] + arc0[0, s]
+    for m in range(1, M):
+        d = offsets[m]
+        n = min(top, s_hi - d) + 1 - s_lo
+        if n <= 0:
+            continue
+        src = nxt[s_lo + d:s_lo + d + n]
+        msk = arc0[m, s_lo + d:s_lo + d + n]
+        dst = eta[s_lo:s_lo + n]
+        for i in range(n):
+            dst[i] = max(dst[i], src[i] + msk[i])
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, log_prob,
                        ev_s, ev_lx, ev_ptr, phi0):
@@ -204,36 +239,13 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
         low[t] = cur
     if cur == S:
         return total
-    # 0 where the arc s - offsets[m] -> s exists, -inf where not (offsets[0] == 0: self loops).
-    arc0 = np.empty((M, S))
-    for m in range(M):
-        for s in range(S):
-            arc0[m, s] = 0.0 if dia_p[m, s] > 0.0 else -np.inf
+    arc0 = _arc_mask(dia_p)
     eta = final_lp.copy()
     nxt = np.empty(S)
     for t in range(T - 1, -1, -1):
         if t < T - 1:
-            # eta_{t+1} plus frame t+1's emission, then the max over the arcs out of each
-            # state; one contiguous sweep per diagonal.
-            s_lo = low[t]
-            s_hi = min(S - 1, phi0 + (t + 1) * dmax)
-            top = min(S - 1, phi0 + t * dmax)
-            lat = la[t + 1]
-            lvt = lv[t + 1]
-            for j in range(s_lo, s_hi + 1):
-                nxt[j] = eta[j] + lat[acol[j]] + lvt[vcol[j]]
-            for s in range(s_lo, top + 1):
-                eta[s] = nxt[s] + arc0[0, s]
-            for m in range(1, M):
-                d = offsets[m]
-                n = min(top, s_hi - d) + 1 - s_lo
-                if n <= 0:
-                    continue
-                src = nxt[s_lo + d:s_lo + d + n]
-                msk = arc0[m, s_lo + d:s_lo + d + n]
-                dst = eta[s_lo:s_lo + n]
-                for i in range(n):
-                    dst[i] = max(dst[i], src[i] + msk[i])
+            _eta_step(eta, nxt, la, lv, t + 1, acol, vcol, offsets, arc0, low[t],
+                      min(S - 1, phi0 + (t + 1) * dmax), min(S - 1, phi0 + t * dmax))
         base = a_t[t] - log_prob
         for i in range(ev_ptr[t], ev_ptr[t + 1]):
             if need[i]:
@@ -247,8 +259,8 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_lp, final_lp, alpha, lo, hi, c, shift,
-                      log_prob, ev_s, ev_lx, ev_ptr):
+def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp, alpha, lo, hi, c,
+                      shift, log_prob, ev_s, ev_lx, ev_ptr):
     """A second, tighter upper bound of the dropped forward mass's share of p(O): the dropped
     mass followed forward exactly, until it meets mass the scaled pass kept.
 
@@ -262,18 +274,17 @@ def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_lp, final_lp, alpha, lo, 
 
     plus the drop events of frame t.  Where the scaled pass kept mass ``alpha_t(j)`` (absolute:
     ``alpha[t, j] exp(A_t)``), the shadow's future is that of the kept mass, so it adds at most
-    ``D_t(j) / alpha_t(j)`` of p(O); anywhere, it adds at most its coarse bound
-    ``exp(D_t(j) + g_t) / p(O)`` (``g_t`` the later frames' largest log-likelihoods, as in
-    :func:`dropped_mass_bound`).  A shadow state where the smaller of the two is below
+    ``D_t(j) / alpha_t(j)`` of p(O); anywhere, it adds at most ``exp(D_t(j) + eta_t(j)) /
+    p(O)``.  A shadow state where the smaller of the two is below
     ``e^-40`` is charged it and leaves the shadow; the others are followed on (a kept state
     with little mass is a poor yardstick); what is left at the last frame is charged exactly.
     Returns the
     sum of the charges, a bound of the relative error of the scaled ``p(O)`` to first order
-    (``inf`` if the shadow grows beyond p(O)).  What is dropped at a window's edge mostly
-    meets kept mass within a frame or two or falls away, but the coarse bound cannot prune
-    what a long suffix still lets it hope for: on a 13 s item of the built-in corpus the shadow
-    is about 200 states wide, and the check costs 8x the unchecked kernel, still 4-5x less
-    than the log-domain recursion.
+    (``inf`` if the shadow grows beyond p(O)).  Shadow states are pruned with ``eta_t`` (the
+    emission-only suffix bound of :func:`dropped_mass_bound`, over every state), not with the
+    coarse ``g_t``, which cannot prune what a long suffix still lets it hope for: on a 13 s
+    item of the built-in corpus the shadow is then about 4 states wide on average (about 200
+    with ``g_t``).
     """
     T = la.shape[0]
     S = alpha.shape[1]
@@ -281,13 +292,40 @@ def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_lp, final_lp, alpha, lo, 
     dmax = offsets[M - 1]
     if not np.isfinite(log_prob):
         return np.inf
-    a_t, g_t = _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift)
+    a_t, _ = _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift)
+    # eta_t (the emission-only suffix bound of dropped_mass_bound) of every state at every
+    # frame: all T x S of them if they fit in _ETA_STORE numbers (one backward sweep), else
+    # kept at the last frame of each segment of K frames and recomputed a segment at a time as
+    # the sweep below reaches it ((T / K + K) x S numbers, two sweeps).
+    K = T if T * S <= _ETA_STORE else _ETA_SEGMENT
+    n_seg = (T + K - 1) // K
+    arc0 = _arc_mask(dia_p)
+    ck = np.empty((n_seg, S))
+    eta = final_lp.copy()
+    work = np.empty(S)
+    ck[n_seg - 1] = eta
+    if n_seg > 1:
+        for t in range(T - 2, -1, -1):
+            _eta_step(eta, work, la, lv, t + 1, acol, vcol, offsets, arc0, 0, S - 1, S - 1)
+            if t % K == K - 1:
+                ck[t // K] = eta
+    seg = np.empty((K, S))
+    i0 = 0
     shadow = np.full(S, -np.inf)
     nxt = np.full(S, -np.inf)
     dlo = S
     dhi = -1
     total = 0.0
     for t in range(T):
+        if t % K == 0:  # this segment's eta, backwards from its last frame
+            i0 = t
+            last = min(t + K - 1, T - 1)
+            seg[last - i0] = ck[t // K]
+            for u in range(last - 1, i0 - 1, -1):
+                row = seg[u - i0]
+                row[:] = seg[u - i0 + 1]
+                _eta_step(row, work, la, lv, u + 1, acol, vcol, offsets, arc0, 0, S - 1, S - 1)
+        eta_t = seg[t - i0]
         if t > 0 and dhi >= 0:
             # The recursion over the shadow's range and one step beyond it.
             top = min(S - 1, dhi + dmax)
@@ -336,7 +374,7 @@ def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_lp, final_lp, alpha, lo, 
             if t == T - 1:
                 e = v + final_lp[j] - log_prob
             else:
-                e = v + g_t[t] - log_prob
+                e = v + eta_t[j] - log_prob
                 if lo[t] <= j <= hi[t] and alpha[t, j] > 0.0:
                     e = min(e, v - (math.log(alpha[t, j]) + a_t[t]))
                 if e > _COARSE_ENOUGH:
@@ -552,8 +590,9 @@ def scaled_fb(
         log_prob += math.log(c[t]) + shift[t]
     if check and not (dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift,
                                          log_prob, ev_s, ev_lx, ev_ptr, phi0) <= _DROPPED_TOL
-                      or shadow_mass_bound(la, lv, acol, vcol, offsets, dia_lp, final_lp, alpha,
-                                           lo, hi, c, shift, log_prob, ev_s, ev_lx, ev_ptr)
+                      or shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp,
+                                           alpha, lo, hi, c, shift, log_prob, ev_s, ev_lx,
+                                           ev_ptr)
                       <= _DROPPED_TOL):
         return CHECK_FAILED, -np.inf
     if not backward:
