@@ -10,6 +10,7 @@ duration (where that pruning removes most states), include zero-probability arcs
 from __future__ import annotations
 
 import threading
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -199,3 +200,70 @@ def test_decode_rejects_non_finite_frames_and_reads_any_layout():
         res = model.decode(a, phones, v)
         np.testing.assert_array_equal(res.joint_state, ref.joint_state)
         assert res.log_prob == ref.log_prob
+
+
+def _long_utterance(model, rng, n_phones, frames_per_phone):
+    phones = [PHONES[i] for i in rng.integers(0, 3, size=n_phones)]
+    T = frames_per_phone * n_phones
+    return rng.normal(size=(T, 2)), phones, rng.normal(size=(T, 3))
+
+
+def test_decode_buffers_are_released_after_a_long_item(monkeypatch):
+    """A thread keeps at most DECODE_BUFFERS_KEPT_BYTES of decode buffers once a decode
+    returns, whatever it needed; below that a repeated decode reuses its buffers; results are
+    bit-identical to decoding with buffers never released, and equal the dense oracle."""
+    from talkface.dbn import models
+
+    model, rng = _model("chmm", (3, 3), 2, seed=11)
+    short = _long_utterance(model, rng, 4, 9)
+    long = _long_utterance(model, rng, 40, 12)  # 480 frames, 360 joint states
+
+    def run() -> dict:
+        out = {"short": model.decode(*short)}
+        out["short_bytes"] = models.decode_buffer_bytes()
+        kept = dict(models._decode_workspace()._buffers)
+        out["again"] = model.decode(*short)
+        out["reused"] = all(models._decode_workspace()._buffers[k] is v for k, v in kept.items())
+        before = tracemalloc.get_traced_memory()[0]  # numpy reports its allocations
+        out["long"] = model.decode(*long)
+        out["long_traced"] = tracemalloc.get_traced_memory()[0] - before
+        out["long_bytes"] = models.decode_buffer_bytes()
+        out["short_after"] = model.decode(*short)
+        return out
+
+    def in_thread() -> dict:  # the buffers are per thread: each run starts with none
+        box: dict = {}
+        th = threading.Thread(target=lambda: box.update(run()))
+        th.start()
+        th.join()
+        return box
+
+    for u in (short, long):  # the model set's sentence caches (shared by threads) warmed
+        model.decode(*u)
+    monkeypatch.setattr(models, "DECODE_BUFFERS_KEPT_BYTES", float("inf"))
+    tracemalloc.start()
+    try:
+        kept_all = in_thread()
+        monkeypatch.setattr(models, "DECODE_BUFFERS_KEPT_BYTES", 2 * kept_all["short_bytes"])
+        bounded = in_thread()
+    finally:
+        tracemalloc.stop()
+    need = kept_all["long_bytes"]
+    cap = 2 * kept_all["short_bytes"]
+    assert need > 4 * cap  # the long item needs far more than is kept
+    assert bounded["long_bytes"] <= cap
+    # What the long decode left allocated, measured independently (tracemalloc): the growth
+    # of the kept buffers, the result (4 int64 arrays of T) and < 10 kB of Python objects.
+    result_bytes = 4 * 8 * long[0].shape[0]
+    for run in (kept_all, bounded):
+        grown = run["long_bytes"] - run["short_bytes"]
+        assert abs(run["long_traced"] - result_bytes - grown) < 16_384
+    assert bounded["short_bytes"] == kept_all["short_bytes"] and bounded["reused"]
+    for key in ("short", "again", "long", "short_after"):
+        a, b = bounded[key], kept_all[key]
+        np.testing.assert_array_equal(a.joint_state, b.joint_state)
+        assert a.log_prob == b.log_prob
+    sa = model.sentence_arrays(long[1])
+    ref_path, ref_lp = dense_viterbi(sa, *_scipy_tables(model, sa.sentence, long[0], long[2]))
+    np.testing.assert_array_equal(bounded["long"].joint_state, ref_path)
+    np.testing.assert_allclose(bounded["long"].log_prob, ref_lp, rtol=1e-12)

@@ -582,16 +582,53 @@ class PosteriorResult:
 _SENTENCE_CACHE = 1024
 
 
+#: Bytes of decode buffers a thread keeps between decodes.  A decode needs about ``T x S``
+#: bytes of back-pointers plus ``8 T (S_a + S_v + 2 D_a)`` of tables and features: 0.7 MiB
+#: for the longest built-in utterance (4 s), 5.4 MiB for a 13 s item, 123 MiB for 111 s.
+#: Up to this size a repeated decode reuses its buffers (fresh ones cost page faults
+#: comparable to the recursion); beyond it the largest are released when the decode returns.
+DECODE_BUFFERS_KEPT_BYTES = 16 << 20
+
 #: Scratch buffers of :meth:`PhoneDBNSet.decode` (augmented features, emission tables,
 #: back-pointers), one set per thread: decodes may run in threads that share a model set.
 _DECODE_BUFFERS = threading.local()
 
 
-def _decode_workspace() -> decoding.Workspace:
+class _DecodeWorkspace(decoding.Workspace):
+    """A :class:`~talkface.dbn.decoding.Workspace` that can give back its largest buffers."""
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the buffers (the whole allocation behind each)."""
+        return sum((buf if buf.base is None else buf.base).nbytes
+                   for buf in self._buffers.values())
+
+    def release(self, max_bytes: int) -> None:
+        """Drop buffers, largest first, until at most ``max_bytes`` are held.  Views handed
+        out earlier stay valid (numpy keeps their memory alive); the next request of a
+        dropped name allocates afresh."""
+        held = {name: (buf if buf.base is None else buf.base).nbytes
+                for name, buf in self._buffers.items()}
+        total = sum(held.values())
+        for name in sorted(held, key=held.__getitem__, reverse=True):
+            if total <= max_bytes:
+                break
+            del self._buffers[name]
+            total -= held[name]
+
+
+def _decode_workspace() -> _DecodeWorkspace:
     ws = getattr(_DECODE_BUFFERS, "workspace", None)
     if ws is None:
-        ws = _DECODE_BUFFERS.workspace = decoding.Workspace()
+        ws = _DECODE_BUFFERS.workspace = _DecodeWorkspace()
     return ws
+
+
+def decode_buffer_bytes() -> int:
+    """Bytes of decode buffers the calling thread holds (at most
+    :data:`DECODE_BUFFERS_KEPT_BYTES` between decodes)."""
+    ws = getattr(_DECODE_BUFFERS, "workspace", None)
+    return 0 if ws is None else ws.nbytes
 
 
 def _fingerprint(*arrays: np.ndarray) -> tuple:
@@ -853,9 +890,12 @@ class PhoneDBNSet:
         sen = self._sentence(key)
         sa = self._sentence_arrays(key, False)
         ws = _decode_workspace()
-        la, lv = self._emission_tables(sen, audio, visual, ws, key)
-        self._check_feasible(sen, la.shape[0])
-        path, lp = decoding.viterbi_path(sa, la, lv, workspace=ws)
+        try:
+            la, lv = self._emission_tables(sen, audio, visual, ws, key)
+            self._check_feasible(sen, la.shape[0])
+            path, lp = decoding.viterbi_path(sa, la, lv, workspace=ws)
+        finally:  # a long item's buffers are not kept for the thread's lifetime
+            ws.release(DECODE_BUFFERS_KEPT_BYTES)
         return self._result(sen, path, lp, phones)
 
     def decode_causal(self, audio: np.ndarray, phones: Sequence[str]) -> DecodeResult:
