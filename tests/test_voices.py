@@ -56,7 +56,10 @@ def test_non_speech_stays_inside_the_bound(model, name, tmp_path):
 
 
 def test_the_bound_is_what_keeps_them_inside(model):
-    """Without the bound, noise and the clipped shout leave the space of training faces."""
+    """Without the bound, the clipped shout leaves the space of training faces (by the LSP map,
+    whatever the trajectory); with it, neither the shout nor white noise does. (White noise left
+    it too while the spline overshot: 79 % of its frames with the natural cubic spline, 0.4 %
+    with the monotone one, docs/synthesis.md.)"""
     from talkface.dbn.recognition import recognize_phones
     from talkface.features.acoustic import acoustic_features, default_n_frames
     from talkface.model import synthesize
@@ -67,10 +70,12 @@ def test_the_bound_is_what_keeps_them_inside(model):
         ac = acoustic_features(y, SR, n_frames=default_n_frames(len(y), SR))
         segs, _ = recognize_phones(model.dbn, ac["lpcc"], model.bigram)
         phones = [p for p, _, _ in segs]
-        raw = synthesize(model, ac["lpcc"], ac["lsp"], phones, bound=False)
-        assert model.plausibility.violations(raw.vdisp).mean() > 0.5, name
         kept = synthesize(model, ac["lpcc"], ac["lsp"], phones)
-        assert kept.bound.pulled > 0 and not model.plausibility.violations(kept.vdisp).any()
+        assert not model.plausibility.violations(kept.vdisp).any(), name
+        if name == "clipped-shout":
+            raw = synthesize(model, ac["lpcc"], ac["lsp"], phones, bound=False)
+            assert model.plausibility.violations(raw.vdisp).mean() > 0.5
+            assert kept.bound.pulled > 0
 
 
 def test_espeak_english_stays_inside_the_bound(model, tmp_path):

@@ -488,7 +488,7 @@ def synthesize(
     trajectory: str = "spline",
     segments: Sequence[tuple[str, int, int]] | None = None,
     decoder: str = "viterbi",
-    spline: str = "natural",
+    spline: str = inversion.DEFAULT_SPLINE,
     smooth_hz: float | None = None,
     bound: bool = True,
     adapt: str = "none",
@@ -510,6 +510,11 @@ def synthesize(
         The paper's midpoint spline, the posterior mean, or MLPG (needs visual_deltas).
     decoder : {"viterbi", "causal"}
         Audio-only Viterbi (default) or the literal Eq. 12 causal decoder (spline only).
+    spline : {"pchip", "natural"}
+        The spline's interpolant through the knots: the monotone piecewise cubic (default;
+        never leaves the interval of two neighbouring states' means) or the C2 natural cubic
+        spline, which overshoots beside short segments
+        (:func:`talkface.synthesis.inversion.interpolate_knots`).
     smooth_hz : float, optional
         Low-pass the displacements at this cut-off (zero phase; beyond the paper, see
         :func:`talkface.signal.lowpass`). None (default) is the paper's output.

@@ -51,11 +51,59 @@ def test_knots_sit_at_segment_midpoints_and_curve_passes_through():
 def test_spline_through_half_frame_knots():
     t = np.array([0.5, 3.0, 7.5])
     v = np.array([[0.0], [2.0], [1.0]])
-    from scipy.interpolate import CubicSpline
+    from scipy.interpolate import CubicSpline, PchipInterpolator
 
-    curve = interpolate_knots(t, v, 10)
-    ref = CubicSpline(t, v, bc_type="natural", axis=0)(np.clip(np.arange(10.0), 0.5, 7.5))
-    np.testing.assert_allclose(curve, ref)
+    inside = np.clip(np.arange(10.0), 0.5, 7.5)
+    curve = interpolate_knots(t, v, 10, kind="natural")
+    np.testing.assert_allclose(curve, CubicSpline(t, v, bc_type="natural", axis=0)(inside))
+    curve = interpolate_knots(t, v, 10, kind="pchip")
+    np.testing.assert_allclose(curve, PchipInterpolator(t, v, axis=0)(inside))
+
+
+def _uneven_knots(rng, n_segments=40, k=3):
+    """Knots as the decoded paths make them: segments of 1-40 frames, a knot at each middle."""
+    lengths = rng.choice([1, 1, 2, 3, 5, 8, 20, 40], size=n_segments)
+    ends = np.cumsum(lengths)
+    starts = ends - lengths
+    times = (starts + ends - 1) / 2.0
+    return times, rng.normal(scale=3.0, size=(n_segments, k)), int(ends[-1])
+
+
+def test_default_spline_stays_between_its_neighbouring_knots(rng):
+    """Between knots i and i + 1 every dimension lies between their two values (the closed form
+    of what a decoded path says there); the natural spline on the same knots does not."""
+    for _ in range(20):
+        times, values, n = _uneven_knots(rng)
+        curve = interpolate_knots(times, values, n)
+        frames = np.arange(n)
+        right = np.clip(np.searchsorted(times, frames, side="right"), 1, len(times) - 1)
+        lo = np.minimum(values[right - 1], values[right])
+        hi = np.maximum(values[right - 1], values[right])
+        inside = (frames >= times[0]) & (frames <= times[-1])
+        assert np.all(curve[inside] >= lo[inside] - 1e-12)
+        assert np.all(curve[inside] <= hi[inside] + 1e-12)
+        np.testing.assert_allclose(curve[frames < times[0]], np.broadcast_to(
+            values[0], curve[frames < times[0]].shape))
+    natural = interpolate_knots(times, values, n, kind="natural")
+    assert np.max(np.maximum(natural - hi, lo - natural)[inside]) > 1.0
+
+
+def test_a_long_segment_beside_short_ones_is_not_overshot():
+    """A 38-frame state at 0 followed by 1-3-frame states that step between 0 and 1 (the start
+    of utt0313: a long silence state, then the short states of /p/): from the long state's knot
+    to the next the curve rises monotonically from 0 to 1 and never leaves [0, 1]; the natural
+    spline bulged there to 4.7."""
+    pi = np.array([0] * 40 + [1] * 10)
+    vs = np.array([0] * 38 + [1] * 2 + [0, 1, 1, 2, 2, 2, 3, 3, 3, 3])
+    level = {(0, 0): 0.0, (0, 1): 1.0, (1, 0): 0.0, (1, 1): 1.0, (1, 2): 0.0, (1, 3): 1.0}
+    means = np.array([[level[(p, s)]] for p, s in zip(pi, vs, strict=True)])
+    res = SimpleNamespace(phone_index=pi, visual_state=vs)
+    curve = midpoint_spline(res, means)
+    assert curve.min() >= -1e-12 and curve.max() <= 1.0 + 1e-12
+    # between the long state's knot (frame 18.5) and the next (38.5) it rises monotonically
+    assert np.all(np.diff(curve[19:39, 0]) >= -1e-12)
+    natural = midpoint_spline(res, means, kind="natural")
+    assert np.abs(natural[19:39]).max() > 1.0
 
 
 def test_one_and_two_knots():

@@ -34,6 +34,9 @@ corpus's lip protrusion and retraction) by stacking antagonists: without them it
 mouthLeft and mouthRight both to 1 (the corners pulled back, the alae dragged 2.5 mm each) and
 folded the upper lip's vermilion with mouthFunnel + mouthPucker + mouthRollUpper (flipped
 triangles in 181 of the first 3,182 truth frames); with them, none (``bench/face_truth.py``).
+The lasso term also keeps noseSneerLeft + noseSneerRight at 0 at rest: each moves only the UL
+marker, 0.5 mm sideways in opposite directions, so together they are an almost free nudge of
+UL that the ridge alone let marker jitter and the silence's offset drive to 1 (docs/face.md).
 
 Each frame is an exact bounded least-squares problem (a primal active-set method, Nocedal &
 Wright Alg. 16.3, in numba), warm started from the previous frame's solution and active set,

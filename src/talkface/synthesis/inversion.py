@@ -3,8 +3,8 @@
 Three trajectory generators for the residual optical features V_rpc (T, K):
 
 ``midpoint_spline``  the paper's: one knot per visual-state segment of the decoded path, at the
-                     segment's middle, valued at that state's visual Gaussian mean, and a cubic
-                     spline through the knots.
+                     segment's middle, valued at that state's visual Gaussian mean, and a
+                     piecewise cubic through the knots (see "Spline choice" below).
 ``posterior_mean``   E[mu_v(q_t) | audio]: the visual means averaged over the joint-state
                      posteriors of forward-backward with audio-only emissions (HMM inversion);
                      it averages over the visual position the audio does not pin down.
@@ -23,11 +23,22 @@ of the band in which lip and jaw kinematics carry their energy (articulography s
 low-pass at 10-20 Hz). The cut-off is taken from there, not tuned on the built-in corpus; the
 paper's tables are computed without it.
 
-Spline choice. The paper says "cubic polynomial interpolation". We use a natural cubic spline
-(C2, passes through every knot; scipy's CubicSpline with bc_type="natural") between the first
-and the last knot, and hold the first and last knot values flat outside them (extrapolating a
-cubic beyond its knots swings far off); one knot gives a constant, two a straight line.
-``kind="pchip"`` gives a shape-preserving monotone cubic instead (no overshoot, C1 only).
+Spline choice. The paper says "cubic polynomial interpolation". We use a piecewise cubic
+Hermite interpolant with Fritsch-Carlson slopes (``kind="pchip"``, scipy's PchipInterpolator;
+C1, through every knot) between the first and the last knot, and hold the first and last knot
+values flat outside them (extrapolating a cubic beyond its knots swings far off); one knot gives
+a constant, two a straight line. Between two knots it stays inside the interval of their two
+values, in every dimension: the curve never leaves what the two decoded states' means span.
+
+``kind="natural"`` (a C2 natural cubic spline; the default until this was measured) does not:
+the knots are as uneven as the decoded segments (a 38-frame silence state next to 1-3-frame
+states), and C2 continuity carries the steep slope of a dense run of knots into the long
+interval beside it, where the cubic bulges out. On the 8 held-out
+sentences of the shipped C-HMM it left the interval of its two neighbouring knots by a median
+of 10 units of V_rpc in every sentence (the states' standard deviation is about 0.8), and in
+the leading silence of utt0313 it opened the lips to 22 mm where every state of the path
+gives at most 12 mm and the recording 4 mm; the monotone cubic raised the mean r from 0.635 to
+0.717 and lowered the RMSE from 1.34 to 1.16 mm (docs/synthesis.md).
 """
 
 from __future__ import annotations
@@ -40,6 +51,9 @@ from scipy.linalg import solveh_banded
 
 from talkface.errors import ParameterError
 
+#: The interpolant through the knots (see the module docstring): "pchip" or "natural".
+DEFAULT_SPLINE = "pchip"
+SPLINE_KINDS = ("pchip", "natural")
 #: Cut-off (Hz) of the post-filter ``talkface animate`` applies (see the module docstring).
 DEFAULT_SMOOTH_HZ = 12.0
 
@@ -77,8 +91,13 @@ def segment_knots(
 
 
 def interpolate_knots(times: np.ndarray, values: np.ndarray, n_frames: int,
-                      kind: str = "natural") -> np.ndarray:
-    """Cubic interpolation through knots, flat outside them: ``(n,), (n, K) -> (T, K)``."""
+                      kind: str = DEFAULT_SPLINE) -> np.ndarray:
+    """Cubic interpolation through knots, flat outside them: ``(n,), (n, K) -> (T, K)``.
+
+    ``kind="pchip"``: for t between knots i and i + 1, every column lies between
+    ``values[i]`` and ``values[i + 1]`` (Fritsch & Carlson 1980); ``"natural"``: C2, and free
+    to leave that interval (module docstring).
+    """
     values = np.asarray(values, dtype=np.float64)
     if len(times) == 0:
         raise ParameterError("at least one knot is needed")
@@ -90,12 +109,13 @@ def interpolate_knots(times: np.ndarray, values: np.ndarray, n_frames: int,
     elif kind == "pchip":
         f = PchipInterpolator(times, values, axis=0)
     else:
-        raise ParameterError(f"kind must be 'natural' or 'pchip'; got {kind!r}")
+        raise ParameterError(f"kind must be one of {', '.join(SPLINE_KINDS)}; got {kind!r}")
     inside = np.clip(t, times[0], times[-1])  # flat beyond the first and last knots
     return f(inside)
 
 
-def midpoint_spline(result, means_v_of_state: np.ndarray, kind: str = "natural") -> np.ndarray:
+def midpoint_spline(result, means_v_of_state: np.ndarray, kind: str = DEFAULT_SPLINE
+                    ) -> np.ndarray:
     """The paper's inversion from a decoded path.
 
     Parameters
