@@ -135,6 +135,8 @@ def _run_killing(cmd: list[str], env: dict[str, str], journal: Path, victim: int
             for label in running:
                 seen.setdefault(label, now)
             if len(started) >= after and any(now - seen[lb] >= linger for lb in running):
+                with journal.open("a") as f:  # what the client had received by now is safe
+                    f.write(f"kill - {victim}\n")
                 os.kill(victim, signal.SIGKILL)
                 killed = True
         time.sleep(0.01)
@@ -147,12 +149,22 @@ def _run_killing(cmd: list[str], env: dict[str, str], journal: Path, victim: int
 
 
 def _recomputation(journal: Path, victim: int, since: int) -> tuple[int, int, Counter]:
-    """(tasks lost with the victim, runs beyond the first, runs per label) from line ``since``."""
+    """(tasks lost with the victim, runs beyond the first, runs per label) from line ``since``.
+
+    A task is lost if it ran on the victim and its result had not reached the client when the
+    victim was killed: it was still running, or it had finished and its result still lived on
+    the victim (the client fetches each result as soon as it is ready, but not instantly)."""
     rows = _journal(journal)[since:]
+    kill_at = next(n for n, (what, _, pid) in enumerate(rows) if what == "kill" and pid == victim)
     starts = Counter(label for what, label, _ in rows if what == "start")
     on_victim = {label for what, label, pid in rows if what == "start" and pid == victim}
-    ended_on_victim = {label for what, label, pid in rows if what == "end" and pid == victim}
-    lost = on_victim - ended_on_victim  # running when it died
+    received = {label for what, label, _ in rows[:kill_at] if what == "got"}
+    ended = {label for what, label, pid in rows[:kill_at] if what == "end" and pid == victim}
+    lost = on_victim - received
+    # Finished on the victim but not yet fetched: the client fetches each result as soon as it
+    # is ready, so at most the one that finished just before the kill (a client that left
+    # results on the workers would lose every task the victim had finished).
+    assert len(ended - received) <= 1, sorted(ended - received)
     extra = sum(n - 1 for n in starts.values())
     for label, n in starts.items():  # a rerun only for a task that was on the dead worker
         assert n == 1 or (n == 2 and label in on_victim), (label, n)
@@ -184,7 +196,7 @@ def test_cluster_survives_a_killed_worker(tmp_path, cluster):
     n_tasks = sum(1 for label in starts if label.startswith("run_task"))
     print(f"\nexperiment: {n_tasks} tasks, {lost} lost with the killed worker, "
           f"{extra} recomputed")
-    assert lost >= 1  # the kill really interrupted a task
+    assert lost >= 1  # the kill really cost a task
     assert extra <= lost
     assert len(cluster.workers()) == 1
     local_env = {k: v for k, v in env.items() if k != JOURNAL_ENV}

@@ -24,7 +24,9 @@ computed again; a lost task is computed once more, on another worker.
 Task journal: when the environment variable ``TALKFACE_TASK_JOURNAL`` names a file in the
 *worker's* environment, every task dispatched to a process pool or cluster appends
 ``start <label> <pid>`` before it runs and ``end <label> <pid>`` after (one ``write`` each, so
-lines from concurrent workers do not mix); the cluster test counts recomputations with it.
+lines from concurrent workers do not mix), and the client of a Dask pool, when the variable is
+set in its own environment, ``got <label> <pid>`` once the result has reached it; the cluster
+test counts recomputations with it.
 
 Public API
 ----------
@@ -176,6 +178,9 @@ class Pool:
             result = fut.result()
             fut.release()  # the cluster may forget it: a finished, fetched task is never rerun
             del fut
+            journal = os.environ.get(JOURNAL_ENV)
+            if journal:  # the result is here: no lost worker can make it run again
+                _journal(journal, f"got {'_'.join(f'{call}:{i}'.split())} {os.getpid()}\n")
             bar.update(1)
             yield i, result
 
