@@ -56,6 +56,9 @@ _ETA_STORE = 4_000_000  # up to this many (32 MB) the shadow bound keeps all of 
 # Per-frame posterior sums: exactly 1 in exact arithmetic; what the backward pass drops shows
 # here (the rounding of a scaled recursion over thousands of frames stays below 1e-12).
 _POSTERIOR_TOL = 1e-9
+# The backward pass drops a state of a frame whose posterior is at most this: what the dropped
+# paths weigh is the sum of those posteriors, at most (states x frames) x 1e-40 of p(O).
+_POSTERIOR_DROP = 1e-40
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -150,8 +153,34 @@ def _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift):
         g = max(g, final_lp[s])
     for t in range(T - 1, -1, -1):
         g_t[t] = g
-        g += np.max(la[t]) + np.max(lv[t])
+        g += _row_max(la, t) + _row_max(lv, t)
     return a_t, g_t
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _row_max(x, t):
+    """``max_k x[t, k]`` of a table of finite values (or ``-inf``): four independent running
+    maxima (one chain of dependent compares was 2.3x slower, ``np.max`` of the row view 4.7x:
+    its view and NaN handling cost more than the ~90 compares)."""
+    K = np.uint64(x.shape[1])
+    ut = np.uint64(t)
+    m0 = m1 = m2 = m3 = -np.inf
+    k = np.uint64(0)
+    while k + np.uint64(4) <= K:
+        v0 = x[ut, k]
+        v1 = x[ut, k + np.uint64(1)]
+        v2 = x[ut, k + np.uint64(2)]
+        v3 = x[ut, k + np.uint64(3)]
+        m0 = v0 if v0 > m0 else m0
+        m1 = v1 if v1 > m1 else m1
+        m2 = v2 if v2 > m2 else m2
+        m3 = v3 if v3 > m3 else m3
+        k += np.uint64(4)
+    while k < K:
+        v0 = x[ut, k]
+        m0 = v0 if v0 > m0 else m0
+        k += np.uint64(1)
+    return max(max(m0, m1), max(m2, m3))
 
 
 @njit(cache=True, nogil=True)
@@ -630,6 +659,18 @@ def scaled_fb(
             bhi = s
     for t in range(T - 1, -1, -1):
         ut = np.uint64(t)
+        # Drop the states whose posterior is at most _POSTERIOR_DROP: every path through
+        # (t, s) then leaves the backward pass, and together they weigh gamma_t(s) of p(O).
+        nlo = S
+        nhi = -1
+        for s in range(blo, bhi + 1):
+            b = beta[s]
+            if alpha[ut, s] * b > _POSTERIOR_DROP:
+                nlo = min(nlo, s)
+                nhi = s
+            elif b != 0.0:
+                beta[s] = 0.0
+        blo, bhi = nlo, nhi
         tot = 0.0
         if store_gamma:
             for s in range(blo, bhi + 1):
