@@ -44,8 +44,9 @@ joint state, plus the emission tables as a matrix product, at the same peak rate
 
 What the bounds leave out, and why the ratios stay well above 1 (docs/performance.md has the
 measured parts): the kernel only visits each frame's *active window* of the forward pass (the
-joint states whose scaled forward mass is above 1e-290; a few phones wide, the script prints
-the share) and the support of beta inside it, so the recursion itself does far fewer flops than
+joint states whose share of the frame's forward mass is above 1e-240; a few phones wide, the
+script prints the share) and the states of beta's support whose posterior is above 1e-40
+inside it, so the recursion itself does far fewer flops than
 the bound counts; but the safe kernel's check (the bound of the forward mass it dropped)
 needs every frame's largest chain-state log-likelihood and, where that coarse bound is not
 enough, a max-plus recursion over every reachable joint state (it may prune nothing), so the
@@ -436,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
           f"(1-thread matmul) = {bound:.3f} s")
     print(f"Viterbi arithmetic bound: {vflops / 1e9:.2f} GFLOP = {vbound:.3f} s")
     print(f"active windows: {100 * frac:.1f}% of (frame, joint state) pairs carry forward mass "
-          f"above 1e-290 (the recursion skips the rest)")
+          f"above 1e-240 (the recursion skips the rest)")
     if args.parts:
         p = {k: v * scale_full for k, v in estep_parts(model, utts).items()}
         py = p["estep"] - p["tables"] - p["kernel"]

@@ -104,7 +104,7 @@ def test_ordinary_utterances_keep_the_scaled_answer_down_to_the_minimum_duration
 
 
 def test_beyond_the_scaled_dynamic_range_the_answer_is_the_log_domain_one():
-    """Spreads of thousands of nats per frame: competing paths more than ~e^667 apart at a
+    """Spreads of thousands of nats per frame: competing paths more than ~e^552 apart at a
     frame are beyond the scaled recursion; its checks send the item to the log domain, and
     the answer equals the log domain's."""
     rng = np.random.default_rng(3)

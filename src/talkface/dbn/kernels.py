@@ -17,8 +17,8 @@ The forward-backward recursion runs in the scaled linear domain (alpha normalise
 if a frame's normaliser falls below ``_TINY`` (all reachable joint states far below the
 per-frame maxima of the chain tables), that frame is recomputed with the log values and an
 exact shift; if no reachable state remains at all the kernel reports failure and the caller
-falls back to :func:`fb_log`, the log-domain implementation.  Mass below ``_FLUSH`` of a frame's
-total is dropped, which loses a path that falls that far behind at one frame and wins later
+falls back to :func:`fb_log`, the log-domain implementation.  Mass up to ``_FORWARD_DROP`` of a
+frame's total is dropped, which loses a path that falls that far behind at one frame and wins later
 (one outlier frame suffices, and so does a set of paths that are each worse than the best but
 together a good part of p(O)): :func:`scaled_fb` records every drop and bounds what the
 dropped mass could have added to p(O) (:func:`dropped_mass_bound`); above 1e-12 of the
@@ -46,6 +46,14 @@ from numba import njit
 _TINY = 1e-200  # below this a frame's normaliser is recomputed from the log values
 _MAX_EXP = 700.0  # exp() argument cap in recomputed frames (exp(709) overflows)
 _FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal arithmetic)
+# A state whose share of its frame's forward mass is at most this leaves the forward pass's
+# window (a drop event the check bounds).  A speed setting, not an accuracy one: any value is
+# exact through the check.  Smaller keeps wider windows (1e-290: 1.4x as wide, the forward
+# 0.071 s instead of 0.054 s on bench/dbn.py); larger leaves more drops for the check's
+# max-plus recursion, since the coarse bound settles a drop only if its share times e^(the
+# alignment slack summed over the remaining frames) is below e^-40 (here up to ~510 nats:
+# 1.7 nats per frame over 300 frames; at 1e-150 the check cost 4x on the benchmark).
+_FORWARD_DROP = 1e-240
 # What the products summed into a frame's ``pre`` can lose to underflow (the terms are
 # normalised, so each lost one is below the smallest normal double; at most 8 diagonals).
 _PRE_FLOOR = 8 * 2.3e-308
@@ -222,7 +230,7 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
     """An upper bound of the forward mass the scaled pass dropped, as a share of its answer.
 
     Every path the scaled forward pass lost was first dropped at one *drop event* ``(t, s)``
-    (a state of frame t whose share of the frame's mass fell to ``_FLUSH`` or below); the
+    (a state of frame t whose share of the frame's mass fell to ``_FORWARD_DROP`` or below); the
     events of frame t are ``ev_s[ev_ptr[t]:ev_ptr[t + 1]]``, with ``ev_lx`` the log of (an upper
     bound of) the share dropped.  With ``A_t = sum_{u <= t} log c_u + shift_u`` the log of the
     frame's total forward mass, the mass dropped at ``(t, s)`` is at most
@@ -240,7 +248,7 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
     pruned: ``eta_t`` is computed over every state from the lowest event state of frames
     ``<= t`` to the highest state reachable at t.  It ignores transition probabilities, so it
     is loose by their product along the remaining frames (about 0.3-1 nat per frame), far
-    below the e^667 by which a dropped share is smaller than its frame.
+    below the e^552 by which a dropped share is smaller than its frame.
     """
     T = la.shape[0]
     S = dia_p.shape[1]
@@ -436,7 +444,7 @@ def scaled_fb(
     width for a stream without moments).
 
     **Forward** (each frame t): only the chain states of the *active window* (the joint states
-    whose scaled forward mass is above ``_FLUSH``: ``lo[t] <= s <= hi[t]``, and their
+    whose scaled forward mass is above ``_FORWARD_DROP``: ``lo[t] <= s <= hi[t]``, and their
     successors) are exponentiated, shifted by their maxima (``shift[t] = max la[t, k] +
     max lv[t, k]`` over the window's chain states k), and ``alpha[t] = p(q_t | O_1..t)`` (rows
     sum to 1, written only inside the window), ``B[t, s]`` the shifted joint emission and
@@ -447,13 +455,14 @@ def scaled_fb(
     (``ev_s``, ``ev_lx``, ``ev_ptr``: its state and the log of its share of the frame's mass).
 
     **Checks** (``check``): the scaled recursion flushes states whose share of the forward mass
-    is below 1e-290, which loses the true path after an outlier frame, or a crowd of paths
+    is at most 1e-240, which loses the true path after an outlier frame, or a crowd of paths
     that each lose to the best one but together weigh.  :func:`dropped_mass_bound` bounds the
     share of p(O) the drop events could have carried (an upper bound, pruning nothing); the
-    answer is accepted only if that share is at most 1e-12.  What the backward pass flushes
-    cannot weigh: a path dropped there has a kept prefix of mass at most 1 (alpha is
-    normalised) times a scaled suffix below 1e-290.  Posteriors of every frame must still sum
-    to one within 1e-9 (a consistency check).
+    answer is accepted only if that share is at most 1e-12.  What the backward pass drops
+    cannot weigh: the paths through a state it drops weigh its posterior, at most
+    ``_POSTERIOR_DROP`` (1e-40) of p(O), and where it flushes a scaled suffix below 1e-290 (no
+    denormals) the paths have a kept prefix of mass at most 1.  Posteriors of every frame must
+    still sum to one within 1e-9 (a consistency check).
 
     **Backward** (``backward``): the scaled backward recursion over the same windows, fused with
     the statistics: ``gamma`` (T, S) if ``store_gamma`` (zeroed by the caller); chain-state
@@ -582,11 +591,11 @@ def scaled_fb(
         nlo = S
         nhi = -1
         for s in range(wlo, whi + 1):
-            # Flush mass below _FLUSH to zero: denormal arithmetic is ~100x slower.  Usually
+            # Drop mass below _FORWARD_DROP (it also keeps denormals out).  Usually
             # such states are decaying out of reach; when one was not (it wins later), the
             # check below catches it and the log domain recomputes the item.
             x = alpha[t, s] * inv
-            if x > _FLUSH:
+            if x > _FORWARD_DROP:
                 alpha[t, s] = x
                 nhi = s
             else:
