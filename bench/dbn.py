@@ -57,11 +57,11 @@ few dozen states long), far from FMA speed.
 
 Output ends with exactly the five lines the team's checks read (numbers measured)::
 
-    E-step speedup vs hmmlearn: 312.4x
-    Viterbi speedup vs hmmlearn: 41.0x
-    E-step seconds for the full job: 0.61
-    E-step ratio to the arithmetic bound: 5.2x
-    Viterbi ratio to the arithmetic bound: 4.1x
+    E-step speedup vs hmmlearn: 637.6x
+    Viterbi speedup vs hmmlearn: 196.2x
+    E-step seconds for the full job: 0.12
+    E-step ratio to the arithmetic bound: 3.8x
+    Viterbi ratio to the arithmetic bound: 4.7x
 """
 
 from __future__ import annotations
