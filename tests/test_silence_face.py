@@ -60,16 +60,15 @@ def test_the_rest_face_and_rest_with_marker_noise_give_near_zero_weights(model, 
 
 
 def test_a_mouth_open_face_is_jaw_open(model, drive):
-    """The rig's own face at jawOpen 0.5, seen through the marker points, is jawOpen 0.5 (held
-    for 10 frames: the causal smoothness starts from the neutral face and catches up within
-    5-6 frames)."""
+    """The rig's own face at jawOpen 0.5, seen through the marker points, is jawOpen 0.5 in
+    every frame, the first included."""
     from talkface.synthesis.blendshapes import solve_weights
 
     _, bface, basis = drive
     jaw = bface.index("jawOpen")
-    d = np.repeat(basis[jaw][None] * 0.5, 10, axis=0)
-    w = solve_weights(basis, d, names=bface.names)[-1]
-    assert abs(w[jaw] - 0.5) < 0.01 and np.delete(w, jaw).max() < 0.01
+    d = np.repeat(basis[jaw][None] * 0.5, 3, axis=0)
+    w = solve_weights(basis, d, names=bface.names)
+    assert np.abs(w[:, jaw] - 0.5).max() < 0.01 and np.delete(w, jaw, axis=1).max() < 0.01
 
 
 def test_leading_silence_of_a_real_voice_moves_nothing_away_from_the_mouth(tmp_path, model,

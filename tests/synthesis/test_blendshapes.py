@@ -132,13 +132,31 @@ def test_each_frame_is_scipys_bounded_least_squares(basis, lam, sigma):
     prev = np.zeros(len(live))
     n_bound = 0
     for t in range(len(d)):
-        ref = _ref_frame(a, d[t].ravel(), prev, 0.1, lam, sigma)
+        # the first frame has no frame before it: no smoothness term
+        ref = _ref_frame(a, d[t].ravel(), prev, 0.1, lam if t else 0.0, sigma)
         np.testing.assert_allclose(w[t, live], ref, atol=1e-8)
         n_bound += int(((ref < 1e-9) | (ref > 1 - 1e-9)).sum())
         prev = w[t, live]
     assert n_bound > 100  # the bounds did matter
     dead = np.setdiff1d(np.arange(52), live)
     assert dead.size and (w[:, dead] == 0).all()
+
+
+def test_a_held_face_is_solved_from_its_first_frame(basis):
+    """A face held still is its own best weights in every frame, the first included: the
+    smoothness term pulls towards the previous frame, and before the first there is none (it
+    had pulled frame 0 towards the neutral face, 0.36 of a held jawOpen 0.5, and the face
+    settled over 5-8 frames). Reference: each frame alone with no smoothness (the fixed point
+    of a held input), which is scipy's bounded least squares (test above)."""
+    rng = np.random.default_rng(5)
+    w_true = rng.uniform(0, 0.6, 52) * (rng.uniform(size=52) < 0.3)
+    d = np.einsum("k,kmd->md", w_true, basis) + rng.normal(0, 0.3, basis.shape[1:])
+    held = np.repeat(d[None], 12, axis=0)
+    alone = solve_weights(basis, held[:1], smoothness=0.0)[0]
+    assert alone.max() > 0.2
+    for lam in (0.25, 3.0):
+        w = solve_weights(basis, held, smoothness=lam)
+        np.testing.assert_allclose(w, np.broadcast_to(alone, w.shape), atol=1e-9)
 
 
 def test_known_weights_are_recovered(basis):

@@ -60,8 +60,8 @@ def test_the_documented_objective_with_mouth_close_at_most_jaw_open(basis, lam):
     prev = np.zeros(len(live))
     active = 0
     for t in range(len(d)):
-        ref = _reference(a, s, d[t].ravel(), prev, 0.1, lam, ci, ji)
+        ref = _reference(a, s, d[t].ravel(), prev, 0.1, lam if t else 0.0, ci, ji)
         np.testing.assert_allclose(w[t, live], ref, atol=1e-7, err_msg=f"frame {t}")
         active += int(abs(ref[ci] - ref[ji]) < 1e-12 and ref[ci] > 1e-6)
         prev = w[t, live]  # the solver is causal: frame t is pulled towards its own t - 1
-    assert active >= 1  # the constraint did bind (lam 0.25: 5 frames, 3.0: 1)
+    assert active >= 1  # the constraint did bind (lam 0.25: 5 frames, 3.0: 2)

@@ -26,7 +26,8 @@ weights are
 
 (A = the basis as a (3M, K) matrix, mm per unit weight; ``s_k`` = the norm of column k, so the
 smoothness term penalises how far each shape moves the markers between frames, in mm^2,
-uniformly over the shapes; ``w_0`` = 0, the neutral face). The set ``C``: ``0 <= w <= 1``;
+uniformly over the shapes; the first frame has no smoothness term, as no frame comes before
+it). The set ``C``: ``0 <= w <= 1``;
 ``mouthClose <= jawOpen``; at most one of each pair in ``EXCLUSIVE_PAIRS`` (mouthLeft /
 mouthRight, jawLeft / jawRight) non-zero. The lasso term ``sigma`` (mm^2 per unit weight)
 and the exclusive pairs keep the solver from explaining motion the rig cannot make (the
@@ -58,7 +59,9 @@ and runs at 10,000-30,000 frames/s on one core; an all-frames ADMM with the band
 system solved by a DCT took 100-700 iterations (1,000-2,600 frames/s here). The price is a
 causal smoothness: the previous frame pulls with weight ``lambda / (1 + lambda)`` of a shape's
 own term at most, 0.2 at the default ``lambda`` = 0.25, i.e. a lag of at most a quarter frame
-(2 ms at 120 Hz); it damps the jitter of nearly redundant shape combinations.
+(2 ms at 120 Hz) for a shape the markers pin down; it damps the jitter of nearly redundant
+shape combinations, and along those the lag is longer. So the first frame gets no smoothness
+term: pulled towards the neutral face, it took about 8 frames to settle (docs/face.md).
 
 Public API
 ----------
@@ -198,8 +201,9 @@ def _box_qp_frames(hess, lin, pull, upper, exclusive, max_iter):
     """Frame by frame: w_t = argmin 1/2 w'Hw - (lin_t + pull w_{t-1})'w, 0 <= w <= upper.
 
     ``hess`` (K, K) SPD, ``lin`` (T, K), ``pull`` (K, K) the smoothness term's matrix (which
-    ``hess`` already contains), ``upper`` (K,), ``exclusive`` (P, 2) pairs of shapes of
-    which at most one may be non-zero in a frame. A primal active-set method (Nocedal &
+    ``hess`` already contains; the first frame has no previous one and is solved with
+    ``hess - pull``, no smoothness term), ``upper`` (K,), ``exclusive`` (P, 2) pairs of
+    shapes of which at most one may be non-zero in a frame. A primal active-set method (Nocedal &
     Wright, Algorithm 16.3, with bounds as the constraints), warm started from the previous
     frame's solution and active set; when both shapes of an exclusive pair come out non-zero,
     the smaller is pinned at 0 for that frame and the active-set steps continue. Returns the
@@ -213,7 +217,9 @@ def _box_qp_frames(hess, lin, pull, upper, exclusive, max_iter):
     g = np.empty(k)
     ub = np.empty(k)
     pinned = np.zeros(k, np.bool_)
+    first = hess - pull
     for t in range(n_t):
+        h = first if t == 0 else hess
         for i in range(k):
             g[i] = lin[t, i]
             for j in range(k):
@@ -236,10 +242,10 @@ def _box_qp_frames(hess, lin, pull, upper, exclusive, max_iter):
                     r = g[ia]
                     for j in range(k):
                         if state[j] != 0:
-                            r -= hess[ia, j] * x[j]
+                            r -= h[ia, j] * x[j]
                     rhs[a] = r
                     for b in range(nf):
-                        sub[a, b] = hess[ia, free[b]]
+                        sub[a, b] = h[ia, free[b]]
                 sol = np.linalg.solve(sub, rhs)
                 for a in range(nf):
                     y[free[a]] = sol[a]
@@ -269,7 +275,7 @@ def _box_qp_frames(hess, lin, pull, upper, exclusive, max_iter):
                 if state[i] != 0 and not pinned[i]:
                     grad = -g[i]
                     for j in range(k):
-                        grad += hess[i, j] * x[j]
+                        grad += h[i, j] * x[j]
                     wrong = -grad if state[i] < 0 else grad
                     if wrong > worst:
                         worst, release = wrong, i
