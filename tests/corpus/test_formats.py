@@ -146,10 +146,12 @@ def test_c3d_variants_the_direct_reader_does_not_take_go_through_ezc3d(tmp_path,
     assert next(r for r in params if r[:2] == ("POINT", "SCALE"))[3] == ()
     page = (raw[0] - 1) * 512
     variants = {
-        "integer": raw[:scale_at] + struct.pack("<f", 0.01) + raw[scale_at + 4:],
-        # DEC, its header scale -1.0 as a DEC float (the 16-bit halves of 4 x -1.0 swapped)
+        "integer": (raw[:12] + struct.pack("<f", 0.01) + raw[16:scale_at]
+                    + struct.pack("<f", 0.01) + raw[scale_at + 4:]),  # header and POINT:SCALE
+        # DEC, its header scale and POINT:SCALE -1.0 as DEC floats (the 16-bit halves of 4 x -1.0
+        # swapped)
         "dec": (raw[:12] + bytes.fromhex("80c00000") + raw[16:page + 3] + bytes([85])
-                + raw[page + 4:]),
+                + raw[page + 4:scale_at] + bytes.fromhex("80c00000") + raw[scale_at + 4:]),
         "mips": raw[:page + 3] + bytes([86]) + raw[page + 4:],
         "frames": raw[:8] + struct.pack("<H", 5) + raw[10:],  # header: last frame 5, not 6
     }

@@ -110,9 +110,11 @@ def c3d_layout(path: str | Path) -> C3DLayout:
 
     Reads the 512-byte header and the parameter section: the parameter blocks must lie in the
     file, every parameter record inside its section (a malformed one is refused here, before
-    the C3D library walks it), and a header declaring more than 4 GB is refused before
-    anything is allocated. ``frames x (points x 4 + analog) x word`` data bytes should follow
-    the data start block; a shorter file is truncated (a full disk, an interrupted copy).
+    the C3D library walks it), POINT:SCALE must be a finite non-zero number of the header's
+    sign, and a header declaring more than 4 GB is refused before anything is allocated.
+    ``frames x (points x 4 + analog samples) x word`` data bytes should follow the data start
+    block, counted as ezc3d reads them (the parameters overrule the header); a shorter file is
+    truncated (a full disk, an interrupted copy).
     """
     return _c3d_scan(Path(path)).layout
 
@@ -127,7 +129,10 @@ class _C3DScan:
     header_scale: float     # the header's point scale (< 0: float data)
     records: list           # [(group, name, type, dims, data bytes, exact)], file order
     data_start: int         # byte offset of the first frame
-    frame_bytes: int        # bytes per frame (points and analog samples)
+    frame_bytes: int        # bytes per frame (points and analog samples), as ezc3d reads it
+    n_points: int           # points per frame (POINT:USED, else the header's)
+    n_analog: int           # analog samples per frame (ANALOG:USED x the rate ratio, else
+                            # the header's)
 
 
 def _c3d_scan(path: Path) -> _C3DScan:
@@ -166,17 +171,41 @@ def _c3d_scan(path: Path) -> _C3DScan:
     records = _c3d_parameter_records(section, order, path)
     params = {(g, n): (t, d, b) for g, n, t, d, b, _ in records}
     words = struct.unpack(order + "256H", head)
-    n_points, n_analog, first, last = words[1], words[2], words[3], words[4]
+    dec = phead[3] == 85
+    first, last = words[3], words[4]
     data_block = words[8]
-    scale = _c3d_float(head[12:16], order, dec=phead[3] == 85)
-    word = 4 if scale < 0 else 2
+    header_scale = _c3d_float(head[12:16], order, dec=dec)
     n_frames = last - first + 1 if last >= first else 0
-    frames_param = params.get(("POINT", "FRAMES"))
-    if frames_param is not None and frames_param[0] == 2 and len(frames_param[2]) >= 2:
-        n_frames = struct.unpack(order + "H", frames_param[2][:2])[0]  # unsigned: > 32767 ok
-    elif frames_param is not None and frames_param[0] == 4 and len(frames_param[2]) >= 4:
-        value = _c3d_float(frames_param[2][:4], order, dec=phead[3] == 85)
-        n_frames = int(value) if np.isfinite(value) and 0 <= value < 1e9 else n_frames
+    # The frame layout as ezc3d reads it (its updateHeader): the parameters overrule the
+    # header: POINT:USED points (else the header's), POINT:SCALE's sign (else the header's),
+    # ANALOG:USED x int(ANALOG:RATE / POINT:RATE) analog samples (none without them),
+    # POINT:FRAMES frames unless it is 0. A scale that is no number, or one whose sign the
+    # header contradicts, leaves the samples' format unknown: refused.
+    def value(group: str, name: str) -> float | None:
+        return _c3d_first_value(params.get((group, name)), order, dec)
+
+    n_points = _c3d_count(value("POINT", "USED"), words[1])
+    scale = value("POINT", "SCALE")
+    if scale is None:
+        scale = header_scale
+    elif not (np.isfinite(scale) and scale != 0.0):
+        raise DataError(path, f"C3D POINT:SCALE is {scale:g}; it must be a finite non-zero "
+                              "number (negative: float data)")
+    elif np.isfinite(header_scale) and header_scale != 0.0 and (header_scale < 0) != (scale < 0):
+        raise DataError(path, f"C3D header and POINT:SCALE disagree on the point format: "
+                              f"{header_scale:g} ({'float' if header_scale < 0 else 'integer'}) "
+                              f"in the header, {scale:g} ({'float' if scale < 0 else 'integer'})"
+                              " in the parameters")
+    word = 4 if scale < 0 else 2
+    point_rate, analog_rate = value("POINT", "RATE"), value("ANALOG", "RATE")
+    per_frame = 1  # ezc3d's rule, also for a file without an ANALOG group (no samples)
+    if point_rate is not None and np.isfinite(point_rate) and abs(point_rate) >= 1:
+        ratio = (analog_rate or 0.0) / point_rate
+        per_frame = int(ratio) if np.isfinite(ratio) and 0 <= ratio < 65536 else 0
+    n_analog = _c3d_count(value("ANALOG", "USED"), 0) * per_frame
+    frames_value = value("POINT", "FRAMES")
+    if frames_value is not None and np.isfinite(frames_value) and 0 < frames_value < 1e9:
+        n_frames = int(frames_value)
     frame_bytes = (4 * n_points + n_analog) * word
     data_start = (max(data_block, 1) - 1) * C3D_BLOCK
     declared = max(param_end, data_start + n_frames * frame_bytes if n_frames else 0)
@@ -186,7 +215,30 @@ def _c3d_scan(path: Path) -> _C3DScan:
     if n_frames and data_block >= 2 and size < declared:
         complete = max(0, (size - data_start) // frame_bytes) if frame_bytes else 0
     layout = C3DLayout(size, declared, n_frames, int(complete), order)
-    return _C3DScan(layout, phead[3], words, scale, records, data_start, frame_bytes)
+    return _C3DScan(layout, phead[3], words, header_scale, records, data_start, frame_bytes,
+                    n_points, n_analog)
+
+
+def _c3d_first_value(param: tuple | None, order: str, dec: bool) -> float | None:
+    """The first value of a BYTE (1), INT (2, unsigned as ezc3d's counts) or FLOAT (4)
+    parameter; None if absent, empty or of another type."""
+    if param is None:
+        return None
+    ptype, _, data = param
+    if ptype == 4 and len(data) >= 4:
+        return _c3d_float(data[:4], order, dec)
+    if ptype == 2 and len(data) >= 2:
+        return float(struct.unpack(order + "H", data[:2])[0])
+    if ptype == 1 and len(data) >= 1:
+        return float(data[0])
+    return None
+
+
+def _c3d_count(value: float | None, default: int) -> int:
+    """A count parameter's value as ezc3d takes it (``default`` where absent or not a count)."""
+    if value is None or not (np.isfinite(value) and 0 <= value < 65536):
+        return default
+    return int(value)
 
 
 _C3D_TYPE_BYTES = {-1: 1, 1: 1, 2: 2, 4: 4}
@@ -316,6 +368,9 @@ def read_c3d(path: str | Path) -> MarkerData:
     rate = float(rate[0]) if len(rate) else 0.0
     if not rate > 0:
         raise DataError(path, "C3D POINT:RATE is missing or not positive")
+    if not np.isfinite(rate):
+        raise DataError(path, f"C3D POINT:RATE is {rate:g}; it must be a finite number of "
+                              "frames per second")
     xyz = pts[:, :, :3]
     if missing is not None:
         if missing.shape[1] == xyz.shape[1]:
@@ -377,16 +432,18 @@ def _c3d_points_direct(path: Path, scan: _C3DScan) -> _RawPoints | None:
     A frame is ``points x (x, y, z, residual word) x float32`` followed by the analog samples;
     a sample is missing where its residual word, read as a float32, is negative (not -0.0,
     not NaN), as ezc3d 1.7 reads it. Taken only where the header and the
-    POINT parameters agree on every number ezc3d uses (points, frames, data start, scale)
-    and the texts are printable ASCII, so that both readers see the same file.
+    parameters agree on every number ezc3d uses (points, analog samples per frame, frames,
+    data start, scale) and the texts are printable ASCII, so that both readers see the same
+    file.
     """
     w = scan.header_words
     lay = scan.layout
-    n_points, n_analog, per_frame = w[1], w[2], w[9]
+    n_points = w[1]
     if (scan.processor != 84 or not (scan.header_scale < 0 and np.isfinite(scan.header_scale))
             or not 0 < n_points < 32768 or lay.complete == 0 or w[8] < 2
             or not 0 < w[3] <= w[4] < 32768  # counts ezc3d reads as signed words
-            or (n_analog and (not per_frame or n_analog % per_frame))):
+            or n_points != scan.n_points or w[2] != scan.n_analog  # the layout ezc3d reads
+            or (w[2] and (not w[9] or w[2] % w[9]))):
         return None
     point: dict[str, tuple] = {}
     for group, name, ptype, dims, data, exact in scan.records:
