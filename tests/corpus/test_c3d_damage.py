@@ -79,6 +79,11 @@ def _with_analog(path: Path, n_frames=15, ratio=10, n_channels=4) -> Path:
     c["data"]["points"] = pts
     c["data"]["analogs"] = rng.normal(size=(1, n_channels, n_frames * ratio))
     c.write(str(path))
+    # without the padding after the last frame: a reader that takes frames for longer than
+    # they are finds the file cut short
+    raw = path.read_bytes()
+    data_start = (struct.unpack("<H", raw[16:18])[0] - 1) * 512
+    path.write_bytes(raw[:data_start + n_frames * (4 * 3 + n_channels * ratio) * 4])
     return path
 
 
@@ -128,12 +133,13 @@ def test_header_and_point_scale_that_disagree_on_the_format_are_refused(small, t
 
 @pytest.mark.parametrize("damage", ["header analog samples +ratio", "header analog samples 0",
                                     "header analog samples +1", "header points +1",
-                                    "header points -1"])
+                                    "header points -1", "header samples per frame x2"])
 def test_frames_are_laid_out_by_the_parameters_as_ezc3d_reads_them(tmp_path, damage):
-    """The header's point and analog counts disagree with POINT:USED and ANALOG:USED x
-    ANALOG:RATE / POINT:RATE. ezc3d reads the frames the parameters describe; so must
-    read_c3d (the direct reader declines such a file, and talkface's truncation check must
-    not take frames of the parameters' size for shorter or longer ones)."""
+    """The header's point and analog counts (or samples per frame) disagree with POINT:USED
+    and ANALOG:USED x ANALOG:RATE / POINT:RATE. ezc3d reads the frames the parameters
+    describe; so must read_c3d (the direct reader declines such a file, and talkface's
+    truncation check must not take frames for longer than the parameters make them: the file
+    ends right after its last frame)."""
     f = _with_analog(tmp_path / "a.c3d")
     raw = f.read_bytes()
     words = list(struct.unpack("<256H", raw[:512]))
@@ -143,11 +149,12 @@ def test_frames_are_laid_out_by_the_parameters_as_ezc3d_reads_them(tmp_path, dam
     assert ref.n_frames == 15
     field, change = {"header analog samples +ratio": (2, 10), "header analog samples 0": (2, -40),
                      "header analog samples +1": (2, 1), "header points +1": (1, 1),
-                     "header points -1": (1, -1)}[damage]
+                     "header points -1": (1, -1), "header samples per frame x2": (9, 10)}[damage]
     words[field] += change
     g = tmp_path / "d.c3d"
     g.write_bytes(struct.pack("<256H", *words) + raw[512:])
-    assert not _took_direct(g)
+    if field != 9:  # (the direct reader does not use the header's samples per frame)
+        assert not _took_direct(g)
     m = _assert_read_as_ezc3d(g)
     assert m.n_frames == 15 and np.array_equal(m.points, ref.points, equal_nan=True)
 
