@@ -1,4 +1,5 @@
-"""Small corpora for tests, made by copying utterances of the built-in corpus."""
+"""Small corpora for tests, made by copying utterances of the built-in corpus; the shipped
+model."""
 
 from __future__ import annotations
 
@@ -10,6 +11,19 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 BUILTIN = Path(os.environ.get("TALKFACE_TEST_CORPUS", REPO / "data" / "vtl-de"))
+
+
+SHIPPED_MODEL = REPO / "data" / "models" / "chmm-3x3-a1"
+
+
+def shipped_model_or_skip():
+    """The shipped model, loaded afresh (each test module gets its own, as they may change it);
+    skips where it is absent."""
+    from talkface.model import TalkingFaceModel
+
+    if not (SHIPPED_MODEL / "model.json").is_file():
+        pytest.skip("the shipped model data/models/chmm-3x3-a1 is not present")
+    return TalkingFaceModel.load(SHIPPED_MODEL)
 
 
 def builtin_or_skip() -> Path:

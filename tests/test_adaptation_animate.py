@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import soundfile as sf
-from corpus_helpers import REPO
+from corpus_helpers import REPO, shipped_model_or_skip
 
 from talkface.features.perturb import probe_signals
 
@@ -17,11 +17,7 @@ SR = 16000
 
 @pytest.fixture(scope="module")
 def model():
-    from talkface.model import TalkingFaceModel
-
-    if not (MODEL / "model.json").is_file():
-        pytest.skip("the shipped model data/models/chmm-3x3-a1 is not present")
-    return TalkingFaceModel.load(MODEL)
+    return shipped_model_or_skip()
 
 
 def _inputs(rng):

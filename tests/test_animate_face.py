@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 import pytest
-from corpus_helpers import REPO, builtin_or_skip
+from corpus_helpers import REPO, builtin_or_skip, shipped_model_or_skip
 
 from talkface.errors import ParameterError
 
@@ -17,11 +17,7 @@ MODEL = REPO / "data" / "models" / "chmm-3x3-a1"
 
 @pytest.fixture(scope="module")
 def model():
-    from talkface.model import TalkingFaceModel
-
-    if not (MODEL / "model.json").is_file():
-        pytest.skip("the shipped model data/models/chmm-3x3-a1 is not present")
-    return TalkingFaceModel.load(MODEL)
+    return shipped_model_or_skip()
 
 
 @pytest.fixture(scope="module")

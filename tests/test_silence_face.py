@@ -15,7 +15,7 @@ import json
 
 import numpy as np
 import pytest
-from corpus_helpers import REPO, builtin_or_skip
+from corpus_helpers import REPO, builtin_or_skip, shipped_model_or_skip
 
 MODEL = REPO / "data" / "models" / "chmm-3x3-a1"
 ARCTIC = REPO / "tests" / "fixtures" / "arctic" / "arctic_a0009.wav"
@@ -25,11 +25,7 @@ AWAY_FROM_THE_MOUTH = ("eye", "brow", "noseSneer")
 
 @pytest.fixture(scope="module")
 def model():
-    from talkface.model import TalkingFaceModel
-
-    if not (MODEL / "model.json").is_file():
-        pytest.skip("the shipped model data/models/chmm-3x3-a1 is not present")
-    return TalkingFaceModel.load(MODEL)
+    return shipped_model_or_skip()
 
 
 @pytest.fixture(scope="module")

@@ -14,11 +14,10 @@ import subprocess
 import numpy as np
 import pytest
 import soundfile as sf
-from corpus_helpers import REPO
+from corpus_helpers import shipped_model_or_skip
 
 from talkface.features.perturb import probe_signals
 
-MODEL = REPO / "data" / "models" / "chmm-3x3-a1"
 SR = 16000
 RUNS = ({"method": "dbn", "trajectory": "spline"},
         {"method": "dbn", "trajectory": "spline", "smooth_hz": 12.0},
@@ -28,11 +27,7 @@ RUNS = ({"method": "dbn", "trajectory": "spline"},
 
 @pytest.fixture(scope="module")
 def model():
-    from talkface.model import TalkingFaceModel
-
-    if not (MODEL / "model.json").is_file():
-        pytest.skip("the shipped model data/models/chmm-3x3-a1 is not present")
-    return TalkingFaceModel.load(MODEL)
+    return shipped_model_or_skip()
 
 
 def _check_all_runs(model, path):
