@@ -159,6 +159,16 @@ def test_frames_are_laid_out_by_the_parameters_as_ezc3d_reads_them(tmp_path, dam
     assert m.n_frames == 15 and np.array_equal(m.points, ref.points, equal_nan=True)
 
 
+@pytest.mark.parametrize("name", ["Optotrak", "Qualisys", "Vicon"])
+def test_real_files_read_as_ezc3d_alone_reads_them(realdata_dir, name):
+    """The real files through read_c3d (the direct reader) and through ezc3d alone, outside
+    talkface's checks: the same markers bit for bit (Optotrak: the 29 whole frames)."""
+    f = realdata_dir / "c3d" / f"{name}.c3d"
+    assert _took_direct(f)
+    m = _assert_read_as_ezc3d(f)
+    assert m.n_frames == {"Optotrak": 29, "Qualisys": 340, "Vicon": 580}[name]
+
+
 def test_real_files_with_a_header_analog_count_off_read_as_ezc3d(realdata_dir, tmp_path):
     """Qualisys (69 channels x 10) and Vicon (38 x 20), their header's analog count changed by
     a whole number of samples per frame and to 0: the direct reader took both and sliced
@@ -222,10 +232,12 @@ def test_the_cli_prints_one_line_for_a_damaged_c3d(tmp_path, small):
     import json
     import subprocess
 
-    model = REPO / "data" / "models" / "chmm-3x3-a1"
-    corpus = REPO / "data" / "vtl-de"
-    if not (model / "model.json").is_file() or not corpus.is_dir():
-        pytest.skip("the shipped model or the built-in corpus is not present")
+    from corpus_helpers import SHIPPED_MODEL as model
+    from corpus_helpers import builtin_or_skip
+
+    corpus = builtin_or_skip()
+    if not (model / "model.json").is_file():
+        pytest.skip("the shipped model data/models/chmm-3x3-a1 is not present")
     uid = json.loads((model / "model.json").read_text())["meta"]["held_out"][0]
     b = _bench()
     s = b.Seed("s", small.read_bytes())
