@@ -219,21 +219,17 @@ def _wav_seeds() -> list[tuple[str, bytes]]:
 
 
 def _c3d_seeds(tmp: Path) -> list[tuple[str, bytes]]:
-    from talkface.corpus.formats import write_c3d
+    """The talkface-written files, neutral.c3d and the real Optotrak file of
+    ``bench/c3d_damage.py``'s seeds (one place makes them)."""
+    import importlib.util
 
-    rng = np.random.default_rng(3)
-    seeds = []
-    for T, M in ((12, 4), (40, 20)):
-        pts = rng.normal(0, 50, (T, M, 3))
-        pts[3, 1] = np.nan
-        p = write_c3d(tmp / f"seed{T}.c3d", pts, [f"M{i}" for i in range(M)], 120.0)
-        seeds.append((".c3d", p.read_bytes()))
-    for p in (REPO / "data" / "vtl-de" / "neutral.c3d",
-              REPO.parent / "shared" / "realdata" / "c3d" / "Optotrak.c3d",
-              Path("/work/shared/realdata/c3d/Optotrak.c3d")):
-        if p.is_file():
-            seeds.append((".c3d", p.read_bytes()))
-    return seeds
+    spec = importlib.util.spec_from_file_location("c3d_damage",
+                                                  Path(__file__).with_name("c3d_damage.py"))
+    assert spec is not None and spec.loader is not None
+    damage = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(damage)
+    return [(".c3d", s.raw) for s in damage.seeds(tmp)
+            if not s.name.startswith(("Qualisys", "Vicon"))]
 
 
 def _textgrid_seeds(tmp: Path) -> list[tuple[str, bytes]]:
