@@ -267,3 +267,35 @@ def test_decode_buffers_are_released_after_a_long_item(monkeypatch):
     ref_path, ref_lp = dense_viterbi(sa, *_scipy_tables(model, sa.sentence, long[0], long[2]))
     np.testing.assert_array_equal(bounded["long"].joint_state, ref_path)
     np.testing.assert_allclose(bounded["long"].log_prob, ref_lp, rtol=1e-12)
+
+
+def test_sentence_caches_are_bounded_by_bytes(monkeypatch):
+    """A model set's sentence caches hold at most _SENTENCE_CACHE_BYTES of arrays each, however
+    many distinct long items it decodes (their byte counts checked against a recount of what
+    the entries hold), and decoding with them bounded gives the same bits as unbounded."""
+    from talkface.dbn import models
+
+    model, rng = _model("chmm", (3, 3), 2, seed=12)
+    items = [_long_utterance(model, rng, 30, 6) for _ in range(12)]
+    unbounded = [model.decode(*u) for u in items]
+    caches = (model._cache, model._arcs_cache, model._gauss_cache)
+    full = [c.nbytes for c in caches]
+    assert all(len(c) == len(items) for c in caches)
+    bound = 3 * max(full) // len(items)  # about three entries of the largest cache
+    monkeypatch.setattr(models, "_SENTENCE_CACHE_BYTES", bound)
+    fresh, _ = _model("chmm", (3, 3), 2, seed=12)
+    caches = (fresh._cache, fresh._arcs_cache, fresh._gauss_cache)
+    def held(entry) -> int:  # the arrays an entry holds and owns, now
+        fields = entry if isinstance(entry, tuple) else vars(entry).values()
+        return sum(v.nbytes for v in fields if isinstance(v, np.ndarray) and v.base is None)
+
+    for u, ref in zip(items, unbounded, strict=True):
+        res = fresh.decode(*u)
+        for c in caches:
+            newest, counted = c.last
+            others = sum(held(e) for k, e in c.items() if k != newest)
+            assert c.nbytes == others + counted <= bound
+            assert held(c[newest]) <= 3 * counted  # what it computed since it was stored
+        np.testing.assert_array_equal(res.joint_state, ref.joint_state)
+        assert res.log_prob == ref.log_prob
+    assert len(fresh._cache) < len(items)  # it really was emptied on the way

@@ -580,6 +580,54 @@ class PosteriorResult:
 #: Sentence models (and their numeric arrays) kept per model set: a corpus's worth (the
 #: paper's 320 sentences; 256 made every decode of a 320-sentence loop rebuild its sentence).
 _SENTENCE_CACHE = 1024
+#: ... and at most this many bytes of arrays in each of the three caches: the built-in
+#: corpus's 320 sentences take 3.5 MB (structures), 2.7 MB (arc arrays) and 9.4 MB (Gaussian
+#: columns), but one 111 s item 0.42 and 0.35 MB in the first two (before its lazily computed
+#: arrays), so 1024 distinct long items held about a gigabyte.
+_SENTENCE_CACHE_BYTES = 64 << 20
+
+
+class _SentenceCache(dict):
+    """Per-sentence values of a model set, emptied before an entry would make it hold more than
+    ``_SENTENCE_CACHE`` entries or ``_SENTENCE_CACHE_BYTES`` bytes of the arrays its entries
+    own (:func:`_owned_bytes`; ``nbytes``).
+
+    An entry may compute arrays on first use after it was stored (a :class:`SentenceArrays`'
+    logarithms, about as large again): the newest entry's bytes are counted again when the next
+    one arrives, by when the decode that stored it has used it, so ``nbytes`` is exact but for
+    what the newest entry has computed since (``last``: its key and counted bytes)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.nbytes = 0
+        self.last: tuple[Any, int] | None = None
+
+    def put(self, key: Any, value: Any) -> Any:
+        if self.last is not None:
+            prev, counted = self.last
+            self.nbytes += _owned_bytes(self[prev]) - counted
+        n = _owned_bytes(value)
+        if len(self) >= _SENTENCE_CACHE or self.nbytes + n > _SENTENCE_CACHE_BYTES:
+            self.clear()
+        self[key] = value
+        self.nbytes += n
+        self.last = (key, n)
+        return value
+
+    def clear(self) -> None:
+        super().clear()
+        self.nbytes = 0
+        self.last = None
+
+
+def _owned_bytes(value: Any) -> int:
+    """Bytes of the numpy arrays that ``value`` (an array, a tuple of them, or an object with
+    array fields) holds and owns: views (``flat`` of an arc table) and the arrays of the objects
+    its fields refer to (a :class:`SentenceArrays`' sentence) are not counted."""
+    if isinstance(value, np.ndarray):
+        return value.nbytes if value.base is None else 0
+    items = value if isinstance(value, tuple) else vars(value).values()
+    return sum(v.nbytes for v in items if isinstance(v, np.ndarray) and v.base is None)
 
 
 #: Bytes of decode buffers a thread keeps between decodes.  A decode needs about ``T x S``
@@ -703,11 +751,11 @@ class PhoneDBNSet:
     def __post_init__(self) -> None:
         self.phones = tuple(self.phones)
         self._index = {p: i for i, p in enumerate(self.phones)}
-        self._cache: dict[tuple[int, ...], SentenceModel] = {}
-        self._arcs_cache: dict[tuple[tuple[int, ...], bool], decoding.SentenceArrays] = {}
+        self._cache = _SentenceCache()  # phone key -> SentenceModel
+        self._arcs_cache = _SentenceCache()  # (phone key, free_end) -> SentenceArrays
         self._arcs_stamp: tuple | None = None
         self._gauss_stamp: tuple | None = None
-        self._gauss_cache: dict[tuple[int, ...], tuple[np.ndarray, ...]] = {}
+        self._gauss_cache = _SentenceCache()  # phone key -> the sentence's Gaussian columns
         self._gauss_full: tuple[np.ndarray, ...] = ()
 
     # -- structure ---------------------------------------------------------------------------
@@ -760,9 +808,8 @@ class PhoneDBNSet:
     def _sentence(self, key: tuple[int, ...]) -> SentenceModel:
         sen = self._cache.get(key)
         if sen is None:
-            if len(self._cache) > _SENTENCE_CACHE:
-                self._cache.clear()
-            sen = self._cache[key] = build_sentence(self.topology, np.array(key, dtype=np.int64))
+            sen = self._cache.put(key, build_sentence(self.topology,
+                                                      np.array(key, dtype=np.int64)))
         return sen
 
     def sentence_arrays(
@@ -782,10 +829,8 @@ class PhoneDBNSet:
             self._arcs_stamp = stamp
         sa = self._arcs_cache.get((key, free_end))
         if sa is None:
-            if len(self._arcs_cache) > _SENTENCE_CACHE:
-                self._arcs_cache.clear()
-            sa = decoding.sentence_arrays(self._sentence(key), self.arc_p, free_end=free_end)
-            self._arcs_cache[(key, free_end)] = sa
+            sa = self._arcs_cache.put((key, free_end), decoding.sentence_arrays(
+                self._sentence(key), self.arc_p, free_end=free_end))
         return sa
 
     def _sentence_gaussians(
@@ -804,12 +849,10 @@ class PhoneDBNSet:
         key = tuple(sen.phone_ids.tolist()) if key is None else key
         tables = self._gauss_cache.get(key)
         if tables is None:
-            if len(self._gauss_cache) > _SENTENCE_CACHE:
-                self._gauss_cache.clear()
             Wa, ca, Wv, cv = self._gauss_full
             a, v = sen.audio_states, sen.visual_states
-            tables = self._gauss_cache[key] = (np.ascontiguousarray(Wa[:, a]), ca[a],
-                                               np.ascontiguousarray(Wv[:, v]), cv[v])
+            tables = self._gauss_cache.put(key, (np.ascontiguousarray(Wa[:, a]), ca[a],
+                                                 np.ascontiguousarray(Wv[:, v]), cv[v]))
         return tables
 
     def emission_tables(
