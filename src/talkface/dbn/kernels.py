@@ -48,8 +48,8 @@ _MAX_EXP = 700.0  # exp() argument cap in recomputed frames (exp(709) overflows)
 _FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal arithmetic)
 # A state whose share of its frame's forward mass is at most this leaves the forward pass's
 # window (a drop event the check bounds).  A speed setting, not an accuracy one: any value is
-# exact through the check.  Smaller keeps wider windows (1e-290: 1.4x as wide, the forward
-# 0.071 s instead of 0.054 s on bench/dbn.py); larger leaves more drops for the check's
+# exact through the check.  Smaller keeps wider windows (1e-290: 1.2x as wide, the forward
+# 0.057 s instead of 0.047 s in bench/dbn.py --parts); larger leaves more drops for the check's
 # max-plus recursion, since the coarse bound settles a drop only if its share times e^(the
 # alignment slack summed over the remaining frames) is below e^-40 (here up to ~510 nats:
 # 1.7 nats per frame over 300 frames; at 1e-150 the check cost 4x on the benchmark).
