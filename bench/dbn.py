@@ -23,6 +23,10 @@ of 3 runs for talkface, of 2 for hmmlearn):
 * **Viterbi**: full audio + visual Viterbi, talkface's banded kernel against
   ``GaussianHMM.decode(algorithm="viterbi")``, same subset / scaling.
 
+``--real`` also times the check on the built-in corpus's 320 sentences under the shipped model
+(real voices' statistics, where the check's coarse bound is looser than on the sampled features
+here and its max-plus recursion runs on nearly every item: the check costs more there).
+
 Correctness: on the hmmlearn subset, talkface's log-likelihood (same model: free end, the last
 state absorbing, as hmmlearn has no exit state) must agree with ``GaussianHMM.score`` to 1e-9
 relative, and so must the Viterbi log probabilities; the script fails otherwise.
@@ -174,7 +178,38 @@ def check_cost(model: PhoneDBNSet, utts) -> tuple[float, float, int]:
     for a, v, ph, _ in utts:
         sa = model.sentence_arrays(ph)
         prepared.append((sa, *model.emission_tables(sa.sentence, a, v)))
-    n_flat = model.arc_p.size
+    return _checked_and_unchecked(prepared, model.arc_p.size)
+
+
+def real_check_cost() -> tuple[float, float, int, int] | None:
+    """:func:`check_cost` on the built-in corpus's 320 sentences under the shipped model
+    (``None`` where either is absent): real voices' statistics, where the check's coarse bound
+    is looser (4.9 nats per frame of slack against 1.2 on this script's sampled features), so
+    its max-plus recursion runs on nearly every item.  Returns (safe s, unchecked s, items,
+    items recomputed in the log domain)."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    corpus, model_dir = root / "data" / "vtl-de", root / "data" / "models" / "chmm-3x3-a1"
+    if not ((corpus / "corpus.toml").is_file() and (model_dir / "model.json").is_file()):
+        return None
+    from talkface.corpus import load_corpus
+    from talkface.features.pipeline import corpus_features
+    from talkface.model import TalkingFaceModel, visual_stream
+
+    tf = TalkingFaceModel.load(model_dir)
+    feats, _, _ = corpus_features(load_corpus(corpus))
+    dbn, fe = tf.dbn, tf.front_end
+    prepared = []
+    for f in feats.values():
+        vis = visual_stream(tf.transform.transform(fe.lsp(f.lsp), f.vdisp), tf.visual_deltas)
+        sa = dbn.sentence_arrays([p for p, _, _ in f.segments])
+        prepared.append((sa, *dbn.emission_tables(sa.sentence, fe.lpcc(f.lpcc), vis)))
+    safe, unchecked, fell_back = _checked_and_unchecked(prepared, dbn.arc_p.size)
+    return safe, unchecked, len(prepared), fell_back
+
+
+def _checked_and_unchecked(prepared, n_flat: int) -> tuple[float, float, int]:
     ws = decoding.Workspace()
     times = {}
     fell_back = 0
@@ -389,6 +424,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=2006)
     ap.add_argument("--parts", action="store_true",
                     help="also time the E-step's parts (docs/performance.md)")
+    ap.add_argument("--real", action="store_true",
+                    help="also time the check on the built-in corpus under the shipped model")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     fraction = 1 / 8 if args.quick else 1.0
@@ -412,6 +449,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"forward-backward alone: safe {t_safe * scale_full:.3f} s, unchecked scaled "
           f"{t_unchecked * scale_full:.3f} s full job (checks +{extra:.0f}%); {fell_back} of "
           f"{n_utt} utterances recomputed in the log domain")
+    if args.real:
+        real = real_check_cost()
+        if real is None:
+            print("built-in corpus or shipped model absent: no real-voice check cost")
+        else:
+            r_safe, r_unchecked, n_real, r_fell = real
+            print(f"built-in corpus under the shipped model ({n_real} utterances, real voices' "
+                  f"statistics): forward-backward safe {r_safe:.3f} s, unchecked "
+                  f"{r_unchecked:.3f} s (checks +{100 * (r_safe / r_unchecked - 1):.0f}%); "
+                  f"{r_fell} recomputed in the log domain")
 
     n_h = args.hmmlearn_utterances or (2 if args.quick else 6)
     subset = utts[:n_h]
