@@ -149,7 +149,8 @@ def test_check_output_file_refusals(tmp_path):
     with pytest.raises(DataError, match="file name too long"):
         check_output_file(tmp_path / ("n" * 249 + ".csv"))
     with pytest.raises(DataError, match="--markers and -o name the same file"):
-        check_outputs({"-o": (tmp_path / "x.c3d", None), "--markers": (tmp_path / "x.c3d", None)})
+        check_outputs({"-o": (tmp_path / "x.c3d", None, None),
+                       "--markers": (tmp_path / "x.c3d", None, None)})
     fifo = tmp_path / "pipe.csv"
     os.mkfifo(fifo)
     with pytest.raises(DataError, match="not a regular file"):
@@ -219,7 +220,7 @@ def test_demo_output_refusals(tmp_path):
     notes = tmp_path / "notes"
     notes.mkdir()
     (notes / "notes.txt").write_text("n")
-    one_line_refusal(run("demo", "-o", notes), "not a talkface demo folder", "--force")
+    one_line_refusal(run("demo", "-o", notes), "not a talkface demo folder", "--overwrite")
     one_line_refusal(run("demo", "-o", tmp_path / "new", "--sentences", -1), "--sentences")
     assert f.read_text() == "mine" and (notes / "notes.txt").read_text() == "n"
     assert not (tmp_path / "new").exists()

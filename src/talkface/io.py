@@ -15,7 +15,16 @@ atomic_output   context manager: write to a temporary name in the target folder,
 atomic_folder   the same for a folder output that replaces only a talkface folder of its kind
 check_output_file, check_outputs, check_output_folder
                 refuse, before the first write, an output that is an input, not a regular file,
-                of another kind, unwritable, or a folder talkface did not create
+                of another kind, unwritable, or an existing file or folder talkface did not
+                create (a file is recognised by its format's recogniser; ``overwrite``)
+GENERATOR       the generator mark talkface writes into its files ("talkface 0.1.0")
+is_generator    a generator text of talkface's
+mark_json, is_talkface_json
+                a JSON document's generator mark (with a digest of the rest); recognise it
+is_talkface_artifact
+                an npz artefact of save_artifact whose checksum holds
+file_sha256, sign_file
+                a file's SHA-256 with its own digest blanked; write that digest into the file
 save_artifact   write arrays + metadata under a kind and a format version
 load_artifact   read them back, checking kind, version, shapes and checksum
 """
@@ -40,9 +49,19 @@ from typing import Any
 import numpy as np
 
 from talkface import __version__
-from talkface.errors import DataError, ModelFormatError, ParameterError
+from talkface.errors import DataError, ModelFormatError, ParameterError, TalkfaceError
 
 HEADER_KEY = "__header__"
+
+#: the mark talkface writes in each format's own place for the program that wrote a file
+#: (glTF ``asset.generator``, the MP4 ``comment`` tag, C3D ``MANUFACTURER:SOFTWARE``, a JSON
+#: ``generator`` member); with a digest of the content where the format has room for one, so
+#: that a file another tool rewrote with the mark copied along is not taken for talkface's
+GENERATOR_NAME = "talkface"
+GENERATOR = f"{GENERATOR_NAME} {__version__}"
+
+#: the hint of a refusal to replace a file talkface did not write
+OVERWRITE_HINT = "give another name, or add --overwrite to replace it"
 
 
 @contextlib.contextmanager
@@ -137,6 +156,9 @@ def check_output_file(
     inputs: Iterable[str | Path | None] = (),
     suffixes: tuple[str, ...] | None = None,
     what: str = "output",
+    is_ours: Callable[[Path], bool] | None = None,
+    overwrite: bool = False,
+    hint: str = OVERWRITE_HINT,
 ) -> Path:
     """Refuse an output file talkface must not write, before anything is written.
 
@@ -146,6 +168,13 @@ def check_output_file(
     ``suffixes`` (so a typo cannot overwrite a file of another kind), a parent that is a file,
     a name longer than the file system allows, a read-only or unwritable folder. A symbolic
     link to a regular file is followed: the file it points to is the target.
+
+    With ``is_ours`` (a recogniser of talkface's own files of this kind, e.g.
+    :func:`talkface.synthesis.export.is_talkface_glb`), an existing regular file is refused
+    too unless ``is_ours(path)`` is true (talkface wrote it: a re-run replaces its own output)
+    or ``overwrite`` (the user asked to replace it); the message ends with ``hint``. A
+    recogniser that raises counts as "not ours". Without ``is_ours`` (the writers' own
+    re-check in :func:`atomic_output`, after the command's check) ownership is not checked.
 
     Returns
     -------
@@ -172,8 +201,20 @@ def check_output_file(
     for inp in inputs:
         if inp is not None and same_file(path, inp):
             raise DataError(path, f"{what} is the input {inp}; choose another output name")
+    if st is not None and is_ours is not None and not overwrite and not _recognised(is_ours,
+                                                                                   path):
+        raise DataError(path, f"{what} exists and talkface did not write it (or it was "
+                              f"changed since); nothing was changed ({hint})")
     _check_writable_parent(path, what)
     return path
+
+
+def _recognised(is_ours: Callable[[Path], bool], path: Path) -> bool:
+    """``is_ours(path)``, False when the recogniser fails on a file unlike any of talkface's."""
+    try:
+        return bool(is_ours(path))
+    except Exception:  # noqa: BLE001 - a foreign file may break a recogniser in any way
+        return False
 
 
 def _check_writable_parent(path: Path, what: str) -> None:
@@ -209,29 +250,139 @@ def same_file(a: str | Path, b: str | Path) -> bool:
         return os.path.realpath(a) == os.path.realpath(b)
 
 
+#: one output of a command: (path or None, accepted suffixes or None, the recogniser of
+#: talkface's own files of its kind or None when the format has none)
+OutputSpec = tuple[str | Path | None, tuple[str, ...] | None, Callable[[Path], bool] | None]
+
+
 def check_outputs(
-    outputs: Mapping[str, tuple[str | Path | None, tuple[str, ...] | None]],
+    outputs: Mapping[str, OutputSpec],
     inputs: Iterable[str | Path | None] = (),
+    *,
+    overwrite: bool = False,
+    hint: str = OVERWRITE_HINT,
 ) -> None:
     """Check every output of a command before its first write (see :func:`check_output_file`).
 
     Parameters
     ----------
-    outputs : mapping of option name to (path or None, accepted suffixes or None)
-        e.g. ``{"-o": ("talk.mp4", (".mp4",)), "--markers": (None, (".c3d",))}``
+    outputs : mapping of option name to (path or None, accepted suffixes or None, recogniser)
+        e.g. ``{"-o": ("talk.mp4", (".mp4",), is_talkface_mp4), "--markers": (None, (".c3d",),
+        is_talkface_c3d)}``. An existing file is replaced only if its recogniser says
+        talkface wrote it (a recogniser of None: never), or with ``overwrite``.
     inputs : iterable of paths
         Every file the command reads; no output may resolve to one of them.
+    overwrite : bool
+        Replace existing output files whoever wrote them (the user's ``--overwrite``).
     """
     inputs = [p for p in inputs if p is not None]
     seen: dict[str, str] = {}
-    for option, (path, suffixes) in outputs.items():
+    for option, (path, suffixes, is_ours) in outputs.items():
         if path is None:
             continue
-        target = check_output_file(path, inputs=inputs, suffixes=suffixes, what=option)
+        target = check_output_file(path, inputs=inputs, suffixes=suffixes, what=option,
+                                   is_ours=is_ours or _never, overwrite=overwrite, hint=hint)
         key = os.path.realpath(target)
         if key in seen:
             raise DataError(path, f"{option} and {seen[key]} name the same file")
         seen[key] = option
+
+
+def _never(path: Path) -> bool:
+    """The recogniser of a format without a mark: no existing file is talkface's."""
+    return False
+
+
+def is_generator(text: object) -> bool:
+    """True for a generator text talkface writes: ``talkface`` or ``talkface <version>``."""
+    return isinstance(text, str) and (text == GENERATOR_NAME
+                                      or text.startswith(GENERATOR_NAME + " "))
+
+
+#: what a file's own digest is replaced by while its digest is computed
+DIGEST_BLANK = "0" * 64
+
+
+def file_sha256(path: str | Path, blank: int | None = None) -> str:
+    """SHA-256 (hex) of a file, read in blocks; with ``blank``, the 64 bytes from that offset
+    (where the file keeps its own digest) are read as :data:`DIGEST_BLANK`.
+
+    A writer writes the file with the blank, computes this and writes the digest over the
+    blank (:func:`sign_file`); a recogniser recomputes it: any other change to the file, by
+    any tool, breaks it.
+    """
+    h = hashlib.sha256()
+    pos = 0
+    with open(path, "rb") as fh:
+        while block := fh.read(1 << 20):
+            if blank is not None and pos < blank + 64 and blank < pos + len(block):
+                a, b = max(blank - pos, 0), min(blank + 64 - pos, len(block))
+                block = block[:a] + DIGEST_BLANK[:b - a].encode() + block[b:]
+            h.update(block)
+            pos += len(block)
+    return h.hexdigest()
+
+
+def sign_file(path: str | Path, at: int) -> str:
+    """Write the file's :func:`file_sha256` (blank at ``at``) over the 64 bytes at ``at``."""
+    digest = file_sha256(path, blank=at)
+    with open(path, "r+b") as fh:
+        fh.seek(at)
+        fh.write(digest.encode("ascii"))
+    return digest
+
+
+def _json_digest(doc: Mapping[str, Any]) -> str:
+    rest = {k: v for k, v in doc.items() if k != "generator"}
+    return hashlib.sha256(json.dumps(rest, sort_keys=True).encode("utf-8")).hexdigest()
+
+
+def mark_json(doc: Mapping[str, Any]) -> dict[str, Any]:
+    """A copy of a JSON document with talkface's mark, ``"generator": {"name": "talkface",
+    "version": ..., "sha256": ...}`` (the digest of the rest of the document, canonical JSON);
+    readers that ignore unknown members read it as before."""
+    out = {k: v for k, v in doc.items() if k != "generator"}
+    out["generator"] = {"name": GENERATOR_NAME, "version": __version__,
+                        "sha256": _json_digest(out)}
+    return out
+
+
+def is_talkface_json(path: str | Path) -> bool:
+    """True if ``path`` is a JSON document :func:`mark_json` marked and nobody changed since
+    (its digest holds: an edited copy with the mark left in is not talkface's)."""
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    if not isinstance(doc, dict):
+        return False
+    mark = doc.get("generator")
+    return (isinstance(mark, dict) and mark.get("name") == GENERATOR_NAME
+            and mark.get("sha256") == _json_digest(doc))
+
+
+def is_talkface_artifact(path: str | Path) -> bool:
+    """True if ``path`` is an artefact of :func:`save_artifact` (any kind or version) whose
+    checksum holds."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            header = json.loads(_read_npz_header(fh, path))
+        if not isinstance(header, dict) or header.get("format") != "talkface":
+            return False
+        load_artifact(path, kind=str(header.get("kind")), versions=int(header["version"]))
+    except (TalkfaceError, OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile):
+        return False
+    return True
+
+
+def _read_npz_header(fh, path: Path) -> bytes:
+    """The bytes of an npz file's ``__header__`` member (ModelFormatError without one)."""
+    with np.load(fh, allow_pickle=False) as z:
+        if HEADER_KEY not in z.files:
+            raise ModelFormatError(path, "not a talkface artefact (no header)")
+        _check_member_sizes(z, path)
+        return bytes(z[HEADER_KEY])
 
 
 def folder_is(path: Path, marker: str, kind: str) -> bool:

@@ -240,6 +240,31 @@ def find_labels(audio: Path) -> Path | None:
     return None
 
 
+def animate_outputs(video=None, markers_c3d=None, markers_csv=None, glb=None, arkit_csv=None,
+                    *, names: dict[str, str] | None = None) -> dict:
+    """The outputs of :func:`animate_file` as :func:`talkface.io.check_outputs` takes them:
+    ``{name: (path, suffixes, recogniser of talkface's own files)}``, named by the parameter
+    or by ``names`` (the CLI's options)."""
+    from talkface.corpus.formats import is_talkface_c3d
+    from talkface.synthesis.export import (
+        is_talkface_arkit_csv,
+        is_talkface_glb,
+        is_talkface_markers_csv,
+    )
+
+    def is_talkface_mp4(path: Path) -> bool:  # the renderer's package is imported only here
+        from talkface.synthesis.render.media import is_talkface_mp4
+
+        return is_talkface_mp4(path)
+
+    specs = {"video": (video, (".mp4",), is_talkface_mp4),
+             "markers_c3d": (markers_c3d, (".c3d",), is_talkface_c3d),
+             "markers_csv": (markers_csv, (".csv",), is_talkface_markers_csv),
+             "glb": (glb, (".glb",), is_talkface_glb),
+             "arkit_csv": (arkit_csv, (".csv",), is_talkface_arkit_csv)}
+    return {(names or {}).get(k, k): v for k, v in specs.items()}
+
+
 def animate_file(
     model,
     audio_path: str | Path,
@@ -270,6 +295,7 @@ def animate_file(
     deform: str | None = None,
     adapt: str = DEFAULT_ADAPT,
     warp: str | None = DEFAULT_WARP,
+    overwrite: bool = False,
 ) -> AnimateResult:
     """Animate one speech file with a trained :class:`~talkface.model.TalkingFaceModel`.
 
@@ -299,6 +325,9 @@ def animate_file(
     ``AnimateResult.warp_alpha``; the phone loop recognises from the unwarped LPCC), and
     fMLLR, when on, adapts the warped LPCC; ``"none"`` does not warp, None follows the
     model's front end.
+    An output file that exists is replaced only if talkface wrote it (recognised from the
+    file: :func:`animate_outputs`) or with ``overwrite``; anything else is refused before any
+    work starts.
     """
     from talkface.audio import check_audio_quality, load_audio, match_model_rate
     from talkface.features.acoustic import acoustic_features, default_n_frames
@@ -307,11 +336,9 @@ def animate_file(
 
     deform = choose_deform(deform, face_mesh)
     audio_path = Path(audio_path)
-    check_outputs({"video": (video, (".mp4",)), "markers_c3d": (markers_c3d, (".c3d",)),
-                   "markers_csv": (markers_csv, (".csv",)), "glb": (glb, (".glb",)),
-                   "arkit_csv": (arkit_csv, (".csv",))},
+    check_outputs(animate_outputs(video, markers_c3d, markers_csv, glb, arkit_csv),
                   inputs=[audio_path, labels_path, compare_c3d, face_mesh, face_rig,
-                          marker_map_source])
+                          marker_map_source], overwrite=overwrite)
     y, sr = load_audio(audio_path)
     warnings = check_audio_quality(y, sr, audio_path)
     y, sr, notice = match_model_rate(y, sr, model.meta.get("audio_rate_hz"), audio_path)

@@ -107,9 +107,10 @@ def cmd_features_corpus(args: argparse.Namespace) -> int:
 def cmd_features_extract(args: argparse.Namespace) -> int:
     from talkface.features.acoustic import AcousticConfig
     from talkface.features.pipeline import extract_audio_features
-    from talkface.io import check_outputs
+    from talkface.io import check_outputs, is_talkface_artifact
 
-    check_outputs({"-o": (args.output, (".npz",))}, inputs=[args.audio])
+    check_outputs({"-o": (args.output, (".npz",), is_talkface_artifact)}, inputs=[args.audio],
+                  overwrite=args.overwrite)
     cfg = AcousticConfig(deltas=args.deltas, log_energy=args.log_energy)
     feats, sr = extract_audio_features(args.audio, args.output, cfg)
     shapes = ", ".join(f"{k} {v.shape}" for k, v in feats.items())
@@ -196,7 +197,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
         trajectory=trajectory, size=args.size, recognize=args.recognize,
         smooth_hz=args.smooth if args.smooth > 0 else None, face_mesh=args.mesh,
         face_rig=args.rig, deform=args.deform, phones=args.phones, language=args.language,
-        adapt=args.adapt,
+        adapt=args.adapt, overwrite=args.overwrite,
         **_transcript(args),
         phone_map=read_phone_map(args.phone_map) if args.phone_map else None,
         marker_map=read_marker_map(args.marker_map) if args.marker_map else None,
@@ -235,6 +236,7 @@ def _check_animate_options(args: argparse.Namespace) -> None:
     """Every option and output of animate, checked before the model runs or anything is written."""
     import math
 
+    from talkface.app.animate import animate_outputs
     from talkface.io import check_outputs
 
     if args.compare is not None and args.output is None:
@@ -252,9 +254,10 @@ def _check_animate_options(args: argparse.Namespace) -> None:
             raise TalkfaceError(f"{path}: {option} file not found")
     model_files = ([args.model / n for n in ("model.json", "dbn.npz", "optical.npz",
                                              "baseline.npz")] if args.model.is_dir() else [])
-    check_outputs({"-o": (args.output, (".mp4",)), "--markers": (args.markers, (".c3d",)),
-                   "--csv": (args.csv, (".csv",)), "--glb": (args.glb, (".glb",)),
-                   "--arkit": (args.arkit, (".csv",))},
+    check_outputs(animate_outputs(args.output, args.markers, args.csv, args.glb, args.arkit,
+                                  names={"video": "-o", "markers_c3d": "--markers",
+                                         "markers_csv": "--csv", "glb": "--glb",
+                                         "arkit_csv": "--arkit"}), overwrite=args.overwrite,
                   inputs=[args.speech, args.labels, args.phone_map, args.compare, args.mesh,
                           args.rig, args.transcript, args.marker_map, *model_files,
                           *(args.speech.with_suffix(x) for x in (".TextGrid", ".lab"))])
@@ -269,13 +272,15 @@ def cmd_face_place(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from talkface.io import atomic_output
+    from talkface.io import atomic_output, check_outputs, is_talkface_json, mark_json
     from talkface.synthesis.mesh import FACE_DIR, load_face_mesh, load_face_rig
     from talkface.synthesis.registration import place_point, read_marker_map
 
     rig_path = args.rig or FACE_DIR / "markers.json"
     if Path(args.output).resolve() == Path(rig_path).resolve():
         raise UsageError(f"{args.output}: is the input rig; write the new rig to another file")
+    check_outputs({"-o": (args.output, None, is_talkface_json)}, overwrite=args.overwrite,
+                  inputs=[rig_path, args.mesh, args.marker_map])
     mesh = load_face_mesh(args.mesh)
     rig = load_face_rig(rig_path, n_vertices=len(mesh.vertices))  # checks the file
     doc = json.loads(Path(rig_path).read_text())
@@ -308,7 +313,7 @@ def cmd_face_place(args: argparse.Namespace) -> int:
         position = np.asarray(args.xyz, dtype=np.float64)
     new_doc, entry = place_point(doc, mesh, args.name, position)
     with atomic_output(args.output, suffix=".json") as tmp:
-        Path(tmp).write_text(json.dumps(new_doc, indent=1) + "\n")
+        Path(tmp).write_text(json.dumps(mark_json(new_doc), indent=1) + "\n")
     print(f"{args.output}: {args.name} on triangle {entry['face']} (vertices "
           f"{' '.join(map(str, entry['triangle']))}, weights "
           f"{' '.join(f'{w:.4f}' for w in entry['weights'])}) at "
@@ -399,9 +404,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if args.sentences < 1:
         raise UsageError(f"--sentences must be >= 1; got {args.sentences}")
-    if not args.force:
+    if not args.overwrite:
         check_output_folder(args.output, is_ours=is_demo_folder, what="demo folder",
-                            force_hint=", an empty one, or add --force to write into it")
+                            force_hint=", an empty one, or add --overwrite to write into it")
     t0 = time.perf_counter()
     report = check_corpus(builtin_corpus_dir())
     print(report.format_summary())
@@ -419,6 +424,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------------------------
+
+
+def _add_overwrite(parser: argparse.ArgumentParser) -> None:
+    """The one option that lets a command replace an output file talkface did not write."""
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace output files that exist and that talkface did not write "
+                        "(its own earlier outputs, recognised from the file, are replaced "
+                        "without it; anything else is refused before any work starts)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -458,6 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
     feats.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     feats.add_argument("--no-cache", action="store_true", help="recompute everything")
     feats.add_argument("--cache-dir", type=Path, default=None)
+    _add_overwrite(feats)
     feats.set_defaults(func=cmd_features)
 
     tr = sub.add_parser("train", help="train a talking-face model (DBN + optical transform)")
@@ -554,6 +568,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the face: the ARKit-52 blendshape face solved from the markers "
                     "(default with the built-in mesh) or the paper's RBF deformation (default "
                     "with --mesh); docs/face.md")
+    _add_overwrite(an)
     an.set_defaults(func=cmd_animate)
 
     face = sub.add_parser("face", help="the face rig: place a new point on the mesh")
@@ -572,6 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--rig", type=Path, help="the rig to extend (default: the built-in face's)")
     fp.add_argument("--mesh", type=Path, help="a face mesh file (default: the built-in face)")
     fp.add_argument("-o", "--output", type=Path, required=True, help="the new rig file")
+    _add_overwrite(fp)
     fp.set_defaults(func=cmd_face_place)
 
     ex = sub.add_parser("experiment", help="the paper's Tables 1-3 and Figure 4 on a corpus")
@@ -601,7 +617,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--model", type=Path, default=None, help="default: the shipped C-HMM")
     demo.add_argument("--deform", choices=["blendshape", "rbf"], default="blendshape",
                       help="the face: the ARKit-52 blendshape face (default) or the paper's RBF")
-    demo.add_argument("--force", action="store_true",
+    demo.add_argument("--overwrite", "--force", action="store_true",
                       help="write into an existing folder that is not a demo folder (files of "
                       "the demo's names in it are replaced)")
     demo.set_defaults(func=cmd_demo)

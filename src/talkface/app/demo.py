@@ -65,7 +65,8 @@ def _real_english(model, out: Path, roles: dict, size: int, smooth_hz: float,
 
     res = animate_file(model, real, video=out / f"{real.stem}.mp4",
                        markers_c3d=out / f"{real.stem}.c3d", glb=out / f"{real.stem}.glb",
-                       size=size, smooth_hz=smooth_hz, phones="pocketsphinx", deform=deform)
+                       size=size, smooth_hz=smooth_hz, phones="pocketsphinx", deform=deform,
+                       overwrite=True)  # the demo's folder: see run_demo
     name = f"{real.stem} (real English, CMU ARCTIC)"
     rows = [(name, "C-HMM spline, pocketsphinx phones (the video)", None)]
     notes = []
@@ -159,6 +160,9 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
              corpus_dir: str | Path | None = None, size: int = 384,
              real_recording: str | Path | None = REAL_ENGLISH,
              deform: str = "blendshape") -> dict:
+    """The demo into ``out_dir``, a folder the caller has checked (``talkface demo``: a demo
+    folder, new or empty, or any folder with ``--overwrite``): the files of the demo's names
+    in it are the demo's own and are replaced without asking (``overwrite=True``)."""
     import json
 
     from talkface.app.animate import animate_file, recognize_loop
@@ -194,7 +198,7 @@ def run_demo(out_dir: str | Path, *, n_sentences: int = 2, model_dir: str | Path
         res = animate_file(model, utt.audio, labels_path=utt.labels, video=out / f"{utt.id}.mp4",
                            markers_c3d=out / f"{utt.id}.c3d", glb=out / f"{utt.id}.glb",
                            compare_c3d=utt.c3d, size=size, smooth_hz=DEFAULT_SMOOTH_HZ,
-                           deform=deform)
+                           deform=deform, overwrite=True)
         written += res.outputs
         curves = {}
         recognised = [p for p, _, _ in recognize_loop(model, f.lpcc)]

@@ -6,7 +6,12 @@
   builds every parameter of the file, 3 ms per utterance). Points are returned as (T, M, 3)
   float64 in millimetres whatever the file's POINT:UNITS (m, cm, mm; one unit or one per
   marker), with NaN where the residual is negative (the C3D convention for a missing sample)
-  or the coordinates are not finite.
+  or the coordinates are not finite. Written by ezc3d with talkface's mark in the standard's
+  place for the writing program, ``MANUFACTURER:COMPANY`` and ``SOFTWARE`` ("talkface") and
+  ``VERSION_LABEL``, and the file's SHA-256 (with these 64 digits read as zeros) in a
+  parameter of its own group, ``TALKFACE:FILE_SHA256`` (C3D readers skip groups they do not
+  know; vendors and ezc3d add their own): :func:`is_talkface_c3d` recognises talkface's own
+  files by both, so a C3D another tool rewrote with the parameters copied along is not one.
 * Praat TextGrid (short and long text format; UTF-8, UTF-16 or Latin-1) by a strict reader of
   Praat's token stream (:func:`parse_textgrid`: every declared interval must be there, every
   time finite and in order); written with praatio. The phone tier is chosen by name.
@@ -28,8 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
+from talkface import __version__
 from talkface.errors import DataError, ParameterError
-from talkface.io import atomic_output
+from talkface.io import DIGEST_BLANK, GENERATOR_NAME, atomic_output, file_sha256, sign_file
 
 log = logging.getLogger(__name__)
 
@@ -517,6 +523,10 @@ def write_c3d(path: str | Path, points: np.ndarray, labels: list[str], rate: flo
     res = np.zeros((1, M, T))
     res[0, missing] = -1.0
     c["data"]["meta_points"]["residuals"] = res
+    c.add_parameter("MANUFACTURER", "COMPANY", GENERATOR_NAME)
+    c.add_parameter("MANUFACTURER", "SOFTWARE", GENERATOR_NAME)
+    c.add_parameter("MANUFACTURER", "VERSION_LABEL", __version__)
+    c.add_parameter(*_C3D_DIGEST, DIGEST_BLANK)
     path = Path(path)
     with atomic_output(path, suffix=".c3d") as tmp:
         c.write(str(tmp))
@@ -529,7 +539,57 @@ def write_c3d(path: str | Path, points: np.ndarray, labels: list[str], rate: flo
         if written.truncated or written.n_frames != T:
             raise DataError(path, f"cannot write: the C3D came out incomplete ({written.size} "
                                   f"of {written.declared} bytes); no space left?")
+        at = _c3d_digest_offset(tmp, DIGEST_BLANK)
+        if at is None:
+            raise DataError(path, "cannot write: the C3D's digest parameter is not where "
+                                  "talkface expects it")
+        sign_file(tmp, at)
     return path
+
+
+#: the parameter holding a talkface C3D's SHA-256 (:func:`write_c3d`)
+_C3D_DIGEST = ("TALKFACE", "FILE_SHA256")
+
+
+def _c3d_digest_offset(path: Path, digest: str) -> int | None:
+    """The file offset of the digest parameter's 64 characters: where ``digest`` occurs,
+    exactly once, in the parameter section (None otherwise)."""
+    with open(path, "rb") as fh:
+        head = fh.read(C3D_BLOCK)
+        start = (head[0] - 1) * C3D_BLOCK
+        fh.seek(start)
+        phead = fh.read(4)
+        if len(phead) < 4:
+            return None
+        fh.seek(start)
+        section = fh.read(phead[2] * C3D_BLOCK)
+    at = section.find(digest.encode("ascii"))
+    if at < 0 or section.find(digest.encode("ascii"), at + 1) >= 0:
+        return None
+    return start + at
+
+
+def is_talkface_c3d(path: str | Path) -> bool:
+    """True if ``path`` is a C3D :func:`write_c3d` wrote and nothing changed since:
+    ``MANUFACTURER:SOFTWARE`` is talkface and ``TALKFACE:FILE_SHA256`` is the file's digest."""
+    path = Path(path)
+    try:
+        scan = _c3d_scan(path)
+    except DataError:
+        return False
+    if scan.processor != 84:
+        return False
+    params = {(g, n): (t, d, b) for g, n, t, d, b, _ in scan.records}
+    texts = {key: _c3d_texts(params[key]) if key in params else None
+             for key in (("MANUFACTURER", "SOFTWARE"), _C3D_DIGEST)}
+    software, digest = texts[("MANUFACTURER", "SOFTWARE")], texts[_C3D_DIGEST]
+    if software != [GENERATOR_NAME] or digest is None or len(digest) != 1:
+        return False
+    value = digest[0]
+    if len(value) != 64 or value == DIGEST_BLANK:
+        return False
+    at = _c3d_digest_offset(path, value)
+    return at is not None and file_sha256(path, blank=at) == value
 
 
 _HTS_CENTRE = re.compile(r"^[^-]*-([^+]+)\+")

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from talkface.io import atomic_output
+from talkface.io import GENERATOR, atomic_output
 from talkface.signal import FRAME_RATE
 
 __all__ = ["lip_curves", "plot_lip_curves"]
@@ -75,6 +75,6 @@ def plot_lip_curves(
     fig.tight_layout()
     path = Path(path)
     with atomic_output(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=110, format="png", metadata={"Software": GENERATOR})
     plt.close(fig)
     return path

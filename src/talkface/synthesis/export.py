@@ -44,12 +44,36 @@ resample_weights     (T, K) at one rate -> (N, K) at another, anti-aliased
 write_arkit_csv      52 names + weights (T, 52) -> Live Link Face CSV
 write_blendshape_glb mesh + deltas (K, V, 3) + weights (T, K) -> .glb with named targets
 LIVE_LINK_FACE_COLUMNS  the CSV's header, in its order
+is_talkface_glb, is_talkface_markers_csv, is_talkface_arkit_csv
+                     True for a file these writers wrote (the check before an output is
+                     replaced: ``talkface.io.check_outputs``)
+
+How talkface recognises its own exports (an existing output is replaced only if it is one):
+
+- glb: ``asset.generator`` is ``talkface <version>`` and ``asset.extras.talkface_sha256`` the
+  SHA-256 of the file with those 64 digits read as zeros (``talkface.io.sign_file``): a glb
+  another tool re-exported writes its own generator, and one edited with the asset copied
+  along fails the digest.
+- CSV has no place for a mark every reader tolerates (the Live Link Face header is fixed and
+  its importers take every line after it as a frame; the markers CSV is read by pandas,
+  spreadsheets and numpy.loadtxt with one header row). A CSV is talkface's when it is, line
+  for line, what the writer writes: the exact header (the Live Link Face columns in the
+  writer's order; ``frame,time`` and ``<label>_X,_Y,_Z`` triples), LF line ends and a final
+  one, and every row in the writer's number format: frames 0, 1, 2, ... and their times on
+  one rate (6 decimals), positions with 4 decimals or empty; time codes ``HH:MM:SS:FF.sss``
+  increasing, the count 61, 52 weights in [0, 1] with 8 decimals and 9 rotations written as
+  ``0.00000000``. A capture of the Live Link Face app has head and eye rotations, a
+  spreadsheet's save changes the number format or line ends, a hand-written file its
+  decimals: none of them matches.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import re
+import struct
 from fractions import Fraction
 from pathlib import Path
 
@@ -57,7 +81,7 @@ import numpy as np
 
 from talkface.corpus.formats import write_c3d
 from talkface.errors import ParameterError
-from talkface.io import atomic_output
+from talkface.io import DIGEST_BLANK, GENERATOR, atomic_output, file_sha256, is_generator, sign_file
 from talkface.signal import FRAME_RATE
 from talkface.synthesis.mesh import vertex_normals
 
@@ -384,7 +408,8 @@ def _save_morph_glb(path: str | Path, neutral: np.ndarray, faces: np.ndarray,
     prim = g.Primitive(attributes=attrs, indices=idx, targets=morph, material=0)
     base_colour = [1.0, 1.0, 1.0, 1.0] if colours is not None else [0.86, 0.67, 0.56, 1.0]
     doc = g.GLTF2(
-        asset=g.Asset(version="2.0", generator="talkface"),
+        asset=g.Asset(version="2.0", generator=GENERATOR,
+                      extras={_GLB_DIGEST: DIGEST_BLANK}),
         scene=0,
         scenes=[g.Scene(nodes=[0])],
         nodes=[g.Node(mesh=0, name="face")],
@@ -404,6 +429,63 @@ def _save_morph_glb(path: str | Path, neutral: np.ndarray, faces: np.ndarray,
     path = Path(path)
     with atomic_output(path, suffix=".glb") as tmp:
         doc.save_binary(str(tmp))
+        at = _glb_digest_offset(tmp, DIGEST_BLANK)
+        if at is None:
+            raise ParameterError(f"{path}: the glb's digest is not where talkface expects it")
+        sign_file(tmp, at)
+
+
+#: the member of ``asset.extras`` holding a talkface glb's SHA-256
+_GLB_DIGEST = "talkface_sha256"
+
+
+def _glb_json(path: Path) -> tuple[int, bytes] | None:
+    """A glb's JSON chunk and its file offset (None when the file is not a glTF 2 binary)."""
+    with open(path, "rb") as fh:
+        head = fh.read(20)
+        if len(head) < 20:
+            return None
+        magic, version, _, length, kind = struct.unpack("<4sIII4s", head)
+        if magic != b"glTF" or version != 2 or kind != b"JSON" or length > 64 << 20:
+            return None
+        text = fh.read(length)
+    return (20, text) if len(text) == length else None
+
+
+def _glb_digest_offset(path: Path, digest: str) -> int | None:
+    """The file offset of ``digest`` in the glb's JSON chunk, where it occurs once."""
+    found = _glb_json(path)
+    if found is None:
+        return None
+    start, text = found
+    needle = f'"{_GLB_DIGEST}": "{digest}"'.encode()
+    at = text.find(needle)
+    if at < 0 or text.find(needle, at + 1) >= 0:
+        needle = f'"{_GLB_DIGEST}":"{digest}"'.encode()
+        at = text.find(needle)
+        if at < 0 or text.find(needle, at + 1) >= 0:
+            return None
+    return start + at + len(needle) - 65
+
+
+def is_talkface_glb(path: str | Path) -> bool:
+    """True if ``path`` is a glb these writers wrote and nothing changed since (module
+    docstring)."""
+    path = Path(path)
+    found = _glb_json(path)
+    if found is None:
+        return False
+    try:
+        asset = json.loads(found[1].decode("utf-8")).get("asset", {})
+    except (ValueError, UnicodeDecodeError, AttributeError):
+        return False
+    extras = asset.get("extras") if isinstance(asset, dict) else None
+    digest = extras.get(_GLB_DIGEST) if isinstance(extras, dict) else None
+    if not (is_generator(asset.get("generator")) and isinstance(digest, str)
+            and re.fullmatch(r"[0-9a-f]{64}", digest) and digest != DIGEST_BLANK):
+        return False
+    at = _glb_digest_offset(path, digest)
+    return at is not None and file_sha256(path, blank=at) == digest
 
 
 def resample_weights(weights: np.ndarray, rate: float, out_rate: float) -> tuple[np.ndarray,
@@ -497,6 +579,75 @@ def write_arkit_csv(path: str | Path, names, weights: np.ndarray, *, rate: float
                      + ",".join(f"{v:.8f}" for v in row) + f",{rot}\n")
     log.info("wrote %s: %d rows at %g fps", path, len(times), out_rate)
     return path
+
+
+def _csv_lines(path: Path) -> list[str] | None:
+    """The lines of a CSV as the writers write it (ASCII, LF ends, a final one), else None."""
+    try:
+        raw = path.read_bytes()
+    except OSError:
+        return None
+    if not raw.endswith(b"\n") or b"\r" in raw or not raw.isascii():
+        return None
+    return raw.decode("ascii")[:-1].split("\n")
+
+
+_MM = re.compile(r"-?\d+\.\d{4}")
+_SECONDS = re.compile(r"\d+\.\d{6}")
+
+
+def is_talkface_markers_csv(path: str | Path) -> bool:
+    """True if ``path`` is, line for line, a CSV :func:`write_markers_csv` writes (module
+    docstring)."""
+    lines = _csv_lines(Path(path))
+    if not lines:
+        return False
+    header = lines[0].split(",")
+    axes = header[2:]
+    labels = [a[:-2] for a in axes[::3]]
+    if (header[:2] != ["frame", "time"] or not axes or len(axes) % 3
+            or axes != [f"{lb}_{ax}" for lb in labels for ax in "XYZ"]
+            or len(set(labels)) != len(labels)):
+        return False
+    rows = [line.split(",") for line in lines[1:]]
+    times = []
+    for i, row in enumerate(rows):
+        if (len(row) != len(header) or row[0] != str(i) or not _SECONDS.fullmatch(row[1])
+                or not all(v == "" or _MM.fullmatch(v) for v in row[2:])):
+            return False
+        times.append(float(row[1]))
+    if len(times) > 1:  # one rate: time = frame / rate, to the 6 decimals written
+        step = times[-1] / (len(times) - 1)
+        if step <= 0 or any(abs(t - i * step) > 1.5e-6 for i, t in enumerate(times)):
+            return False
+    return not times or times[0] == 0.0
+
+
+_TIMECODE = re.compile(r"(\d{2}):(\d{2}):(\d{2}):(\d{2})\.(\d{3})")
+_WEIGHT = re.compile(r"(0\.\d{8}|1\.00000000)")
+
+
+def is_talkface_arkit_csv(path: str | Path) -> bool:
+    """True if ``path`` is, line for line, a Live Link Face CSV :func:`write_arkit_csv`
+    writes (module docstring)."""
+    lines = _csv_lines(Path(path))
+    if not lines or lines[0] != ",".join(LIVE_LINK_FACE_COLUMNS) or len(lines) < 2:
+        return False
+    count, n_shapes = str(len(_LLF_SHAPES) + len(_LLF_ROTATIONS)), len(_LLF_SHAPES)
+    zero = ["0.00000000"] * len(_LLF_ROTATIONS)
+    last: tuple[int, ...] = ()
+    for line in lines[1:]:
+        row = line.split(",")
+        code = _TIMECODE.fullmatch(row[0])
+        if (code is None or len(row) != len(LIVE_LINK_FACE_COLUMNS) or row[1] != count
+                or not all(_WEIGHT.fullmatch(v) for v in row[2:2 + n_shapes])
+                or row[2 + n_shapes:] != zero):
+            return False
+        stamp = tuple(int(x) for x in code.groups())
+        if stamp <= last:
+            return False
+        last = stamp
+    return True
 
 
 def write_blendshape_glb(

@@ -1,10 +1,24 @@
-"""MP4 encoding and media probing with the ffmpeg binary of ``imageio-ffmpeg``."""
+"""MP4 encoding and media probing with the ffmpeg binary of ``imageio-ffmpeg``.
+
+Every MP4 talkface writes carries its mark in the file's ``comment`` tag (the iTunes-style
+``moov/udta/meta/ilst/\u00a9cmt`` item ffmpeg writes for ``-metadata comment=``; players and
+ffprobe show it as ``comment``)::
+
+    talkface 0.1.0 sha256 <64 hex digits>
+
+the SHA-256 of the whole file with these 64 digits read as zeros, written in place once ffmpeg
+has finished (:func:`talkface.io.sign_file`). :func:`is_talkface_mp4` reads the boxes itself
+(no ffprobe) and recomputes the digest, so a video another tool made from a talkface video
+(ffmpeg copies the tags when it re-encodes, cuts or remuxes) is not taken for talkface's own.
+"""
 
 from __future__ import annotations
 
 import errno
+import os
 import re
 import signal
+import struct
 import subprocess
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -14,7 +28,14 @@ from typing import IO, Any, cast
 import numpy as np
 
 from talkface.errors import DataError, ParameterError, TalkfaceError
-from talkface.io import atomic_output
+from talkface.io import (
+    DIGEST_BLANK,
+    GENERATOR,
+    atomic_output,
+    file_sha256,
+    is_generator,
+    sign_file,
+)
 
 DEFAULT_FPS = 30.0
 
@@ -78,9 +99,101 @@ def write_mp4(path: str | Path, frames: Iterable[np.ndarray], *, fps: float = DE
                     raise DataError(audio, "speech file not found")
                 cmd += ["-i", str(audio), "-c:a", "aac", "-b:a", "160k", "-ac", "1"]
             cmd += ["-c:v", "libx264", "-preset", "veryfast", "-crf", "20", "-pix_fmt", "yuv420p",
+                    "-metadata", f"comment={_mp4_comment(DIGEST_BLANK)}",
                     "-movflags", "+faststart", "-f", "mp4", str(tmp)]
             _pipe_frames(cmd, first, it, (h, w))
+            _sign_mp4(tmp, path)
     return path
+
+
+_MP4_MARK = re.compile(r"(\S+ \S+) sha256 ([0-9a-f]{64})")
+#: the boxes on the way to the comment item; ``meta`` is a full box (4 bytes of version, flags)
+_MP4_PATH = (b"moov", b"udta", b"meta", b"ilst", b"\xa9cmt", b"data")
+_MP4_MAX_MOOV = 256 << 20
+
+
+def _mp4_comment(digest: str) -> str:
+    return f"{GENERATOR} sha256 {digest}"
+
+
+def _mp4_children(buf: bytes, start: int, end: int) -> Iterator[tuple[bytes, int, int]]:
+    """The boxes in ``buf[start:end]``: (type, payload start, box end)."""
+    pos = start
+    while pos + 8 <= end:
+        size, kind = struct.unpack(">I4s", buf[pos:pos + 8])
+        head = 8
+        if size == 1 and pos + 16 <= end:
+            size, head = struct.unpack(">Q", buf[pos + 8:pos + 16])[0], 16
+        elif size == 0:
+            size = end - pos
+        if size < head or pos + size > end:
+            return
+        yield kind, pos + head, pos + size
+        pos += size
+
+
+def _mp4_comment_text(path: Path) -> tuple[int, bytes] | None:
+    """An MP4's comment text and its file offset, from the top-level boxes and the ``moov``
+    box (None when there is none)."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as fh:
+        pos = 0
+        while pos + 8 <= size:
+            fh.seek(pos)
+            head = fh.read(16)
+            length, kind = struct.unpack(">I4s", head[:8])
+            skip = 8
+            if length == 1 and len(head) == 16:
+                length, skip = struct.unpack(">Q", head[8:16])[0], 16
+            elif length == 0:
+                length = size - pos
+            if length < skip or pos + length > size:
+                return None
+            if kind == b"moov":
+                if length > _MP4_MAX_MOOV:
+                    return None
+                fh.seek(pos)
+                return _mp4_comment_item(fh.read(length), skip, pos)
+            pos += length
+    return None
+
+
+def _mp4_comment_item(moov: bytes, skip: int, offset: int) -> tuple[int, bytes] | None:
+    start, end = skip, len(moov)
+    for kind in _MP4_PATH[1:]:
+        for child, payload, child_end in _mp4_children(moov, start, end):
+            if child == kind:
+                start, end = payload + (4 if kind == b"meta" else 0), child_end
+                break
+        else:
+            return None
+    # a data box: 4 bytes of type (1 = UTF-8), 4 of locale, then the text
+    if end - start < 8 or moov[start:start + 4] != b"\x00\x00\x00\x01":
+        return None
+    return offset + start + 8, moov[start + 8:end]
+
+
+def _sign_mp4(tmp: Path, path: Path) -> None:
+    """Write the file's digest over the blank in the comment tag ffmpeg wrote."""
+    comment = _mp4_comment_text(tmp)
+    blank = _mp4_comment(DIGEST_BLANK).encode()
+    if comment is None or comment[1] != blank:
+        raise DataError(path, "cannot write: ffmpeg wrote no comment tag where talkface "
+                              "expects it")
+    sign_file(tmp, comment[0] + len(blank) - len(DIGEST_BLANK))
+
+
+def is_talkface_mp4(path: str | Path) -> bool:
+    """True if ``path`` is an MP4 :func:`write_mp4` wrote and nothing changed since: its
+    comment tag holds talkface's mark and the SHA-256 of the file as it is now."""
+    path = Path(path)
+    comment = _mp4_comment_text(path)
+    if comment is None:
+        return False
+    m = _MP4_MARK.fullmatch(comment[1].decode("utf-8", "replace"))
+    at = comment[0] + len(comment[1]) - len(DIGEST_BLANK)
+    return (m is not None and is_generator(m.group(1)) and m.group(2) != DIGEST_BLANK
+            and m.group(2) == file_sha256(path, blank=at))
 
 
 def _pipe_frames(cmd: list[str], first: np.ndarray, rest: Iterator[np.ndarray],

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from talkface.errors import ParameterError, TalkfaceError
-from talkface.io import atomic_output
+from talkface.io import GENERATOR, atomic_output
 from talkface.synthesis.mesh import vertex_normals
 from talkface.synthesis.render.camera import camera_matrices
 from talkface.synthesis.render.colours import (
@@ -275,5 +275,5 @@ def render_png(mesh_vertices: np.ndarray, faces: np.ndarray, path: str | Path, *
         image = r.render(mesh_vertices, points=points)
     path = Path(path)
     with atomic_output(path, suffix=".png") as tmp:
-        imsave(tmp, image, format="png")
+        imsave(tmp, image, format="png", metadata={"Software": GENERATOR})
     return path
