@@ -136,9 +136,21 @@ def test_direct_c3d_reader_reads_the_residual_word_as_ezc3d(tmp_path, monkeypatc
 def test_c3d_variants_the_direct_reader_does_not_take_go_through_ezc3d(tmp_path, monkeypatch):
     """Integer point data (a positive POINT:SCALE), a DEC or MIPS processor, or a header
     that disagrees with POINT:FRAMES: the direct path declines and ezc3d reads the file."""
+    import ezc3d
+
     from talkface.corpus import formats
 
-    p = write_c3d(tmp_path / "v.c3d", np.full((6, 2, 3), 10.0), ["a", "b"], 120.0)
+    # a plain ezc3d file (write_c3d's without talkface's MANUFACTURER and TALKFACE groups): the
+    # MIPS variant below only flips the processor byte, and the walk of its parameters read in
+    # the wrong byte order must end at once, as it does for this layout
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [120.0]
+    c["parameters"]["POINT"]["LABELS"]["value"] = ["a", "b"]
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    c["data"]["points"] = np.vstack([np.full((3, 2, 6), 10.0), np.ones((1, 2, 6))])
+    c["data"]["meta_points"]["residuals"] = np.zeros((1, 2, 6))
+    p = tmp_path / "v.c3d"
+    c.write(str(p))
     raw = p.read_bytes()
     assert formats._c3d_points_direct(p, formats._c3d_scan(p)) is not None
     params = formats._c3d_scan(p).records
