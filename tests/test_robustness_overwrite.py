@@ -331,6 +331,32 @@ def test_check_outputs_replaces_only_what_its_recogniser_accepts(tmp_path):
     assert digest(mine) == before
 
 
+def test_a_file_made_under_an_output_name_while_the_command_works_is_kept(tmp_path):
+    """Checked at the start, written at the end: what happens to the name in between counts."""
+    pts, labels = np.zeros((3, 1, 3)), ["A"]
+    out = tmp_path / "m.csv"
+    check_outputs({"--csv": (out, (".csv",), is_talkface_markers_csv)})
+    out.write_text("someone else's\n")  # another program, while the command works
+    with pytest.raises(DataError, match="created or changed by another program while"):
+        write_markers_csv(out, pts, labels)
+    assert out.read_text() == "someone else's\n" and sorted(tmp_path.iterdir()) == [out]
+    own = write_markers_csv(tmp_path / "own.csv", pts, labels)
+    check_outputs({"--csv": (own, (".csv",), is_talkface_markers_csv)})
+    os.replace(foreign_markers_csv(tmp_path / "x.csv"), own)  # talkface's file replaced
+    before = digest(own)
+    with pytest.raises(DataError, match="created or changed by another program while"):
+        write_markers_csv(own, pts, labels)
+    assert digest(own) == before
+    # unchanged since the check: written; and once written, the name is free again
+    fresh = tmp_path / "fresh.csv"
+    check_outputs({"--csv": (fresh, (".csv",), is_talkface_markers_csv)})
+    write_markers_csv(fresh, pts, labels)
+    fresh.unlink()
+    fresh.write_text("mine now\n")
+    write_markers_csv(fresh, pts, labels)  # a library call of its own: no command's check
+    assert is_talkface_markers_csv(fresh)
+
+
 # -- the commands --------------------------------------------------------------------------------
 
 ANIMATE_OUTPUTS = {  # option: (file name, writer of a foreign file, recogniser)

@@ -100,7 +100,9 @@ def atomic_output(path: str | Path, suffix: str | None = None, *,
             _fsync_file(tmp_path)
         os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes files private (0600)
         check_output_file(path)  # it may have become something else while we wrote
+        _check_unchanged_since_checked(path)
         os.replace(tmp_path, path)
+        _CHECKED.pop(os.path.realpath(path), None)
         if durable:
             _fsync_dir(path.parent)
     except OSError as exc:
@@ -274,9 +276,14 @@ def check_outputs(
         Every file the command reads; no output may resolve to one of them.
     overwrite : bool
         Replace existing output files whoever wrote them (the user's ``--overwrite``).
+
+    What each output was when checked is remembered until it is written: a file that another
+    program creates or replaces under the name in the meantime is not replaced
+    (:func:`atomic_output` refuses the rename, one line).
     """
     inputs = [p for p in inputs if p is not None]
     seen: dict[str, str] = {}
+    checked: dict[str, tuple[int, int, int, int] | None] = {}
     for option, (path, suffixes, is_ours) in outputs.items():
         if path is None:
             continue
@@ -286,6 +293,33 @@ def check_outputs(
         if key in seen:
             raise DataError(path, f"{option} and {seen[key]} name the same file")
         seen[key] = option
+        checked[key] = _identity(target)
+    _CHECKED.clear()
+    _CHECKED.update(checked)
+
+
+#: the outputs the last :func:`check_outputs` of this process passed: real path -> what was
+#: there then (None: nothing; else device, inode, size, modification time). Until a file is
+#: written, :func:`atomic_output` refuses to rename onto one of them if that changed since: a
+#: file another program made or replaced under the output's name while the command worked is
+#: kept, not replaced.
+_CHECKED: dict[str, tuple[int, int, int, int] | None] = {}
+
+
+def _identity(path: str | Path) -> tuple[int, int, int, int] | None:
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def _check_unchanged_since_checked(path: Path) -> None:
+    key = os.path.realpath(path)
+    if key in _CHECKED and _identity(path) != _CHECKED[key]:
+        raise DataError(path, "was created or changed by another program while talkface "
+                              "worked; it was left as it is and the new output was not "
+                              "written (give another name)")
 
 
 def _never(path: Path) -> bool:
