@@ -69,6 +69,62 @@ _POSTERIOR_TOL = 1e-9
 _POSTERIOR_DROP = 1e-40
 
 
+# exp by range reduction, x = k ln 2 + r with |r| <= ln 2 / 2 (ln 2 in two parts, Cody-Waite,
+# as fdlibm), and e^r by its Taylor polynomial to degree 13 (the remainder is below 1e-17 of
+# the value).
+_LOG2E = 1.4426950408889634
+_LN2_HI = 0.6931471803691238
+_LN2_LO = 1.9082149292705877e-10
+_EXP_MIN = -708.0  # below this e^x is not a normal double: returned as 0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")
+def _exp_nonpositive(x, n, bits):
+    """``x[:n] = exp(x[:n])`` in place, for ``x <= 0``: 0 at or below ``_EXP_MIN`` (-708, where
+    e^x leaves the normal doubles), NaN stays NaN; ``bits`` (>= n,) int64 scratch.
+
+    Within 2 ulp of ``math.exp`` (tests/dbn/test_kernels.py).  Why not ``math.exp``: that is
+    a libm call per value, which the compiler cannot vectorise; these two loops are plain
+    arithmetic (2^k is built in the exponent bits), which it does: the forward pass's exps of a
+    frame's chain states, about 20 values, 16 -> 11 ms of the benchmark's E-step.
+    """
+    scale = bits.view(np.float64)
+    for i in range(n):
+        v = x[i]
+        low = v <= _EXP_MIN
+        v = _EXP_MIN if low else v
+        kf = np.rint(v * _LOG2E)
+        r = v - kf * _LN2_HI
+        r = r - kf * _LN2_LO
+        p = 1.0 / 6227020800.0
+        p = p * r + 1.0 / 479001600.0
+        p = p * r + 1.0 / 39916800.0
+        p = p * r + 1.0 / 3628800.0
+        p = p * r + 1.0 / 362880.0
+        p = p * r + 1.0 / 40320.0
+        p = p * r + 1.0 / 5040.0
+        p = p * r + 1.0 / 720.0
+        p = p * r + 1.0 / 120.0
+        p = p * r + 1.0 / 24.0
+        p = p * r + 1.0 / 6.0
+        p = p * r + 0.5
+        p = p * r + 1.0
+        p = p * r + 1.0
+        bits[i] = (np.int64(kf) + np.int64(1023)) << np.int64(52)  # 2^k (k >= -1022)
+        x[i] = 0.0 if low else p
+    for i in range(n):
+        x[i] = x[i] * scale[i]
+
+
+@njit(cache=True, nogil=True)
+def exp_nonpositive(x):
+    """``exp`` of an array of values ``<= 0`` as the scaled forward pass takes it (a copy;
+    for the tests)."""
+    out = x.copy()
+    _exp_nonpositive(out, out.size, np.empty(out.size, dtype=np.int64))
+    return out
+
+
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _viterbi_window(delta, best, bp, t, offsets, dia_lp, la, lv, acol, vcol, lo, hi):
     """Max-plus step of frame ``t`` over the joint states ``lo..hi``; ``delta`` must hold
@@ -144,17 +200,24 @@ NOT_FINITE = 3  # a non-finite statistic
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift):
-    """``A_t = sum_{u <= t} log c_u + shift_u`` (T,), the log of frame t's total forward mass
-    as the scaled pass kept it, and ``g_t`` (T,), the sum of the later frames' largest audio
-    and visual chain-state log-likelihoods plus the largest final weight: every backward value
-    is at most ``exp(g_t)`` (transition rows sum to at most one)."""
-    T = la.shape[0]
+def _frame_mass(c, shift):
+    """``A_t = sum_{u <= t} log c_u + shift_u`` (T,): the log of frame t's total forward mass
+    as the scaled pass kept it."""
+    T = c.size
     a_t = np.empty(T)
     acc = 0.0
     for t in range(T):
         acc += math.log(c[t]) + shift[t]
         a_t[t] = acc
+    return a_t
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _coarse_suffix(la, lv, final_lp):
+    """``g_t`` (T,): the sum of the later frames' largest audio and visual chain-state
+    log-likelihoods plus the largest final weight, so every backward value is at most
+    ``exp(g_t)`` (transition rows sum to at most one)."""
+    T = la.shape[0]
     g_t = np.empty(T)
     g = -np.inf
     for s in range(final_lp.size):
@@ -162,7 +225,7 @@ def _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift):
     for t in range(T - 1, -1, -1):
         g_t[t] = g
         g += _row_max(la, t) + _row_max(lv, t)
-    return a_t, g_t
+    return g_t
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -258,7 +321,8 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
         return np.inf
     # A coarser bound first: eta_t(s) <= g_t.  Events it already shows negligible count with
     # that bound; only the others need the recursion.
-    a_t, g_t = _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift)
+    a_t = _frame_mass(c, shift)
+    g_t = _coarse_suffix(la, lv, final_lp)
     total = 0.0
     need = np.zeros(ev_ptr[T], dtype=np.bool_)
     # The lowest state of the events of frames <= t that need eta: eta_t is computed from there.
@@ -329,7 +393,7 @@ def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp, alph
     dmax = offsets[M - 1]
     if not np.isfinite(log_prob):
         return np.inf
-    a_t, _ = _frame_mass_and_coarse_suffix(la, lv, final_lp, c, shift)
+    a_t = _frame_mass(c, shift)
     # eta_t (the emission-only suffix bound of dropped_mass_bound) of every state at every
     # frame: all T x S of them if they fit in _ETA_STORE numbers (one backward sweep), else
     # kept at the last frame of each segment of K frames and recomputed a segment at a time as
@@ -498,6 +562,9 @@ def scaled_fb(
     stamp_v = np.full(Sv, -1)
     cols_a = np.empty(Sa, dtype=np.int64)
     cols_v = np.empty(Sv, dtype=np.int64)
+    xa_tmp = np.empty(Sa)
+    xv_tmp = np.empty(Sv)
+    exp_bits = np.empty(max(Sa, Sv), dtype=np.int64)
     pre = np.zeros(S)
     plo = S
     phi = -1
@@ -551,9 +618,15 @@ def scaled_fb(
         if not (np.isfinite(ma) and np.isfinite(mv)):
             return UNDERFLOW, -np.inf
         for i in range(na):
-            ea[cols_a[i]] = math.exp(la[t, cols_a[i]] - ma)
+            xa_tmp[i] = la[t, cols_a[i]] - ma
         for i in range(nv):
-            ev[cols_v[i]] = math.exp(lv[t, cols_v[i]] - mv)
+            xv_tmp[i] = lv[t, cols_v[i]] - mv
+        _exp_nonpositive(xa_tmp, na, exp_bits)
+        _exp_nonpositive(xv_tmp, nv, exp_bits)
+        for i in range(na):
+            ea[cols_a[i]] = xa_tmp[i]
+        for i in range(nv):
+            ev[cols_v[i]] = xv_tmp[i]
         tot = 0.0
         ut = np.uint64(t)
         for s in range(np.uint64(wlo), np.uint64(whi + 1)):

@@ -1,0 +1,45 @@
+"""The scaled forward pass's vectorised exp against the C library's (``math.exp``)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from talkface.dbn import kernels
+
+ULP = np.finfo(np.float64).eps  # 2.2e-16, the spacing of doubles in [1, 2)
+
+
+def _reference(x: np.ndarray) -> np.ndarray:
+    return np.array([math.exp(v) if v == v else math.nan for v in x])
+
+
+def test_exp_is_within_two_ulp_of_the_c_library_over_its_range(rng):
+    # Uniform over the whole range the forward pass feeds it (values shifted by their maxima),
+    # dense near 0 (most of a frame's states) and around the multiples of ln 2 / 2 where the
+    # range reduction changes k.
+    half_ln2 = math.log(2.0) / 2
+    x = np.concatenate([
+        -rng.uniform(0.0, 708.0, 200_000),
+        -rng.exponential(1.0, 100_000),
+        -(np.arange(1, 2000) * half_ln2)[:, None] + rng.uniform(-1e-9, 1e-9, (1999, 20)),
+    ], axis=None)
+    x = x[x > -708.0]
+    got = kernels.exp_nonpositive(x)
+    ref = _reference(x)
+    rel = np.abs(got - ref) / ref
+    assert rel.max() <= 2 * ULP, (x[np.argmax(rel)], rel.max() / ULP)
+
+
+def test_exp_edges():
+    x = np.array([0.0, -0.0, -5e-324, -1e-300, -1e-17, -707.999, -708.0, -708.5, -745.2, -1e6,
+                  -np.inf, np.nan])
+    got = kernels.exp_nonpositive(x)
+    assert got[0] == 1.0 and got[1] == 1.0 and got[2] == 1.0 and got[3] == 1.0
+    assert got[4] == math.exp(-1e-17)
+    assert abs(got[5] / math.exp(-707.999) - 1.0) <= 2 * ULP
+    # At and below -708 e^x is (nearly) not a normal double: exactly 0, never a denormal
+    # (the scaled pass records such a state as a drop event from its log value).
+    assert np.all(got[6:11] == 0.0)
+    assert math.isnan(got[11])
