@@ -77,3 +77,32 @@ def test_tied_emission_columns_for_repeated_phones():
 def test_bad_topology_raises(args, match):
     with pytest.raises(ParameterError, match=match):
         Topology(*args)
+
+
+@pytest.mark.parametrize("free_end", [False, True])
+def test_sentence_arrays_are_their_definition(rng, free_end):
+    """The compiled fill of :func:`decoding.sentence_arrays` against the definition written with
+    numpy: arcs by diagonals, entry on state 0, the exit (or a free end), and the logs."""
+    from talkface.dbn import decoding
+
+    topo = Topology(3, 3, 2)
+    sen = build_sentence(topo, np.array([4, 1, 4, 0, 2]))
+    arc_p = rng.uniform(0.05, 0.6, size=(5, int(sen.dia_arc.max()) // 5 + 1))
+    arc_p[1, 0] = 0.0  # a structural zero inside the flat table: its log must be -inf
+    sa = decoding.sentence_arrays(sen, arc_p, free_end=free_end)
+    flat = arc_p.reshape(-1)
+    dia_p = np.where(sen.dia_arc >= 0, flat[np.maximum(sen.dia_arc, 0)], 0.0)
+    final_p = np.zeros(sen.n_states)
+    if free_end:
+        final_p[:] = 1.0
+        dia_p[int(np.flatnonzero(sen.offsets == 0)[0]), -1] = 1.0
+    else:
+        final_p[-1] = flat[sen.final_arc]
+    start_p = np.zeros(sen.n_states)
+    start_p[0] = 1.0
+    with np.errstate(divide="ignore"):
+        for got, want in ((sa.dia_p, dia_p), (sa.start_p, start_p), (sa.final_p, final_p),
+                          (sa.dia_lp, np.log(dia_p)), (sa.start_lp, np.log(start_p)),
+                          (sa.final_lp, np.log(final_p))):
+            np.testing.assert_array_equal(got, want)
+    assert sa.final_arc == (-1 if free_end else sen.final_arc)

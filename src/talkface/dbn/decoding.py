@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from numba import njit
 
 from talkface.dbn import kernels
 from talkface.dbn.topology import SentenceModel
@@ -110,19 +111,49 @@ def sentence_arrays(
     flat = np.ascontiguousarray(arc_p, dtype=np.float64).reshape(-1)
     S = sentence.n_states
     dia_arc = sentence.dia_arc
-    dia_p = np.where(dia_arc >= 0, flat[np.maximum(dia_arc, 0)], 0.0)
-    final_p = np.zeros(S)
-    final_arc = sentence.final_arc
-    if free_end:
-        final_p[:] = 1.0
-        final_arc = -1
-        # The last state absorbs: its row sums to one without the exit.
-        dia_p[int(np.flatnonzero(sentence.offsets == 0)[0]), S - 1] = 1.0
-    else:
-        final_p[S - 1] = flat[final_arc]
-    start_p = np.zeros(S)
+    M = dia_arc.shape[0]
+    dia_p, dia_lp = np.empty((M, S)), np.empty((M, S))
+    start_p, start_lp, final_p, final_lp = np.empty(S), np.empty(S), np.empty(S), np.empty(S)
+    final_arc = -1 if free_end else sentence.final_arc
+    # The last state absorbs with a free end: its row sums to one without the exit.
+    self_loops = int(np.flatnonzero(sentence.offsets == 0)[0]) if free_end else -1
+    _fill_sentence(flat, dia_arc, final_arc, self_loops, dia_p, dia_lp, start_p, start_lp,
+                   final_p, final_lp)
+    sa = SentenceArrays(sentence, dia_p, start_p, final_p, final_arc, flat, free_end)
+    # The logs, taken in the same pass (three numpy logs per utterance cost the E-step more
+    # than the kernel's backward pass), stored as the cached properties would compute them.
+    sa.__dict__.update(dia_lp=dia_lp, start_lp=start_lp, final_lp=final_lp)
+    return sa
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _fill_sentence(flat, dia_arc, final_arc, self_loops, dia_p, dia_lp, start_p, start_lp,
+                   final_p, final_lp):
+    """The arrays of :func:`sentence_arrays` and their logs (``-inf`` for zeros): ``dia_p[m, s] =
+    flat[dia_arc[m, s]]`` (0 where ``dia_arc < 0``), all entry mass on state 0, the final
+    weight ``flat[final_arc]`` on the last state (ones everywhere and the last state's self
+    loop 1 with a free end: ``final_arc < 0``, ``self_loops`` its diagonal)."""
+    M, S = dia_arc.shape
+    for m in range(M):
+        for s in range(S):
+            k = dia_arc[m, s]
+            p = flat[k] if k >= 0 else 0.0
+            if m == self_loops and s == S - 1:
+                p = 1.0
+            dia_p[m, s] = p
+            dia_lp[m, s] = math.log(p) if p != 0.0 else -np.inf
+    for s in range(S):
+        start_p[s] = 0.0
+        start_lp[s] = -np.inf
+        f = 1.0 if final_arc < 0 else 0.0
+        final_p[s] = f
+        final_lp[s] = 0.0 if f == 1.0 else -np.inf
     start_p[0] = 1.0
-    return SentenceArrays(sentence, dia_p, start_p, final_p, final_arc, flat, free_end)
+    start_lp[0] = 0.0
+    if final_arc >= 0:
+        f = flat[final_arc]
+        final_p[S - 1] = f
+        final_lp[S - 1] = math.log(f) if f != 0.0 else -np.inf
 
 
 class Workspace:

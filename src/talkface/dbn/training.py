@@ -50,6 +50,7 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from talkface.dbn import decoding, kernels
 from talkface.dbn.emissions import augment, chain_tables, gaussian_mstep, gaussian_table
@@ -195,8 +196,25 @@ def _columns(Wa, ca, Wv, cv, sen):
     """The sentence's chain-state columns of the :func:`gaussian_table` forms, for
     :func:`chain_tables`: C-contiguous, because a column gather ``W[:, states]`` is F-ordered
     and runs the product 1.3-1.6x slower (the E-step tables 93 -> 71 us per utterance)."""
-    a, v = sen.audio_states, sen.visual_states
-    return (np.ascontiguousarray(Wa[:, a]), ca[a], np.ascontiguousarray(Wv[:, v]), cv[v])
+    return (*_gather_columns(Wa, ca, sen.audio_states), *_gather_columns(Wv, cv, sen.visual_states))
+
+
+def _gather_columns(W, c, states):
+    """``W[:, states]`` (C-contiguous) and ``c[states]``, in one compiled call (four numpy
+    gathers per utterance cost the E-step 3.8 ms of its 0.12 s)."""
+    out_w = np.empty((W.shape[0], states.size))
+    out_c = np.empty(states.size)
+    _gather_into(W, c, states, out_w, out_c)
+    return out_w, out_c
+
+
+@njit(cache=True, nogil=True)
+def _gather_into(W, c, states, out_w, out_c):
+    for j in range(states.size):
+        k = states[j]
+        out_c[j] = c[k]
+        for i in range(W.shape[0]):
+            out_w[i, j] = W[i, k]
 
 
 def _moments(occ, x):
