@@ -191,7 +191,7 @@ MUTANTS = [
        "shadow bound: what leaves the shadow is not charged", "stability", "estep"),
     _m("M87", "dbn/kernels.py", "                nxt[j] = mx + math.log(acc) + la[t, acol[j]] + lv[t, vcol[j]]", "                nxt[j] = mx + math.log(acc)",
        "shadow bound: the shadow's recursion leaves out the emissions", "stability", "estep"),
-    _m("M88", "dbn/kernels.py", "            v = ev_lx[i] + a_t[t]", "            v = ev_lx[i]",
+    _m("M88", "dbn/kernels.py", "            v = _event_log(ev_share[i]) + a_t[t]", "            v = _event_log(ev_share[i])",
        "shadow bound: drop events enter the shadow in the frame's scale, not absolute", "stability", "estep"),
     _m("M89", "dbn/kernels.py", "            seg[last - i0] = ck[t // K]", "            seg[last - i0] = ck[n_seg - 1]",
        "shadow bound: every segment's suffix bounds start from the last frame's", "stability", "estep"),

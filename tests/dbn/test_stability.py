@@ -36,7 +36,7 @@ def _both_bounds(sa, ws, la, lv, log_prob):
     left in ``ws``: ``(dropped_mass_bound, shadow_mass_bound)``."""
     sen = sa.sentence
     T, S = la.shape[0], sa.n_states
-    ev = (ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_lx", (T * S,)),
+    ev = (ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_share", (T * S,)),
           ws.get("ev_ptr", (T + 1,), dtype=np.int64))
     c, shift = ws.get("c", (T,)), ws.get("shift", (T,))
     head = (la, lv, sen.audio_col, sen.visual_col, sen.offsets)

@@ -106,3 +106,17 @@ def test_sentence_arrays_are_their_definition(rng, free_end):
                           (sa.final_lp, np.log(final_p))):
             np.testing.assert_array_equal(got, want)
     assert sa.final_arc == (-1 if free_end else sen.final_arc)
+
+
+@pytest.mark.parametrize("n, k", [((3, 3), 2), ((3, 3), 1), ((3, 3), 0), ((2, 4), 2), ((4, 2), 3)])
+def test_chain_positions_map_back_to_the_tied_columns(n, k):
+    """Positions are untied (``l * N + i``); their columns give back the tied columns of every
+    joint state, and the positions of consecutive joint states span contiguous ranges."""
+    sen = build_sentence(Topology(*n, k), np.array([2, 0, 2, 1, 0, 2]))
+    apos, vpos, apcol, vpcol = sen.chain_positions
+    np.testing.assert_array_equal(apcol[apos], sen.audio_col)
+    np.testing.assert_array_equal(vpcol[vpos], sen.visual_col)
+    L = sen.phone_ids.size
+    for pos, N in ((apos, n[0]), (vpos, n[1])):
+        assert sorted(set(pos.tolist())) == list(range(L * N))
+        np.testing.assert_array_equal(pos // N, sen.position)  # a phone's own chain states

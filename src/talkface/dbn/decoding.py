@@ -240,7 +240,7 @@ def run_scaled(
     alpha = ws.get("alpha", (T, S))
     B = ws.get("B", (T, S))
     ev_s = ws.get("ev_s", (T * S,), dtype=np.int64)  # drop events (the check's records)
-    ev_lx = ws.get("ev_lx", (T * S,))
+    ev_share = ws.get("ev_share", (T * S,))
     ev_ptr = ws.get("ev_ptr", (T + 1,), dtype=np.int64)
     c = ws.get("c", (T,))
     shift = ws.get("shift", (T,))
@@ -252,9 +252,10 @@ def run_scaled(
     else:
         xa, xv, occ_ga, sxx_a, sx_a, occ_gv, sxx_v, sx_v = moments
     status, log_prob = kernels.scaled_fb(
-        la, lv, xa, xv, sen.audio_col, sen.visual_col, sen.offsets, sa.dia_p, sa.dia_lp,
+        la, lv, xa, xv, sen.audio_col, sen.visual_col, *sen.chain_positions, sen.offsets,
+        sa.dia_p, sa.dia_lp,
         sa.start_p, sa.start_lp, sa.final_p, sa.final_lp, sen.dia_arc, sa.final_arc,
-        alpha, B, ev_s, ev_lx, ev_ptr, c, shift, lo, hi,
+        alpha, B, ev_s, ev_share, ev_ptr, c, shift, lo, hi,
         gamma, occ_a, occ_v, sen.audio_states, sen.visual_states,
         occ_ga, sxx_a, sx_a, occ_gv, sxx_v, sx_v, arc_counts,
         check, backward, gamma.size > 0, occ_a.size > 0, moments is not None,

@@ -58,6 +58,12 @@ _FORWARD_DROP = 1e-240
 # normalised, so each lost one is below the smallest normal double; at most 8 diagonals).
 _PRE_FLOOR = 8 * 2.3e-308
 _DROPPED_TOL = 1e-12  # the dropped forward mass may be at most this share of p(O)
+# A drop event's share is recorded as the share itself where its factors are normal doubles
+# (the product of the emission and ``pre`` above this, the emission not capped), times this
+# factor for the roundings (those of the exps' arguments, |x| <= 708, are up to 1e-13 of the
+# value; the log form has the same), else as its log, from the log values.
+_LINEAR_SHARE_MIN = 1e-290
+_SHARE_ROUNDING = 1.0 + 1e-9
 _COARSE_ENOUGH = -40.0  # log of an event's share below which the coarse bound is used
 _ETA_SEGMENT = 64  # frames per segment of the shadow bound's suffix bounds
 _ETA_STORE = 4_000_000  # up to this many (32 MB) the shadow bound keeps all of them
@@ -287,18 +293,27 @@ def _eta_step(eta, nxt, la, lv, t1, acol, vcol, offsets, arc0, s_lo, s_hi, top):
             dst[i] = max(dst[i], src[i] + msk[i])
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _event_log(share):
+    """The log of a drop event's recorded share (recorded as the share, > 0, or its log, <= 0:
+    a dropped share is at most 1e-240, so the two never meet)."""
+    return math.log(share) if share > 0.0 else share
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, log_prob,
-                       ev_s, ev_lx, ev_ptr, phi0):
+                       ev_s, ev_share, ev_ptr, phi0):
     """An upper bound of the forward mass the scaled pass dropped, as a share of its answer.
 
     Every path the scaled forward pass lost was first dropped at one *drop event* ``(t, s)``
     (a state of frame t whose share of the frame's mass fell to ``_FORWARD_DROP`` or below); the
-    events of frame t are ``ev_s[ev_ptr[t]:ev_ptr[t + 1]]``, with ``ev_lx`` the log of (an upper
-    bound of) the share dropped.  With ``A_t = sum_{u <= t} log c_u + shift_u`` the log of the
-    frame's total forward mass, the mass dropped at ``(t, s)`` is at most
-    ``exp(ev_lx + A_t)``, and what it would have added to ``p(O)`` is that times the backward
-    value ``beta_t(s)``.  The rows of the transition matrix sum to at most one, so
+    events of frame t are ``ev_s[ev_ptr[t]:ev_ptr[t + 1]]``, with ``ev_share`` (an upper bound
+    of) the share dropped, ``x`` say, recorded as ``x`` itself (> 0) or as ``log x`` (<= 0; where
+    the linear product would have been inexact, see :func:`scaled_fb`).  With ``A_t = sum_{u <=
+    t} log c_u + shift_u`` the log of the frame's total forward mass, the mass dropped at
+    ``(t, s)`` is at most ``exp(log x + A_t)``, and what it would have added to ``p(O)`` is that
+    times the backward value ``beta_t(s)``.  The rows of the transition matrix sum to at most
+    one, so
     ``beta_t(s) = sum_j a(s -> j) b_{t+1}(j) beta_{t+1}(j) <= max_j b_{t+1}(j) beta_{t+1}(j)``,
     and by induction ``beta_t(s) <= exp(eta_t(s))`` with the max-plus recursion over the arcs
     that exist, emissions only (no transition probabilities)::
@@ -306,7 +321,7 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
         eta_{T-1}(s) = log final_p(s),
         eta_t(s) = max_{j : a(s -> j) > 0} la[t+1, acol[j]] + lv[t+1, vcol[j]] + eta_{t+1}(j).
 
-    Returns ``sum over events exp(ev_lx + A_t + eta_t(s) - log_prob)``, which bounds the
+    Returns ``sum over events exp(log x + A_t + eta_t(s) - log_prob)``, which bounds the
     relative error of the scaled ``p(O)`` (``inf`` if ``log_prob`` is not finite).  Nothing is
     pruned: ``eta_t`` is computed over every state from the lowest event state of frames
     ``<= t`` to the highest state reachable at t.  It ignores transition probabilities, so it
@@ -330,13 +345,35 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
     cur = S
     for t in range(T):
         base = a_t[t] - log_prob + g_t[t]
-        for i in range(ev_ptr[t], ev_ptr[t + 1]):
-            e = ev_lx[i] + base
-            if e <= _COARSE_ENOUGH:
-                total += math.exp(e)
+        i0 = ev_ptr[t]
+        i1 = ev_ptr[t + 1]
+        # The frame's events at once where that is negligible: the sum of the linear shares
+        # and n times the largest of the logged ones (one log and two exps per frame, not a
+        # log and an exp per event; the decisions are never laxer than one per event).
+        lin = 0.0
+        top = -np.inf
+        n_log = 0
+        for i in range(i0, i1):
+            x = ev_share[i]
+            if x > 0.0:
+                lin += x
             else:
-                need[i] = True
-                cur = min(cur, ev_s[i])
+                top = max(top, x)
+                n_log += 1
+        l_lin = math.log(lin) if lin > 0.0 else -np.inf
+        if l_lin + base <= _COARSE_ENOUGH and top + base <= _COARSE_ENOUGH:
+            if lin > 0.0:
+                total += math.exp(l_lin + base)
+            if n_log:
+                total += n_log * math.exp(top + base)
+        else:
+            for i in range(i0, i1):
+                e = _event_log(ev_share[i]) + base
+                if e <= _COARSE_ENOUGH:
+                    total += math.exp(e)
+                else:
+                    need[i] = True
+                    cur = min(cur, ev_s[i])
         low[t] = cur
     if cur == S:
         return total
@@ -350,7 +387,7 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
         base = a_t[t] - log_prob
         for i in range(ev_ptr[t], ev_ptr[t + 1]):
             if need[i]:
-                e = ev_lx[i] + base + eta[ev_s[i]]
+                e = _event_log(ev_share[i]) + base + eta[ev_s[i]]
                 if e > 0.0:
                     return np.inf
                 total += math.exp(e)
@@ -361,7 +398,7 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp, alpha, lo, hi, c,
-                      shift, log_prob, ev_s, ev_lx, ev_ptr):
+                      shift, log_prob, ev_s, ev_share, ev_ptr):
     """A second, tighter upper bound of the dropped forward mass's share of p(O): the dropped
     mass followed forward exactly, until it meets mass the scaled pass kept.
 
@@ -456,7 +493,7 @@ def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp, alph
             dlo = S
         for i in range(ev_ptr[t], ev_ptr[t + 1]):
             j = ev_s[i]
-            v = ev_lx[i] + a_t[t]
+            v = _event_log(ev_share[i]) + a_t[t]
             w = shadow[j]
             if j < dlo or j > dhi or w == -np.inf:
                 shadow[j] = v
@@ -495,8 +532,9 @@ def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp, alph
 @njit(cache=True, nogil=True, error_model="numpy")
 def scaled_fb(
     la, lv, xa, xv,
-    acol, vcol, offsets, dia_p, dia_lp, start_p, start_lp, final_p, final_lp, dia_arc, final_arc,
-    alpha, B, ev_s, ev_lx, ev_ptr, c, shift, lo, hi,
+    acol, vcol, apos, vpos, apcol, vpcol, offsets, dia_p, dia_lp, start_p, start_lp, final_p,
+    final_lp, dia_arc, final_arc,
+    alpha, B, ev_s, ev_share, ev_ptr, c, shift, lo, hi,
     gamma, occ_a, occ_v, a_glob, v_glob, occ_ga, sxx_ga, sx_ga, occ_gv, sxx_gv, sx_gv,
     arc_counts, check, backward, store_gamma, occ_tables, moments,
 ):
@@ -505,18 +543,22 @@ def scaled_fb(
     Emissions: the chain-state tables ``la`` (T, Sa), ``lv`` (T, Sv) (stream-weighted
     log-likelihoods), ``log b_t(s) = la[t, acol[s]] + lv[t, vcol[s]]`` (Eq. 9).  ``xa`` (T, 2Da),
     ``xv`` (T, 2Dv) are the augmented features ``[x*x, x]`` the moments are taken of (zero
-    width for a stream without moments).
+    width for a stream without moments).  ``apos`` (S,), ``apcol`` (L*Na,): each joint state's
+    audio chain state by position and each position's column (``acol == apcol[apos]``;
+    :attr:`~talkface.dbn.topology.SentenceModel.chain_positions`), likewise ``vpos``, ``vpcol``.
 
     **Forward** (each frame t): only the chain states of the *active window* (the joint states
     whose scaled forward mass is above ``_FORWARD_DROP``: ``lo[t] <= s <= hi[t]``, and their
-    successors) are exponentiated, shifted by their maxima (``shift[t] = max la[t, k] +
-    max lv[t, k]`` over the window's chain states k), and ``alpha[t] = p(q_t | O_1..t)`` (rows
+    successors) are exponentiated, over the contiguous range of chain positions the window
+    spans, shifted by their maxima (``shift[t] = max la[t, k] + max lv[t, k]`` over those
+    positions' columns k), and ``alpha[t] = p(q_t | O_1..t)`` (rows
     sum to 1, written only inside the window), ``B[t, s]`` the shifted joint emission and
     ``c[t]`` the normaliser, so that
     ``log p(O) = sum_t log c[t] + shift[t] + log sum_s alpha[T-1, s] final_p[s]``.  A frame whose
     normaliser falls below ``_TINY`` is recomputed with an exact shift (its best reachable
     state).  With ``check``, every state the flush drops is recorded as a drop event
-    (``ev_s``, ``ev_lx``, ``ev_ptr``: its state and the log of its share of the frame's mass).
+    (``ev_s``, ``ev_share``, ``ev_ptr``: its state and its share of the frame's mass, as the
+    share or its log: :func:`dropped_mass_bound`).
 
     **Checks** (``check``): the scaled recursion flushes states whose share of the forward mass
     is at most 1e-240, which loses the true path after an outlier frame, or a crowd of paths
@@ -556,15 +598,32 @@ def scaled_fb(
     Sa = la.shape[1]
     Sv = lv.shape[1]
     accumulate = occ_tables or moments
-    ea = np.empty(Sa)
-    ev = np.empty(Sv)
     stamp_a = np.full(Sa, -1)
     stamp_v = np.full(Sv, -1)
-    cols_a = np.empty(Sa, dtype=np.int64)
-    cols_v = np.empty(Sv, dtype=np.int64)
-    xa_tmp = np.empty(Sa)
-    xv_tmp = np.empty(Sv)
-    exp_bits = np.empty(max(Sa, Sv), dtype=np.int64)
+    # The range of chain positions a window lo..hi spans: [first_a[lo], last_a[hi]] (a suffix
+    # minimum and a prefix maximum of apos; apos rises with s in the lexicographic joint order,
+    # so the range is exact for audio and at most a phone's states wider for visual).
+    first_a = np.empty(S, dtype=np.int64)
+    last_a = np.empty(S, dtype=np.int64)
+    first_v = np.empty(S, dtype=np.int64)
+    last_v = np.empty(S, dtype=np.int64)
+    lo_a = apcol.size
+    lo_v = vpcol.size
+    for s in range(S - 1, -1, -1):
+        lo_a = min(lo_a, apos[s])
+        lo_v = min(lo_v, vpos[s])
+        first_a[s] = lo_a
+        first_v[s] = lo_v
+    hi_a = -1
+    hi_v = -1
+    for s in range(S):
+        hi_a = max(hi_a, apos[s])
+        hi_v = max(hi_v, vpos[s])
+        last_a[s] = hi_a
+        last_v[s] = hi_v
+    ea = np.empty(apcol.size)  # exps of a frame's range of positions, from its first
+    ev = np.empty(vpcol.size)
+    exp_bits = np.empty(max(apcol.size, vpcol.size), dtype=np.int64)
     pre = np.zeros(S)
     plo = S
     phi = -1
@@ -597,40 +656,34 @@ def scaled_fb(
                 um = np.uint64(m)
                 for s in range(np.uint64(plo + d), np.uint64(min(phi + d, whi) + 1)):
                     pre[s] += dia_p[um, s] * alpha[ut1, s - ud]
-        # The chain states the window needs (exp only of those), shifted by their maxima.
-        na = 0
-        nv = 0
+        # The chain positions the window spans (exp only of those), shifted by their maxima:
+        # a contiguous range, so no per-state bookkeeping of which tied columns are needed.
+        ka0 = first_a[wlo]
+        kv0 = first_v[wlo]
+        na = last_a[whi] + 1 - ka0
+        nv = last_v[whi] + 1 - kv0
         ma = -np.inf
         mv = -np.inf
-        for s in range(wlo, whi + 1):
-            ka = acol[s]
-            kv = vcol[s]
-            if stamp_a[ka] != t:
-                stamp_a[ka] = t
-                cols_a[na] = ka
-                na += 1
-                ma = max(ma, la[t, ka])
-            if stamp_v[kv] != t:
-                stamp_v[kv] = t
-                cols_v[nv] = kv
-                nv += 1
-                mv = max(mv, lv[t, kv])
+        for i in range(na):
+            x = la[t, apcol[ka0 + i]]
+            ea[i] = x
+            ma = max(ma, x)
+        for i in range(nv):
+            x = lv[t, vpcol[kv0 + i]]
+            ev[i] = x
+            mv = max(mv, x)
         if not (np.isfinite(ma) and np.isfinite(mv)):
             return UNDERFLOW, -np.inf
         for i in range(na):
-            xa_tmp[i] = la[t, cols_a[i]] - ma
+            ea[i] -= ma
         for i in range(nv):
-            xv_tmp[i] = lv[t, cols_v[i]] - mv
-        _exp_nonpositive(xa_tmp, na, exp_bits)
-        _exp_nonpositive(xv_tmp, nv, exp_bits)
-        for i in range(na):
-            ea[cols_a[i]] = xa_tmp[i]
-        for i in range(nv):
-            ev[cols_v[i]] = xv_tmp[i]
+            ev[i] -= mv
+        _exp_nonpositive(ea, na, exp_bits)
+        _exp_nonpositive(ev, nv, exp_bits)
         tot = 0.0
         ut = np.uint64(t)
         for s in range(np.uint64(wlo), np.uint64(whi + 1)):
-            bb = ea[np.uint64(acol[s])] * ev[np.uint64(vcol[s])]
+            bb = ea[np.uint64(apos[s] - ka0)] * ev[np.uint64(vpos[s] - kv0)]
             B[ut, s] = bb
             x = bb * pre[s]
             alpha[ut, s] = x
@@ -674,12 +727,19 @@ def scaled_fb(
             else:
                 alpha[t, s] = 0.0
                 if check:
-                    # The dropped share of the frame's mass, from the log values (the exp of
-                    # the emission or the products in ``pre`` may have underflowed to 0):
-                    # an upper bound of it, by the floor on what ``pre`` can have lost.
+                    # An upper bound of the dropped share of the frame's mass, by the floor on
+                    # what ``pre`` can have lost: ``(pre + floor) b / c``.  Linear where the
+                    # emission b is an exact normal double (not underflowed, not capped in a
+                    # recomputed frame) and the product too; else from the log values (no
+                    # log per event: 5 per frame cost the check a third of its time).
                     ev_s[n_ev] = s
-                    ev_lx[n_ev] = (math.log(pre[s] + _PRE_FLOOR) + la[t, acol[s]]
-                                   + lv[t, vcol[s]] - sh - ltot)
+                    bb = B[ut, s]
+                    xl = (pre[s] + _PRE_FLOOR) * bb
+                    if xl > _LINEAR_SHARE_MIN and bb < 1e300:
+                        ev_share[n_ev] = xl * inv * _SHARE_ROUNDING
+                    else:
+                        ev_share[n_ev] = (math.log(pre[s] + _PRE_FLOOR) + la[t, acol[s]]
+                                          + lv[t, vcol[s]] - sh - ltot)
                     n_ev += 1
         ev_ptr[t + 1] = n_ev
         for s in range(wlo, whi + 1):
@@ -700,9 +760,9 @@ def scaled_fb(
     for t in range(T):
         log_prob += math.log(c[t]) + shift[t]
     if check and not (dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift,
-                                         log_prob, ev_s, ev_lx, ev_ptr, phi0) <= _DROPPED_TOL
+                                         log_prob, ev_s, ev_share, ev_ptr, phi0) <= _DROPPED_TOL
                       or shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp,
-                                           alpha, lo, hi, c, shift, log_prob, ev_s, ev_lx,
+                                           alpha, lo, hi, c, shift, log_prob, ev_s, ev_share,
                                            ev_ptr)
                       <= _DROPPED_TOL):
         return CHECK_FAILED, -np.inf

@@ -262,6 +262,30 @@ class SentenceModel:
             out += [ptr, order]
         return tuple(out)
 
+    @cached_property
+    def chain_positions(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The chain states of the sentence by *position* (untied: ``l * N + i``), for the
+        scaled forward pass, which exponentiates a frame's emissions over the contiguous range
+        of positions its window spans (no per-state bookkeeping of the tied columns).
+
+        Returns ``(audio_pos, visual_pos, audio_pos_col, visual_pos_col)``: the position of
+        each joint state's audio chain state (S,) and the emission column of each audio
+        position (L * Na,), so ``audio_col == audio_pos_col[audio_pos]`` (likewise visual).
+        """
+        L = self.phone_ids.size
+        topo = self.topology
+        st = topo.states
+        pos = np.arange(self.n_states) // st.shape[0]
+        k = np.arange(self.n_states) % st.shape[0]
+        out = []
+        for chain, n, col in ((0, topo.n_audio, self.audio_col),
+                              (1, topo.n_visual, self.visual_col)):
+            p = (pos * n + st[k, chain]).astype(np.int64)
+            pcol = np.empty(L * n, dtype=np.int64)
+            pcol[p] = col
+            out += [p, pcol]
+        return out[0], out[2], out[1], out[3]
+
     def local_states(self) -> np.ndarray:
         """``(S, 2)`` chain states ``(i_a, i_v)`` of each sentence joint state."""
         return np.tile(self.topology.states, (self.phone_ids.size, 1))
