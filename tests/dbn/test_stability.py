@@ -179,6 +179,24 @@ def test_impossible_utterance_is_reported_not_nan(rng):
     assert lp == -np.inf and np.all(path == -1)
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_non_finite_table_entry_is_refused_by_the_scaled_kernel(rng, bad):
+    """A NaN (or +inf) log-likelihood in a frame: the scaled pass must refuse the item (the
+    log domain decides), not carry NaN on or read past its arrays at the next frame.  Two
+    guards say so: the frame's non-finite maximum, and a frame that keeps no state."""
+    model = random_model("chmm", ("a", "b", "c"), (3, 3), 2, rng=rng)
+    sa = model.sentence_arrays(["a", "b", "c", "a"])
+    sen = sa.sentence
+    T = 40
+    la = rng.normal(size=(T, sen.audio_states.size))
+    lv = rng.normal(size=(T, sen.visual_states.size))
+    la[7, :] = bad
+    ws = decoding.Workspace()
+    for check in (True, False):
+        status, lp = decoding.run_scaled(sa, ws, la, lv, check=check)
+        assert status != kernels.OK and lp == -np.inf
+
+
 def _dropped_case(shortfall: float):
     """One C-HMM phone, seven frames, visual stream flat.  At frame 1 the states of the second
     audio state are 700 nats below the first's (their forward share, ~e^-700, is dropped);

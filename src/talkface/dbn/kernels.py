@@ -338,6 +338,27 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
     # that bound; only the others need the recursion.
     a_t = _frame_mass(c, shift)
     g_t = _coarse_suffix(la, lv, final_lp)
+    # Coarsest first, all events at once: the linear shares summed times the largest frame
+    # factor, and n times the largest logged term (no transcendental per frame or event).
+    lin = 0.0
+    top = -np.inf
+    n_log = 0
+    base_max = -np.inf
+    for t in range(T):
+        if ev_ptr[t + 1] == ev_ptr[t]:
+            continue
+        base = a_t[t] - log_prob + g_t[t]
+        base_max = max(base_max, base)
+        for i in range(ev_ptr[t], ev_ptr[t + 1]):
+            x = ev_share[i]
+            if x > 0.0:
+                lin += x
+            else:
+                top = max(top, x + base)
+                n_log += 1
+    l_all = math.log(lin) + base_max if lin > 0.0 else -np.inf
+    if l_all <= _COARSE_ENOUGH and top <= _COARSE_ENOUGH:
+        return math.exp(l_all) + n_log * math.exp(top)
     total = 0.0
     need = np.zeros(ev_ptr[T], dtype=np.bool_)
     # The lowest state of the events of frames <= t that need eta: eta_t is computed from there.
@@ -741,6 +762,8 @@ def scaled_fb(
                         ev_share[n_ev] = (math.log(pre[s] + _PRE_FLOOR) + la[t, acol[s]]
                                           + lv[t, vcol[s]] - sh - ltot)
                     n_ev += 1
+        if nhi < 0:  # nothing kept: a non-finite or overflowing normaliser
+            return UNDERFLOW, -np.inf
         ev_ptr[t + 1] = n_ev
         for s in range(wlo, whi + 1):
             if alpha[t, s] > 0.0:
