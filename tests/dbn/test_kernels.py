@@ -43,3 +43,40 @@ def test_exp_edges():
     # (the scaled pass records such a state as a drop event from its log value).
     assert np.all(got[6:11] == 0.0)
     assert math.isnan(got[11])
+
+
+def test_the_forward_pass_stores_every_window_states_shifted_joint_emission(rng):
+    """``B[t, s] = exp(la[t, acol[s]] + lv[t, vcol[s]] - shift[t])`` for every joint state of
+    every frame's window, kept or dropped (the check bounds what the dropped ones carried from
+    these values): the forward exponentiates the window's range of chain positions once per
+    frame, and a range too short would leave stale values behind."""
+    from oracles import random_model  # tests/oracles.py
+
+    from talkface.dbn import decoding
+
+    for kind, n, k in (("chmm", (3, 3), 2), ("chmm", (3, 3), 1), ("phmm", (3, 3), 2),
+                       ("chmm", (2, 4), 2)):
+        model = random_model(kind, ("a", "b", "c"), n, k, rng=rng)
+        phones = list(rng.choice(model.phones, size=10))
+        sa = model.sentence_arrays(phones)
+        sen = sa.sentence
+        T, S = 80, sa.n_states
+        # Flat tables with a mild spread: the forward mass spreads over wide windows whose
+        # top states (mid-phone, not all visual positions below them) still carry mass.
+        la = rng.normal(0.0, 0.5, size=(T, sen.audio_states.size))
+        lv = rng.normal(0.0, 0.5, size=(T, sen.visual_states.size))
+        ws = decoding.Workspace()
+        status, _ = decoding.run_scaled(sa, ws, la, lv, check=True, backward=False)
+        assert status == kernels.OK
+        B = ws.get("B", (T, S))
+        lo, hi = ws.get("lo", (T,), dtype=np.int64), ws.get("hi", (T,), dtype=np.int64)
+        shift = ws.get("shift", (T,))
+        dmax = int(sen.offsets[-1])
+        checked = 0
+        for t in range(1, T):
+            s = np.arange(lo[t - 1], min(S - 1, hi[t - 1] + dmax) + 1)
+            want = np.exp(np.minimum(la[t, sen.audio_col[s]] + lv[t, sen.visual_col[s]]
+                                     - shift[t], 700.0))
+            np.testing.assert_allclose(B[t, s], want, rtol=1e-12, atol=0)
+            checked += s.size
+        assert checked > 10 * T

@@ -282,6 +282,42 @@ def test_the_dropped_mass_bound_is_an_upper_bound():
     assert n_dropped >= 10 and n_tight >= 10  # both kinds of case were exercised
 
 
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_the_coarse_bound_of_all_events_at_once_is_above_the_per_event_one(seed):
+    """Where the dropped-mass bound settles an item at once (every drop negligible), its value
+    must still be at least the per-event coarse bound ``sum_i exp(log x_i + A_t - log p + g_t)``
+    computed here from the pass's own records with numpy (the shares dropped are ~e^-560, far
+    below what the enumeration of the test above can see, so only the records tell)."""
+    rng = np.random.default_rng(seed)
+    model = random_model("chmm", ("a", "b", "c"), (3, 3), 2, rng=rng)
+    phones = list(rng.choice(model.phones, size=12))
+    sa = model.sentence_arrays(phones)
+    sen = sa.sentence
+    _, _, path, _ = sample_utterance(model, phones, rng)
+    T = path.size
+    la = rng.normal(-30.0, 8.0, size=(T, sen.audio_states.size))
+    lv = rng.normal(-40.0, 8.0, size=(T, sen.visual_states.size))
+    la[np.arange(T), sen.audio_col[path]] += 25.0  # the sampled path's states stand out
+    lv[np.arange(T), sen.visual_col[path]] += 25.0
+    ws = decoding.Workspace()
+    status, log_prob = decoding.run_scaled(sa, ws, la, lv, check=True, backward=False)
+    assert status == kernels.OK
+    S = sa.n_states
+    ev_ptr = ws.get("ev_ptr", (T + 1,), dtype=np.int64)
+    x = ws.get("ev_share", (T * S,))[:ev_ptr[T]]
+    assert x.size > 100  # the pass dropped mass
+    log_x = np.where(x > 0, np.log(np.where(x > 0, x, 1.0)), x)
+    frame = np.repeat(np.arange(T), np.diff(ev_ptr))
+    a_t = np.cumsum(np.log(ws.get("c", (T,))) + ws.get("shift", (T,)))
+    peak = la.max(axis=1) + lv.max(axis=1)
+    g_t = np.concatenate([np.cumsum(peak[::-1])[::-1][1:], [0.0]]) + sa.final_lp.max()
+    per_event = logsumexp(log_x + (a_t - log_prob + g_t)[frame])
+    assert per_event <= -100.0  # every event negligible: settled at once
+    bound, _ = _both_bounds(sa, ws, la, lv, log_prob)
+    assert 0.0 < bound <= np.exp(-40.0)
+    assert np.log(bound) >= per_event - 1e-9, (np.log(bound), per_event)
+
+
 def test_a_long_utterance_keeps_the_scaled_answer_through_the_shadow_bound():
     """Over thousands of frames the coarse bounds, which let dropped mass follow the best
     emissions and pay no transition, exceed the tolerance; the shadow bound, which follows the

@@ -741,12 +741,14 @@ def scaled_fb(
             # Drop mass below _FORWARD_DROP (it also keeps denormals out).  Usually
             # such states are decaying out of reach; when one was not (it wins later), the
             # check below catches it and the log domain recomputes the item.
-            x = alpha[t, s] * inv
+            us = np.uint64(s)
+            x = alpha[ut, us] * inv
             if x > _FORWARD_DROP:
-                alpha[t, s] = x
+                alpha[ut, us] = x
+                nlo = min(nlo, s)
                 nhi = s
             else:
-                alpha[t, s] = 0.0
+                alpha[ut, us] = 0.0
                 if check:
                     # An upper bound of the dropped share of the frame's mass, by the floor on
                     # what ``pre`` can have lost: ``(pre + floor) b / c``.  Linear where the
@@ -765,10 +767,6 @@ def scaled_fb(
         if nhi < 0:  # nothing kept: a non-finite or overflowing normaliser
             return UNDERFLOW, -np.inf
         ev_ptr[t + 1] = n_ev
-        for s in range(wlo, whi + 1):
-            if alpha[t, s] > 0.0:
-                nlo = s
-                break
         c[t] = tot
         shift[t] = sh
         lo[t] = nlo
