@@ -56,16 +56,17 @@ needs every frame's largest chain-state log-likelihood and, where that coarse bo
 enough, a max-plus recursion over every reachable joint state (it may prune nothing), so the
 emission tables must be full, and those are (T, 2D) x (2D, ~70) products with D = 15-20,
 which a BLAS runs at a fraction of the 1024 x 1024 peak.  What remains is latency- and
-gather-bound (per-state gathers of the tied emissions, an exp per active chain state, loops a
-few dozen states long), far from FMA speed.
+gather-bound (per-state gathers of the tied emissions, the exps of the window's chain
+positions, vectorised but a dozen values per frame and stream, loops a few dozen states
+long), far from FMA speed.
 
 Output ends with exactly the five lines the team's checks read (numbers measured)::
 
-    E-step speedup vs hmmlearn: 637.6x
-    Viterbi speedup vs hmmlearn: 196.2x
-    E-step seconds for the full job: 0.12
-    E-step ratio to the arithmetic bound: 3.8x
-    Viterbi ratio to the arithmetic bound: 4.7x
+    E-step speedup vs hmmlearn: 770.7x
+    Viterbi speedup vs hmmlearn: 193.4x
+    E-step seconds for the full job: 0.10
+    E-step ratio to the arithmetic bound: 3.0x
+    Viterbi ratio to the arithmetic bound: 4.6x
 """
 
 from __future__ import annotations

@@ -85,9 +85,10 @@ _EXP_MIN = -708.0  # below this e^x is not a normal double: returned as 0
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")
-def _exp_nonpositive(x, n, bits):
-    """``x[:n] = exp(x[:n])`` in place, for ``x <= 0``: 0 at or below ``_EXP_MIN`` (-708, where
-    e^x leaves the normal doubles), NaN stays NaN; ``bits`` (>= n,) int64 scratch.
+def _exp_nonpositive(x, n, bits, shift):
+    """``x[:n] = exp(x[:n] - shift)`` in place, for ``x <= shift``: 0 at or below ``_EXP_MIN``
+    (-708, where e^x leaves the normal doubles), NaN stays NaN; ``bits`` (>= n,) int64
+    scratch.
 
     Within 2 ulp of ``math.exp`` (tests/dbn/test_kernels.py).  Why not ``math.exp``: that is
     a libm call per value, which the compiler cannot vectorise; these two loops are plain
@@ -96,7 +97,7 @@ def _exp_nonpositive(x, n, bits):
     """
     scale = bits.view(np.float64)
     for i in range(n):
-        v = x[i]
+        v = x[i] - shift
         low = v <= _EXP_MIN
         v = _EXP_MIN if low else v
         kf = np.rint(v * _LOG2E)
@@ -127,7 +128,7 @@ def exp_nonpositive(x):
     """``exp`` of an array of values ``<= 0`` as the scaled forward pass takes it (a copy;
     for the tests)."""
     out = x.copy()
-    _exp_nonpositive(out, out.size, np.empty(out.size, dtype=np.int64))
+    _exp_nonpositive(out, out.size, np.empty(out.size, dtype=np.int64), 0.0)
     return out
 
 
@@ -695,12 +696,8 @@ def scaled_fb(
             mv = max(mv, x)
         if not (np.isfinite(ma) and np.isfinite(mv)):
             return UNDERFLOW, -np.inf
-        for i in range(na):
-            ea[i] -= ma
-        for i in range(nv):
-            ev[i] -= mv
-        _exp_nonpositive(ea, na, exp_bits)
-        _exp_nonpositive(ev, nv, exp_bits)
+        _exp_nonpositive(ea, na, exp_bits, ma)
+        _exp_nonpositive(ev, nv, exp_bits, mv)
         tot = 0.0
         ut = np.uint64(t)
         for s in range(np.uint64(wlo), np.uint64(whi + 1)):
@@ -740,30 +737,29 @@ def scaled_fb(
         for s in range(wlo, whi + 1):
             # Drop mass below _FORWARD_DROP (it also keeps denormals out).  Usually
             # such states are decaying out of reach; when one was not (it wins later), the
-            # check below catches it and the log domain recomputes the item.
+            # check below catches it and the log domain recomputes the item.  Selects, not
+            # branches (which states drop is not predictable): 1.5 ms of the forward's 35.
             us = np.uint64(s)
             x = alpha[ut, us] * inv
-            if x > _FORWARD_DROP:
-                alpha[ut, us] = x
-                nlo = min(nlo, s)
-                nhi = s
-            else:
-                alpha[ut, us] = 0.0
-                if check:
-                    # An upper bound of the dropped share of the frame's mass, by the floor on
-                    # what ``pre`` can have lost: ``(pre + floor) b / c``.  Linear where the
-                    # emission b is an exact normal double (not underflowed, not capped in a
-                    # recomputed frame) and the product too; else from the log values (no
-                    # log per event: 5 per frame cost the check a third of its time).
-                    ev_s[n_ev] = s
-                    bb = B[ut, s]
-                    xl = (pre[s] + _PRE_FLOOR) * bb
-                    if xl > _LINEAR_SHARE_MIN and bb < 1e300:
-                        ev_share[n_ev] = xl * inv * _SHARE_ROUNDING
-                    else:
-                        ev_share[n_ev] = (math.log(pre[s] + _PRE_FLOOR) + la[t, acol[s]]
-                                          + lv[t, vcol[s]] - sh - ltot)
-                    n_ev += 1
+            keep = x > _FORWARD_DROP
+            alpha[ut, us] = x if keep else 0.0
+            nlo = min(nlo, s) if keep else nlo
+            nhi = s if keep else nhi
+            if check and not keep:
+                # An upper bound of the dropped share of the frame's mass, by the floor on
+                # what ``pre`` can have lost: ``(pre + floor) b / c``.  Linear where the
+                # emission b is an exact normal double (not underflowed, not capped in a
+                # recomputed frame) and the product too; else from the log values (no
+                # log per event: 5 per frame cost the check a third of its time).
+                ev_s[n_ev] = s
+                bb = B[ut, us]
+                xl = (pre[us] + _PRE_FLOOR) * bb
+                if xl > _LINEAR_SHARE_MIN and bb < 1e300:
+                    ev_share[n_ev] = xl * inv * _SHARE_ROUNDING
+                else:
+                    ev_share[n_ev] = (math.log(pre[us] + _PRE_FLOOR) + la[t, acol[s]]
+                                      + lv[t, vcol[s]] - sh - ltot)
+                n_ev += 1
         if nhi < 0:  # nothing kept: a non-finite or overflowing normaliser
             return UNDERFLOW, -np.inf
         ev_ptr[t + 1] = n_ev
