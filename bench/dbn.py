@@ -62,11 +62,11 @@ long), far from FMA speed.
 
 Output ends with exactly the five lines the team's checks read (numbers measured)::
 
-    E-step speedup vs hmmlearn: 770.7x
-    Viterbi speedup vs hmmlearn: 193.4x
+    E-step speedup vs hmmlearn: 801.5x
+    Viterbi speedup vs hmmlearn: 194.6x
     E-step seconds for the full job: 0.10
     E-step ratio to the arithmetic bound: 3.0x
-    Viterbi ratio to the arithmetic bound: 4.6x
+    Viterbi ratio to the arithmetic bound: 4.7x
 """
 
 from __future__ import annotations
