@@ -80,3 +80,14 @@ def test_the_forward_pass_stores_every_window_states_shifted_joint_emission(rng)
             np.testing.assert_allclose(B[t, s], want, rtol=1e-12, atol=0)
             checked += s.size
         assert checked > 10 * T
+
+
+def test_a_logged_drop_share_survives_its_record():
+    """Drop events keep a share as the share (> 0) or as its log (<= 0); a share above 1 known
+    by its log must come back as that log (or inf), never as the log of a number below 1."""
+    for lx in (-1e6, -700.5, -1e-12, 0.0):
+        assert kernels.event_log_of_record(lx) == lx
+    for lx in (1e-9, 0.7, 42.0, 700.0):
+        assert abs(kernels.event_log_of_record(lx) - lx) <= 1e-12 * max(1.0, lx)
+    for lx in (709.0, 1e4, np.inf):
+        assert kernels.event_log_of_record(lx) == np.inf

@@ -297,8 +297,25 @@ def _eta_step(eta, nxt, la, lv, t1, acol, vcol, offsets, arc0, s_lo, s_hi, top):
 @njit(cache=True, nogil=True, inline="always")
 def _event_log(share):
     """The log of a drop event's recorded share (recorded as the share, > 0, or its log, <= 0:
-    a dropped share is at most 1e-240, so the two never meet)."""
+    :func:`_record_log_share`)."""
     return math.log(share) if share > 0.0 else share
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _record_log_share(lx):
+    """How a share known by its log ``lx`` is recorded: as the log where it is at most 0 (the
+    share at most 1: nearly always, a dropped share is at most 1e-240 of its frame), else as
+    the share itself (``inf`` beyond the doubles), so that a bound above 1, which the floor
+    on a near-zero ``pre`` can give in a recomputed frame, is never read as a share below 1."""
+    if lx <= 0.0:
+        return lx
+    return math.exp(lx) if lx < 709.0 else np.inf
+
+
+@njit(cache=True, nogil=True)
+def event_log_of_record(lx):
+    """``_event_log(_record_log_share(lx))`` (for the tests)."""
+    return _event_log(_record_log_share(lx))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -757,8 +774,9 @@ def scaled_fb(
                 if xl > _LINEAR_SHARE_MIN and bb < 1e300:
                     ev_share[n_ev] = xl * inv * _SHARE_ROUNDING
                 else:
-                    ev_share[n_ev] = (math.log(pre[us] + _PRE_FLOOR) + la[t, acol[s]]
-                                      + lv[t, vcol[s]] - sh - ltot)
+                    ev_share[n_ev] = _record_log_share(math.log(pre[us] + _PRE_FLOOR)
+                                                       + la[t, acol[s]] + lv[t, vcol[s]]
+                                                       - sh - ltot)
                 n_ev += 1
         if nhi < 0:  # nothing kept: a non-finite or overflowing normaliser
             return UNDERFLOW, -np.inf
