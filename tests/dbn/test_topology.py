@@ -59,6 +59,41 @@ def test_sentence_models_stay_banded(n, k):
     assert sen.min_duration == 4 * max(n)
 
 
+@pytest.mark.parametrize("n, k", [((3, 3), 2), ((3, 3), 1), ((3, 3), 0), ((2, 4), 2), ((4, 2), 3),
+                                  ((1, 1), 0), ((4, 4), 3)])
+def test_diagonal_arcs_and_tied_columns_against_the_arc_list(n, k):
+    """The compiled tiling against a construction straight from ``Topology.arcs``: each
+    phone's arc ``src -> dst`` on diagonal ``dst - src`` of state ``l * K + dst``, the exit of
+    phone ``l - 1`` on diagonal 1 of phone ``l``'s entry, nothing else; the tied columns the
+    rank of each phone among the distinct phones."""
+    topo = Topology(*n, k)
+    K, n_arcs = topo.n_states, topo.n_arcs + 3  # a wider (P, n_arcs) table than the phone's
+    rng = np.random.default_rng(sum(n) * 10 + k)
+    for L in (1, 2, 9):
+        ids = rng.integers(0, 7, L)
+        sen = build_sentence(topo, ids, n_arcs)
+        want = -np.ones((sen.offsets.size, L * K), dtype=np.int64)
+        for l in range(L):
+            for a, (src, dst) in enumerate(topo.arcs):
+                if dst < K:
+                    m = int(np.flatnonzero(sen.offsets == dst - src)[0])
+                    assert want[m, l * K + dst] == -1
+                    want[m, l * K + dst] = ids[l] * n_arcs + a
+                elif l + 1 < L:
+                    m = int(np.flatnonzero(sen.offsets == 1)[0])
+                    assert want[m, (l + 1) * K] == -1
+                    want[m, (l + 1) * K] = ids[l] * n_arcs + a
+                else:
+                    assert sen.final_arc == ids[l] * n_arcs + a
+        np.testing.assert_array_equal(sen.dia_arc, want)
+        uniq, inv = np.unique(ids, return_inverse=True)
+        for col, states, N, chain in ((sen.audio_col, sen.audio_states, n[0], 0),
+                                      (sen.visual_col, sen.visual_states, n[1], 1)):
+            np.testing.assert_array_equal(
+                col, (inv[:, None] * N + topo.states[None, :, chain]).reshape(-1))
+            np.testing.assert_array_equal(states, (uniq[:, None] * N + np.arange(N)).reshape(-1))
+
+
 def test_tied_emission_columns_for_repeated_phones():
     topo = Topology(3, 3, 1)
     sen = build_sentence(topo, np.array([2, 0, 2]))

@@ -20,6 +20,11 @@ gaussian_mstep       moments -> means and floored variances, with a back-off rep
 from __future__ import annotations
 
 import numpy as np
+
+# numba's ``np.dot`` (the tables of :func:`table_into`) calls scipy's BLAS, a library of its
+# own: loaded here, so that ``one_blas_thread`` finds and limits it (loaded inside the limit,
+# it would run its first products on every core).
+import scipy.linalg.cython_blas  # noqa: F401
 from numba import njit
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
@@ -216,12 +221,20 @@ def chain_tables(xa, xv, tables, wa, wv, T, ws=None):
         if x is None:
             buf.fill(0.0)
         else:
-            np.matmul(x, W, out=buf)
-            _add_row(buf, c)  # buf += c
-            if w != 1.0:
-                buf *= w
+            table_into(np.ascontiguousarray(x), np.ascontiguousarray(W), c, w, buf)
         out.append(buf)
     return out[0], out[1]
+
+
+@njit(cache=True, nogil=True)
+def table_into(x, W, const, weight, table):
+    """``table = weight * (x @ W + const)``: ``x`` (T, 2D) the augmented stream, ``W`` (2D, S)
+    C-contiguous, ``const`` (S,), ``table`` (T, S); one compiled call (the training E-step
+    calls it inside its own per-item call)."""
+    np.dot(x, W, table)
+    _add_row(table, const)
+    if weight != 1.0:
+        table *= weight
 
 
 @njit(cache=True, nogil=True)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+from numba import njit
 
 from talkface.errors import ParameterError
 
@@ -195,6 +196,31 @@ class Topology:
         out.setflags(write=False)
         return out
 
+    @cached_property
+    def diagonal_template(self) -> tuple[np.ndarray, int, int]:
+        """The phone's arcs by diagonal, what :func:`tile_sentence` tiles.
+
+        Returns
+        -------
+        arc : ndarray of int, shape (M, K)
+            Arc index (into :attr:`arcs`) of the arc ``k - offsets[m] -> k`` inside the
+            phone, -1 where there is none.
+        entry : int
+            The diagonal (``offsets[entry] == 1``) of the arc from the previous phone's exit
+            state into this phone's entry state.
+        exit_arc : int
+            Index of the exit arc in :attr:`arcs`.
+        """
+        pred, arc = self.template
+        offsets = self.offsets
+        out = -np.ones((offsets.size, self.n_states), dtype=np.int64)
+        k, j = np.nonzero(pred >= 0)
+        out[np.searchsorted(offsets, k - pred[k, j]), k] = arc[k, j]
+        out.setflags(write=False)
+        entry = int(np.searchsorted(offsets, 1))
+        exit_arc = int(np.flatnonzero(self.arcs[:, 1] == self.n_states)[0])
+        return out, entry, exit_arc
+
     def to_dict(self) -> dict[str, int]:
         return {"n_audio": self.n_audio, "n_visual": self.n_visual, "max_async": self.max_async}
 
@@ -223,6 +249,13 @@ class SentenceModel:
         Diagonal offsets (see :attr:`Topology.offsets`).
     dia_arc : ndarray of int, shape (M, S)
         Flat arc index of the arc ``s - offsets[m] -> s``, -1 where there is none.
+    chain_positions : tuple of ndarray of int
+        The chain states of the sentence by *position* (untied: ``l * N + i``), for the
+        scaled forward pass, which exponentiates a frame's emissions over the contiguous range
+        of positions its window spans (no per-state bookkeeping of the tied columns):
+        ``(audio_pos, visual_pos, audio_pos_col, visual_pos_col)``, the position of each joint
+        state's audio chain state (S,) and the emission column of each audio position
+        (L * Na,), so ``audio_col == audio_pos_col[audio_pos]`` (likewise visual).
     """
 
     topology: Topology
@@ -237,6 +270,8 @@ class SentenceModel:
     position: np.ndarray = field(repr=False)
     offsets: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
     dia_arc: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0), np.int64))
+    chain_positions: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] = field(
+        repr=False, default=())
 
     @property
     def n_states(self) -> int:
@@ -262,30 +297,6 @@ class SentenceModel:
             out += [ptr, order]
         return tuple(out)
 
-    @cached_property
-    def chain_positions(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The chain states of the sentence by *position* (untied: ``l * N + i``), for the
-        scaled forward pass, which exponentiates a frame's emissions over the contiguous range
-        of positions its window spans (no per-state bookkeeping of the tied columns).
-
-        Returns ``(audio_pos, visual_pos, audio_pos_col, visual_pos_col)``: the position of
-        each joint state's audio chain state (S,) and the emission column of each audio
-        position (L * Na,), so ``audio_col == audio_pos_col[audio_pos]`` (likewise visual).
-        """
-        L = self.phone_ids.size
-        topo = self.topology
-        st = topo.states
-        pos = np.arange(self.n_states) // st.shape[0]
-        k = np.arange(self.n_states) % st.shape[0]
-        out = []
-        for chain, n, col in ((0, topo.n_audio, self.audio_col),
-                              (1, topo.n_visual, self.visual_col)):
-            p = (pos * n + st[k, chain]).astype(np.int64)
-            pcol = np.empty(L * n, dtype=np.int64)
-            pcol[p] = col
-            out += [p, pcol]
-        return out[0], out[2], out[1], out[3]
-
     def local_states(self) -> np.ndarray:
         """``(S, 2)`` chain states ``(i_a, i_v)`` of each sentence joint state."""
         return np.tile(self.topology.states, (self.phone_ids.size, 1))
@@ -304,42 +315,102 @@ def build_sentence(
         raise ParameterError("a sentence needs at least one phone")
     K = topology.n_states
     n_arcs = topology.n_arcs if n_arcs is None else n_arcs
+    if phone_ids.min() < 0:
+        raise ParameterError(f"phone indices must be >= 0; got {int(phone_ids.min())}")
     L = phone_ids.size
     tpred, tarc = topology.template
+    tdia, entry, exit_arc = topology.diagonal_template
     offs = (np.arange(L) * K)[:, None, None]
     pred = np.where(tpred[None] >= 0, tpred[None] + offs, -1)
     arc = np.where(tarc[None] >= 0, tarc[None] + (phone_ids * n_arcs)[:, None, None], -1)
-    exit_arc = int(np.flatnonzero(topology.arcs[:, 1] == K)[0])
     # The exit arc of phone l-1 feeds the entry state of phone l (slot 1).
     pred[1:, 0, 1] = (np.arange(L - 1) * K + K - 1)
     arc[1:, 0, 1] = phone_ids[:-1] * n_arcs + exit_arc
     pred = pred.reshape(L * K, WIDTH)
     arc = arc.reshape(L * K, WIDTH)
-    empty = pred < 0
+    pred[pred < 0] = 0  # empty slots point at state 0 (their arc is -1)
     offsets = topology.offsets
     S = L * K
-    dia_arc = -np.ones((offsets.size, S), dtype=np.int64)
-    rows = np.repeat(np.arange(S)[:, None], WIDTH, axis=1)
-    m = np.searchsorted(offsets, rows - pred)
-    dia_arc[m[~empty], rows[~empty]] = arc[~empty]
-    pred[empty] = 0
-    uniq, inv = np.unique(phone_ids, return_inverse=True)
-    st = topology.states
-    audio_col = (inv[:, None] * topology.n_audio + st[None, :, 0]).reshape(-1)
-    visual_col = (inv[:, None] * topology.n_visual + st[None, :, 1]).reshape(-1)
-    audio_states = (uniq[:, None] * topology.n_audio + np.arange(topology.n_audio)).reshape(-1)
-    visual_states = (uniq[:, None] * topology.n_visual + np.arange(topology.n_visual)).reshape(-1)
+    dia_arc = np.empty((offsets.size, S), dtype=np.int64)
+    cols = np.empty((2, S), dtype=np.int64)
+    pos = np.empty((2, S), dtype=np.int64)
+    a_states = np.empty(L * topology.n_audio, dtype=np.int64)
+    v_states = np.empty(L * topology.n_visual, dtype=np.int64)
+    a_pos_col = np.empty(L * topology.n_audio, dtype=np.int64)
+    v_pos_col = np.empty(L * topology.n_visual, dtype=np.int64)
+    n_unique, final_arc = tile_sentence(
+        phone_ids, tdia, entry, exit_arc, n_arcs, topology.states, topology.n_audio,
+        topology.n_visual, dia_arc, cols[0], cols[1], a_states, v_states, pos[0], pos[1],
+        a_pos_col, v_pos_col)
     return SentenceModel(
         topology=topology,
         phone_ids=phone_ids,
         pred=np.ascontiguousarray(pred),
         arc=np.ascontiguousarray(arc),
-        final_arc=int(phone_ids[-1] * n_arcs + exit_arc),
-        audio_col=audio_col.astype(np.int64),
-        visual_col=visual_col.astype(np.int64),
-        audio_states=audio_states.astype(np.int64),
-        visual_states=visual_states.astype(np.int64),
+        final_arc=int(final_arc),
+        audio_col=cols[0],
+        visual_col=cols[1],
+        audio_states=a_states[:n_unique * topology.n_audio],
+        visual_states=v_states[:n_unique * topology.n_visual],
         position=np.repeat(np.arange(L), K),
         offsets=offsets,
         dia_arc=dia_arc,
+        chain_positions=(pos[0], pos[1], a_pos_col, v_pos_col),
     )
+
+
+@njit(cache=True, nogil=True)
+def tile_sentence(phone_ids, tdia, entry, exit_arc, n_arcs, states, n_audio, n_visual,
+                  dia_arc, audio_col, visual_col, audio_states, visual_states,
+                  audio_pos, visual_pos, audio_pos_col, visual_pos_col):
+    """The sentence structure of :func:`build_sentence` from the phone template, compiled
+    (the training E-step builds one per utterance and iteration).
+
+    ``phone_ids`` (L,); ``tdia``, ``entry``, ``exit_arc``: :attr:`Topology.diagonal_template`;
+    ``states`` (K, 2) the phone's joint states.  Writes, with ``S = L * K``: ``dia_arc``
+    (M, S) (``phone * n_arcs + arc`` of each phone's arcs, and the exit arc of phone ``l - 1``
+    on the entry diagonal of phone ``l``'s first state); the tied emission columns
+    ``audio_col``, ``visual_col`` (S,) (distinct phones in increasing order, ``N`` columns
+    each) and the flat chain states behind them, ``audio_states`` (first ``n_unique * Na``
+    entries of an (L * Na,) buffer), ``visual_states``; the untied chain positions
+    ``audio_pos``, ``visual_pos`` (S,) and their columns ``audio_pos_col`` (L * Na,),
+    ``visual_pos_col`` (:attr:`SentenceModel.chain_positions`).
+
+    Returns ``(n_unique, final_arc)``: the number of distinct phones and the flat index of the
+    last phone's exit arc (the final weight).
+    """
+    L = phone_ids.size
+    M, K = tdia.shape
+    rank = np.full(max(phone_ids.max() + 1, 1), -1, dtype=np.int64)
+    for p in phone_ids:
+        rank[p] = 0
+    n_unique = 0
+    for p in range(rank.size):
+        if rank[p] == 0:
+            rank[p] = n_unique
+            for i in range(n_audio):
+                audio_states[n_unique * n_audio + i] = p * n_audio + i
+            for i in range(n_visual):
+                visual_states[n_unique * n_visual + i] = p * n_visual + i
+            n_unique += 1
+    for l in range(L):
+        p = phone_ids[l]
+        r = rank[p]
+        for k in range(K):
+            s = l * K + k
+            for m in range(M):
+                a = tdia[m, k]
+                dia_arc[m, s] = p * n_arcs + a if a >= 0 else -1
+            ia = states[k, 0]
+            iv = states[k, 1]
+            audio_col[s] = r * n_audio + ia
+            visual_col[s] = r * n_visual + iv
+            audio_pos[s] = l * n_audio + ia
+            visual_pos[s] = l * n_visual + iv
+        for i in range(n_audio):
+            audio_pos_col[l * n_audio + i] = r * n_audio + i
+        for i in range(n_visual):
+            visual_pos_col[l * n_visual + i] = r * n_visual + i
+        if l > 0:
+            dia_arc[entry, l * K] = phone_ids[l - 1] * n_arcs + exit_arc
+    return n_unique, phone_ids[L - 1] * n_arcs + exit_arc
