@@ -38,15 +38,15 @@ def _both_bounds(sa, ws, la, lv, log_prob):
     T, S = la.shape[0], sa.n_states
     ev = (ws.get("ev_s", (T * S,), dtype=np.int64), ws.get("ev_share", (T * S,)),
           ws.get("ev_ptr", (T + 1,), dtype=np.int64))
-    c, shift = ws.get("c", (T,)), ws.get("shift", (T,))
+    # A_t = sum_{u <= t} log c_u + shift_u, the log of each frame's kept forward mass.
+    a_t = np.cumsum(np.log(ws.get("c", (T,))) + ws.get("shift", (T,)))
     head = (la, lv, sen.audio_col, sen.visual_col, sen.offsets)
-    coarse = kernels.dropped_mass_bound(*head, sa.dia_p, sa.final_lp, c, shift, log_prob, *ev,
+    coarse = kernels.dropped_mass_bound(*head, sa.dia_p, sa.final_lp, a_t, log_prob, *ev,
                                         int(np.flatnonzero(sa.start_p).max()))
     shadow = kernels.shadow_mass_bound(*head, sa.dia_p, sa.dia_lp, sa.final_lp,
                                        ws.get("alpha", (T, S)),
                                        ws.get("lo", (T,), dtype=np.int64),
-                                       ws.get("hi", (T,), dtype=np.int64), c, shift, log_prob,
-                                       *ev)
+                                       ws.get("hi", (T,), dtype=np.int64), a_t, log_prob, *ev)
     return coarse, shadow
 
 

@@ -207,19 +207,6 @@ NOT_FINITE = 3  # a non-finite statistic
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _frame_mass(c, shift):
-    """``A_t = sum_{u <= t} log c_u + shift_u`` (T,): the log of frame t's total forward mass
-    as the scaled pass kept it."""
-    T = c.size
-    a_t = np.empty(T)
-    acc = 0.0
-    for t in range(T):
-        acc += math.log(c[t]) + shift[t]
-        a_t[t] = acc
-    return a_t
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
 def _coarse_suffix(la, lv, final_lp):
     """``g_t`` (T,): the sum of the later frames' largest audio and visual chain-state
     log-likelihoods plus the largest final weight, so every backward value is at most
@@ -319,7 +306,7 @@ def event_log_of_record(lx):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, log_prob,
+def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, a_t, log_prob,
                        ev_s, ev_share, ev_ptr, phi0):
     """An upper bound of the forward mass the scaled pass dropped, as a share of its answer.
 
@@ -328,10 +315,10 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
     events of frame t are ``ev_s[ev_ptr[t]:ev_ptr[t + 1]]``, with ``ev_share`` (an upper bound
     of) the share dropped, ``x`` say, recorded as ``x`` itself (> 0) or as ``log x`` (<= 0; where
     the linear product would have been inexact, see :func:`scaled_fb`).  With ``A_t = sum_{u <=
-    t} log c_u + shift_u`` the log of the frame's total forward mass, the mass dropped at
-    ``(t, s)`` is at most ``exp(log x + A_t)``, and what it would have added to ``p(O)`` is that
-    times the backward value ``beta_t(s)``.  The rows of the transition matrix sum to at most
-    one, so
+    t} log c_u + shift_u`` (``a_t`` (T,)) the log of the frame's total forward mass, the mass
+    dropped at ``(t, s)`` is at most ``exp(log x + A_t)``, and what it would have added to
+    ``p(O)`` is that times the backward value ``beta_t(s)``.  The rows of the transition matrix
+    sum to at most one, so
     ``beta_t(s) = sum_j a(s -> j) b_{t+1}(j) beta_{t+1}(j) <= max_j b_{t+1}(j) beta_{t+1}(j)``,
     and by induction ``beta_t(s) <= exp(eta_t(s))`` with the max-plus recursion over the arcs
     that exist, emissions only (no transition probabilities)::
@@ -354,7 +341,6 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
         return np.inf
     # A coarser bound first: eta_t(s) <= g_t.  Events it already shows negligible count with
     # that bound; only the others need the recursion.
-    a_t = _frame_mass(c, shift)
     g_t = _coarse_suffix(la, lv, final_lp)
     # Coarsest first, all events at once: the linear shares summed times the largest frame
     # factor, and n times the largest logged term (no transcendental per frame or event).
@@ -436,8 +422,8 @@ def dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift, l
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp, alpha, lo, hi, c,
-                      shift, log_prob, ev_s, ev_share, ev_ptr):
+def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp, alpha, lo, hi, a_t,
+                      log_prob, ev_s, ev_share, ev_ptr):
     """A second, tighter upper bound of the dropped forward mass's share of p(O): the dropped
     mass followed forward exactly, until it meets mass the scaled pass kept.
 
@@ -469,7 +455,6 @@ def shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp, alph
     dmax = offsets[M - 1]
     if not np.isfinite(log_prob):
         return np.inf
-    a_t = _frame_mass(c, shift)
     # eta_t (the emission-only suffix bound of dropped_mass_bound) of every state at every
     # frame: all T x S of them if they fit in _ETA_STORE numbers (one backward sweep), else
     # kept at the last frame of each segment of K frames and recomputed a segment at a time as
@@ -792,13 +777,19 @@ def scaled_fb(
     if not cf > 0.0:
         return UNDERFLOW, -np.inf
     log_prob = math.log(cf)
+    # A_t = sum_{u <= t} log c_u + shift_u, the log of frame t's total forward mass as the
+    # pass kept it (the checks' scale), from the same logs as log p(O).
+    a_t = np.empty(T)
+    acc = 0.0
     for t in range(T):
-        log_prob += math.log(c[t]) + shift[t]
-    if check and not (dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, c, shift,
+        x = math.log(c[t]) + shift[t]
+        log_prob += x
+        acc += x
+        a_t[t] = acc
+    if check and not (dropped_mass_bound(la, lv, acol, vcol, offsets, dia_p, final_lp, a_t,
                                          log_prob, ev_s, ev_share, ev_ptr, phi0) <= _DROPPED_TOL
                       or shadow_mass_bound(la, lv, acol, vcol, offsets, dia_p, dia_lp, final_lp,
-                                           alpha, lo, hi, c, shift, log_prob, ev_s, ev_share,
-                                           ev_ptr)
+                                           alpha, lo, hi, a_t, log_prob, ev_s, ev_share, ev_ptr)
                       <= _DROPPED_TOL):
         return CHECK_FAILED, -np.inf
     if not backward:
