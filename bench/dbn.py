@@ -336,23 +336,29 @@ def active_fraction(model: PhoneDBNSet, utts) -> float:
 def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
     """CPU seconds of the E-step's parts over ``utts`` (best of REPEATS each, interleaved).
 
-    The kernel runs with its flags switched: forward alone, forward + the check (the bound of
-    the dropped forward mass: its records and, where needed, a max-plus sweep over the
-    reachable joint states), forward + backward (beta only),
-    forward + backward + statistics (arc counts, Gaussian moments), everything.  The emission
-    tables are the training code's products; ``estep_chunk`` minus tables and kernel is the
-    per-utterance Python around them.
+    The kernel (``kernels.scaled_fb``, called directly with its arguments built beforehand,
+    so no Python around it is timed) runs with its flags switched: forward alone, forward +
+    the check (the bound of the dropped forward mass: its records and, where needed, a
+    max-plus sweep over the reachable joint states), forward + backward (beta only), forward +
+    backward + statistics (arc counts, Gaussian moments), everything.  The emission tables
+    are ``emissions.table_into`` (product, constants) on the augmented features and gathered
+    columns, also built beforehand.  ``estep_chunk`` minus both is the rest: per item, its
+    sentence structure and arrays, the column gathers, ``[x*x, x]`` and the one compiled call.
     """
-    from talkface.dbn.emissions import augment, chain_tables, gaussian_table, table_log_likelihoods
+    from talkface.dbn import kernels
+    from talkface.dbn.emissions import augment, gaussian_table, table_into
     from talkface.dbn.training import _columns
 
     Wa, ca = gaussian_table(model.means_a, model.vars_a)
     Wv, cv = gaussian_table(model.means_v, model.vars_v)
     sas = [model.sentence_arrays(ph) for _, _, ph, _ in utts]
     xs = [(augment(a), augment(v)) for a, v, _, _ in utts]
-    tabs = [(table_log_likelihoods(xa, Wa, ca, sa.sentence.audio_states, 1.0),
-             table_log_likelihoods(xv, Wv, cv, sa.sentence.visual_states, 1.0))
-            for (xa, xv), sa in zip(xs, sas, strict=True)]
+    cols = [_columns(Wa, ca, Wv, cv, sa.sentence) for sa in sas]
+    tabs = [(np.empty((xa.shape[0], c[1].size)), np.empty((xa.shape[0], c[3].size)))
+            for (xa, _), c in zip(xs, cols, strict=True)]
+    for (xa, xv), (Wa_s, ca_s, Wv_s, cv_s), (la, lv) in zip(xs, cols, tabs, strict=True):
+        table_into(xa, Wa_s, ca_s, 1.0, la)
+        table_into(xv, Wv_s, cv_s, 1.0, lv)
     n_flat = model.arc_p.size
     ws = decoding.Workspace()
     P, Na, Nv = model.arc_p.shape[0], model.topology.n_audio, model.topology.n_visual
@@ -360,21 +366,20 @@ def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
               np.zeros(P * Nv), np.zeros((P * Nv, D_V)), np.zeros((P * Nv, D_V)))
 
     def kernel(check: bool, backward: bool, stats: bool):
+        calls = [decoding.scaled_fb_args(sa, ws, la, lv, check=check, backward=backward,
+                                         moments=(xa, xv, *totals) if stats else None,
+                                         arc_counts=np.zeros(n_flat))
+                 for sa, (xa, xv), (la, lv) in zip(sas, xs, tabs, strict=True)]
+
         def run() -> None:
-            for sa, (xa, xv), (la, lv) in zip(sas, xs, tabs, strict=True):
-                mom = (xa, xv, *totals) if stats else None
-                decoding.run_scaled(sa, ws, la, lv, check=check, backward=backward,
-                                    moments=mom, arc_counts=np.zeros(n_flat))
+            for args in calls:
+                kernels.scaled_fb(*args)
         return run
 
-    tws = decoding.Workspace()
-
-    def tables() -> None:  # what estep_chunk does per utterance: [x*x, x], columns, products
-        for (a, v, _, _), sa in zip(utts, sas, strict=True):
-            T = a.shape[0]
-            xa = augment(a, tws.get("xa", (T, 2 * D_A)))
-            xv = augment(v, tws.get("xv", (T, 2 * D_V)))
-            chain_tables(xa, xv, _columns(Wa, ca, Wv, cv, sa.sentence), 1.0, 1.0, T, tws)
+    def tables() -> None:
+        for (xa, xv), (Wa_s, ca_s, Wv_s, cv_s), (la, lv) in zip(xs, cols, tabs, strict=True):
+            table_into(xa, Wa_s, ca_s, 1.0, la)
+            table_into(xv, Wv_s, cv_s, 1.0, lv)
 
     items = [(i, a, v, ids) for i, (a, v, _, ids) in enumerate(utts)]
     pl = payload(model)
@@ -495,7 +500,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{p['kernel']:.3f} = forward {p['forward']:.3f} + exact check "
               f"{check:.3f} + backward {p['forward+backward'] - p['forward']:.3f} + statistics "
               f"{p['forward+backward+stats'] - p['forward+backward']:.3f} + posterior checks "
-              f"{rest:.3f}; per-utterance Python {py:.3f} (estep_chunk {p['estep']:.3f})")
+              f"{rest:.3f}; the rest (sentence arrays, columns, [x*x, x], one call per item) "
+              f"{py:.3f} (estep_chunk {p['estep']:.3f})")
         rate = table_rate(model, utts)
         print(f"emission-table products run at {rate / 1e9:.1f} GFLOP/s, "
               f"{100 * rate / peak:.0f}% of the 1024 x 1024 peak")

@@ -247,32 +247,46 @@ def run_scaled(
     kernel's ``(status, log_prob)``; its forward output stays in the workspace buffers
     ``alpha``, ``lo``, ``hi``.
     """
+    status, log_prob = kernels.scaled_fb(*scaled_fb_args(
+        sa, ws, la, lv, check=check, backward=backward, gamma=gamma, occ_a=occ_a, occ_v=occ_v,
+        moments=moments, arc_counts=arc_counts))
+    return int(status), float(log_prob)
+
+
+def scaled_fb_args(
+    sa: SentenceArrays,
+    ws: Workspace,
+    la: np.ndarray,
+    lv: np.ndarray,
+    *,
+    check: bool = True,
+    backward: bool = True,
+    gamma: np.ndarray = _EMPTY2,
+    occ_a: np.ndarray = _EMPTY2,
+    occ_v: np.ndarray = _EMPTY2,
+    moments: tuple[np.ndarray, ...] | None = None,
+    arc_counts: np.ndarray = _EMPTY1,
+) -> tuple:
+    """The arguments of :func:`talkface.dbn.kernels.scaled_fb` for :func:`run_scaled` (and
+    ``bench/dbn.py``, which times the kernel without the Python around it)."""
     sen = sa.sentence
     T, S = la.shape[0], sa.n_states
-    alpha = ws.get("alpha", (T, S))
-    B = ws.get("B", (T, S))
-    ev_s = ws.get("ev_s", (T * S,), dtype=np.int64)  # drop events (the check's records)
-    ev_share = ws.get("ev_share", (T * S,))
-    ev_ptr = ws.get("ev_ptr", (T + 1,), dtype=np.int64)
-    c = ws.get("c", (T,))
-    shift = ws.get("shift", (T,))
-    lo = ws.get("lo", (T,), dtype=np.int64)
-    hi = ws.get("hi", (T,), dtype=np.int64)
     if moments is None:
         xa = xv = sxx_a = sx_a = sxx_v = sx_v = _EMPTY2
         occ_ga = occ_gv = _EMPTY1
     else:
         xa, xv, occ_ga, sxx_a, sx_a, occ_gv, sxx_v, sx_v = moments
-    status, log_prob = kernels.scaled_fb(
+    return (
         la, lv, xa, xv, sen.audio_col, sen.visual_col, *sen.chain_positions, sen.offsets,
-        sa.dia_p, sa.dia_lp,
-        sa.start_p, sa.start_lp, sa.final_p, sa.final_lp, sen.dia_arc, sa.final_arc,
-        alpha, B, ev_s, ev_share, ev_ptr, c, shift, lo, hi,
-        gamma, occ_a, occ_v, sen.audio_states, sen.visual_states,
-        occ_ga, sxx_a, sx_a, occ_gv, sxx_v, sx_v, arc_counts,
+        sa.dia_p, sa.dia_lp, sa.start_p, sa.start_lp, sa.final_p, sa.final_lp, sen.dia_arc,
+        sa.final_arc, ws.get("alpha", (T, S)), ws.get("B", (T, S)),
+        ws.get("ev_s", (T * S,), dtype=np.int64),  # drop events (the check's records)
+        ws.get("ev_share", (T * S,)), ws.get("ev_ptr", (T + 1,), dtype=np.int64),
+        ws.get("c", (T,)), ws.get("shift", (T,)), ws.get("lo", (T,), dtype=np.int64),
+        ws.get("hi", (T,), dtype=np.int64), gamma, occ_a, occ_v, sen.audio_states,
+        sen.visual_states, occ_ga, sxx_a, sx_a, occ_gv, sxx_v, sx_v, arc_counts,
         check, backward, gamma.size > 0, occ_a.size > 0, moments is not None,
     )
-    return int(status), float(log_prob)
 
 
 def forward_backward(
