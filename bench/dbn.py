@@ -341,12 +341,13 @@ def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
     the check (the bound of the dropped forward mass: its records and, where needed, a
     max-plus sweep over the reachable joint states), forward + backward (beta only), forward +
     backward + statistics (arc counts, Gaussian moments), everything.  The emission tables
-    are ``emissions.table_into`` (product, constants) on the augmented features and gathered
+    are ``kernels.table_into`` (product, constants) on the augmented features and gathered
     columns, also built beforehand.  ``estep_chunk`` minus both is the rest: per item, its
     sentence structure and arrays, the column gathers, ``[x*x, x]`` and the one compiled call.
     """
     from talkface.dbn import kernels
-    from talkface.dbn.emissions import augment, gaussian_table, table_into
+    from talkface.dbn.emissions import augment, gaussian_table
+    from talkface.dbn.kernels import table_into
     from talkface.dbn.training import _columns
 
     Wa, ca = gaussian_table(model.means_a, model.vars_a)

@@ -98,3 +98,71 @@ def test_the_checker_sees_upward_imports():
     found = upward_imports(source, "talkface.synthesis.probe")
     assert [f.split(": ")[1].split(" ")[0] for f in found] == [
         "talkface.app.animate", "talkface.model", "talkface.evaluation"]
+
+
+def compiled_calls_across_modules(module) -> list[str]:
+    """``caller -> callee`` for every compiled (numba) function of ``module`` whose code names a
+    compiled function defined in another module (directly, or as ``other_module.name``).
+
+    numba's on-disk cache checks only the source file of the function it caches: a compiled
+    caller in one file keeps the machine code of a compiled callee of another file after that
+    file is edited (a stale cache ran the old kernel in the E-step and hid a mutant).
+    """
+    import types
+
+    from numba.core.registry import CPUDispatcher
+
+    found = []
+    for name, obj in vars(module).items():
+        if not isinstance(obj, CPUDispatcher) or obj.py_func.__module__ != module.__name__:
+            continue
+        code, globs = obj.py_func.__code__, obj.py_func.__globals__
+        names = set(code.co_names)
+        for ref in names:
+            target = globs.get(ref)
+            candidates = []
+            if isinstance(target, CPUDispatcher):
+                candidates.append(target)
+            elif isinstance(target, types.ModuleType) and target.__name__.startswith("talkface"):
+                candidates += [getattr(target, attr) for attr in names
+                               if isinstance(getattr(target, attr, None), CPUDispatcher)]
+            found += [f"{name} -> {c.py_func.__module__}.{c.py_func.__name__}"
+                      for c in candidates if c.py_func.__module__ != module.__name__]
+    return sorted(set(found))
+
+
+def _compiled_modules():
+    import importlib
+
+    mods = []
+    for path in sorted(SRC.rglob("*.py")):
+        source = path.read_text()
+        if "njit" in source or "numba" in source:
+            mods.append(module_name(path))
+    return [importlib.import_module(m) for m in mods]
+
+
+def test_no_compiled_function_calls_one_of_another_module():
+    bad = [f"{m.__name__}: {c}" for m in _compiled_modules()
+           for c in compiled_calls_across_modules(m)]
+    assert not bad, "compiled calls across files (numba's cache would go stale): " + "; ".join(
+        bad)
+
+
+def test_the_checker_sees_compiled_calls_across_modules():
+    import types
+
+    from numba import njit
+
+    from talkface.dbn import kernels
+
+    fake = types.ModuleType("talkface_fake_module")
+    namespace = {"__name__": fake.__name__, "kernels": kernels,
+                 "all_finite": kernels.all_finite}
+    exec("def caller(x):\n    return all_finite(x) and kernels.exp_nonpositive(x) is not None\n"
+         "def alone(x):\n    return x + 1\n", namespace)
+    fake.caller = njit(namespace["caller"])
+    fake.alone = njit(namespace["alone"])
+    assert compiled_calls_across_modules(fake) == [
+        "caller -> talkface.dbn.kernels.all_finite",
+        "caller -> talkface.dbn.kernels.exp_nonpositive"]

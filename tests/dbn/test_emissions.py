@@ -8,6 +8,7 @@ from scipy.stats import norm
 
 from talkface.dbn.emissions import (
     augment,
+    chain_tables,
     gaussian_mstep,
     gaussian_table,
     log_gaussian_diag,
@@ -29,6 +30,27 @@ def test_log_density_matches_scipy(rng, dtype):
                                rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(table_log_likelihoods(augment(X), W, c, np.array([2]), 0.5),
                                0.5 * ref[:, [2]], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("weights", [(1.0, 1.0), (0.5, 1.7), (1.0, 0.0)])
+def test_chain_tables_are_the_weighted_log_densities(rng, weights):
+    """Both streams' tables against scipy: ``weight * log N(x; mu_k, var_k)`` per chain state of
+    the sentence's columns (zeros for a stream of weight 0)."""
+    T, (Da, Dv) = 9, (3, 4)
+    streams = []
+    for D, n in ((Da, 5), (Dv, 6)):
+        X = rng.normal(size=(T, D))
+        mu, var = rng.normal(size=(n, D)), rng.uniform(0.2, 2.0, size=(n, D))
+        cols = np.array([4, 0, 2])
+        W, c = gaussian_table(mu[None], var[None])
+        ref = norm.logpdf(X[:, None, :], mu[cols][None], np.sqrt(var[cols])[None]).sum(-1)
+        streams.append((augment(X), np.ascontiguousarray(W[:, cols]), c[cols], ref))
+    (xa, Wa, ca, ref_a), (xv, Wv, cv, ref_v) = streams
+    la, lv = chain_tables(xa, xv, (Wa, ca, Wv, cv), *weights, T)
+    np.testing.assert_allclose(la, weights[0] * ref_a, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(lv, weights[1] * ref_v, rtol=1e-12, atol=1e-12)
+    la0, lv0 = chain_tables(xa, None, (Wa, ca, Wv, cv), *weights, T)  # a left-out stream
+    np.testing.assert_array_equal(lv0, np.zeros((T, 3)))
 
 
 def test_mstep_moments_floors_and_backoff(rng):

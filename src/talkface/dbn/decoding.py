@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from numba import njit
 
 from talkface.dbn import kernels
 from talkface.dbn.topology import SentenceModel
@@ -117,55 +116,13 @@ def sentence_arrays(
     final_arc = -1 if free_end else sentence.final_arc
     # The last state absorbs with a free end: its row sums to one without the exit.
     self_loops = int(np.flatnonzero(sentence.offsets == 0)[0]) if free_end else -1
-    fill_sentence(flat, log_table(flat), dia_arc, final_arc, self_loops, dia_p, dia_lp, start_p,
-                  start_lp, final_p, final_lp)
+    kernels.fill_sentence(flat, kernels.log_table(flat), dia_arc, final_arc, self_loops, dia_p,
+                          dia_lp, start_p, start_lp, final_p, final_lp)
     sa = SentenceArrays(sentence, dia_p, start_p, final_p, final_arc, flat, free_end)
     # The logs, taken in the same pass (three numpy logs per utterance cost the E-step more
     # than the kernel's backward pass), stored as the cached properties would compute them.
     sa.__dict__.update(dia_lp=dia_lp, start_lp=start_lp, final_lp=final_lp)
     return sa
-
-
-@njit(cache=True, nogil=True)
-def log_table(x):
-    """``log x`` of a flat probability table (``-inf`` for zeros), for :func:`fill_sentence`:
-    one log per table entry, not one per arc of every sentence."""
-    out = np.empty(x.size)
-    for i in range(x.size):
-        out[i] = math.log(x[i]) if x[i] != 0.0 else -np.inf
-    return out
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def fill_sentence(flat, log_flat, dia_arc, final_arc, self_loops, dia_p, dia_lp, start_p,
-                  start_lp, final_p, final_lp):
-    """The arrays of :func:`sentence_arrays` and their logs (``-inf`` for zeros): ``dia_p[m, s] =
-    flat[dia_arc[m, s]]`` (0 where ``dia_arc < 0``), all entry mass on state 0, the final
-    weight ``flat[final_arc]`` on the last state (ones everywhere and the last state's self
-    loop 1 with a free end: ``final_arc < 0``, ``self_loops`` its diagonal).  ``log_flat``:
-    :func:`log_table` of ``flat``."""
-    M, S = dia_arc.shape
-    for m in range(M):
-        for s in range(S):
-            k = dia_arc[m, s]
-            p = flat[k] if k >= 0 else 0.0
-            lp = log_flat[k] if k >= 0 else -np.inf
-            if m == self_loops and s == S - 1:
-                p = 1.0
-                lp = 0.0
-            dia_p[m, s] = p
-            dia_lp[m, s] = lp
-    for s in range(S):
-        start_p[s] = 0.0
-        start_lp[s] = -np.inf
-        f = 1.0 if final_arc < 0 else 0.0
-        final_p[s] = f
-        final_lp[s] = 0.0 if f == 1.0 else -np.inf
-    start_p[0] = 1.0
-    start_lp[0] = 0.0
-    if final_arc >= 0:
-        final_p[S - 1] = flat[final_arc]
-        final_lp[S - 1] = log_flat[final_arc]
 
 
 class Workspace:

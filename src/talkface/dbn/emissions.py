@@ -21,11 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# numba's ``np.dot`` (the tables of :func:`table_into`) calls scipy's BLAS, a library of its
-# own: loaded here, so that ``one_blas_thread`` finds and limits it (loaded inside the limit,
-# it would run its first products on every core).
-import scipy.linalg.cython_blas  # noqa: F401
-from numba import njit
+from talkface.dbn.kernels import augment_into, table_into
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -160,31 +156,14 @@ def augment(X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     X = np.asarray(X, dtype=np.float64)
     if out is None:
         out = np.empty((X.shape[0], 2 * X.shape[1]))
-    _augment_into(X, out)
+    augment_into(X, out)
     return out
 
 
 def augment_checked(X: np.ndarray, out: np.ndarray) -> bool:
     """:func:`augment` into ``out``; returns whether every entry of ``X`` is finite (decoding
     validates its input in the same pass)."""
-    return _augment_into(np.asarray(X, dtype=np.float64), out)
-
-
-@njit(cache=True, nogil=True)
-def _augment_into(X, out):
-    # One pass (numpy's two strided half-width writes cost 8 us for 300 x 15 frames), which
-    # also counts the finite entries (|x| < inf is false for NaN and both infinities).
-    # Unsigned indices: no wraparound tests (1.5x faster).
-    T, D = X.shape
-    uD = np.uint64(D)
-    n = 0
-    for t in range(np.uint64(T)):
-        for d in range(uD):
-            x = X[t, d]
-            out[t, d] = x * x
-            out[t, uD + d] = x
-            n += abs(x) < np.inf
-    return n == T * D
+    return augment_into(np.asarray(X, dtype=np.float64), out)
 
 
 def table_log_likelihoods(
@@ -226,22 +205,3 @@ def chain_tables(xa, xv, tables, wa, wv, T, ws=None):
     return out[0], out[1]
 
 
-@njit(cache=True, nogil=True)
-def table_into(x, W, const, weight, table):
-    """``table = weight * (x @ W + const)``: ``x`` (T, 2D) the augmented stream, ``W`` (2D, S)
-    C-contiguous, ``const`` (S,), ``table`` (T, S); one compiled call (the training E-step
-    calls it inside its own per-item call)."""
-    np.dot(x, W, table)
-    _add_row(table, const)
-    if weight != 1.0:
-        table *= weight
-
-
-@njit(cache=True, nogil=True)
-def _add_row(table, row):
-    # table += row, the same additions; numpy's broadcast add over (300, 64) took 7.5 us, as
-    # much as half the product before it.
-    S = np.uint64(row.size)
-    for t in range(np.uint64(table.shape[0])):
-        for j in range(S):
-            table[t, j] += row[j]

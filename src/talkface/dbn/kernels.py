@@ -34,6 +34,15 @@ forward_log           log-domain forward pass (causal decoding fallback)
 fb_log                the same in the log domain (slow, robust fallback and cross-check)
 viterbi               best joint-state path and its log probability
 all_finite            whether every entry of an array is finite (input validation)
+scaled_item           one training item's Baum-Welch statistics in one call: the routines
+                      below, then scaled_fb (the training E-step's per-item call)
+tile_sentence         a sentence model's structure from its phones (topology.build_sentence)
+log_table, fill_sentence   its arrays from the arc probabilities (decoding.sentence_arrays)
+augment_into, gather_columns_into, table_into   ``[x*x, x]``, the sentence's columns of the
+                      Gaussian tables and the chain-state tables (emissions.chain_tables)
+
+Every compiled routine a compiled routine calls is in this file: numba's cache checks the source
+of the file a function is in, not of the functions it calls (``tests/test_architecture.py``).
 """
 
 from __future__ import annotations
@@ -41,6 +50,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+# numba's ``np.dot`` (the tables of :func:`table_into`) calls scipy's BLAS, a library of its
+# own: loaded here, so that ``one_blas_thread`` finds and limits it (loaded inside the limit,
+# it would run its first products on every core).
+import scipy.linalg.cython_blas  # noqa: F401
 from numba import njit
 
 _TINY = 1e-200  # below this a frame's normaliser is recomputed from the log values
@@ -956,6 +970,268 @@ def scaled_fb(
         _add_moments(a_glob, sum_a, mom_a, occ_ga, sxx_ga, sx_ga)
         _add_moments(v_glob, sum_v, mom_v, occ_gv, sxx_gv, sx_gv)
     return OK, log_prob
+
+
+# ---------------------------------------------------------------------------------------------
+# One training item in one call: sentence structure, arrays, tables, then scaled_fb.  Every
+# compiled routine it calls is in this file: numba's cache checks only the file of the function
+# it caches, so a compiled caller in another file would keep running an edited callee's old code
+# (tests/test_architecture.py checks that no compiled function calls one of another module).
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def tile_sentence(phone_ids, tdia, entry, exit_arc, n_arcs, states, n_audio, n_visual,
+                  dia_arc, audio_col, visual_col, audio_states, visual_states,
+                  audio_pos, visual_pos, audio_pos_col, visual_pos_col):
+    """The sentence structure of :func:`build_sentence` from the phone template, compiled
+    (the training E-step builds one per utterance and iteration).
+
+    ``phone_ids`` (L,); ``tdia``, ``entry``, ``exit_arc``: :attr:`Topology.diagonal_template`;
+    ``states`` (K, 2) the phone's joint states.  Writes, with ``S = L * K``: ``dia_arc``
+    (M, S) (``phone * n_arcs + arc`` of each phone's arcs, and the exit arc of phone ``l - 1``
+    on the entry diagonal of phone ``l``'s first state); the tied emission columns
+    ``audio_col``, ``visual_col`` (S,) (distinct phones in increasing order, ``N`` columns
+    each) and the flat chain states behind them, ``audio_states`` (first ``n_unique * Na``
+    entries of an (L * Na,) buffer), ``visual_states``; the untied chain positions
+    ``audio_pos``, ``visual_pos`` (S,) and their columns ``audio_pos_col`` (L * Na,),
+    ``visual_pos_col`` (:attr:`SentenceModel.chain_positions`).
+
+    Returns ``(n_unique, final_arc)``: the number of distinct phones and the flat index of the
+    last phone's exit arc (the final weight).
+    """
+    L = phone_ids.size
+    M, K = tdia.shape
+    rank = np.full(max(phone_ids.max() + 1, 1), -1, dtype=np.int64)
+    for p in phone_ids:
+        rank[p] = 0
+    n_unique = 0
+    for p in range(rank.size):
+        if rank[p] == 0:
+            rank[p] = n_unique
+            for i in range(n_audio):
+                audio_states[n_unique * n_audio + i] = p * n_audio + i
+            for i in range(n_visual):
+                visual_states[n_unique * n_visual + i] = p * n_visual + i
+            n_unique += 1
+    for l in range(L):
+        p = phone_ids[l]
+        r = rank[p]
+        for k in range(K):
+            s = l * K + k
+            for m in range(M):
+                a = tdia[m, k]
+                dia_arc[m, s] = p * n_arcs + a if a >= 0 else -1
+            ia = states[k, 0]
+            iv = states[k, 1]
+            audio_col[s] = r * n_audio + ia
+            visual_col[s] = r * n_visual + iv
+            audio_pos[s] = l * n_audio + ia
+            visual_pos[s] = l * n_visual + iv
+        for i in range(n_audio):
+            audio_pos_col[l * n_audio + i] = r * n_audio + i
+        for i in range(n_visual):
+            visual_pos_col[l * n_visual + i] = r * n_visual + i
+        if l > 0:
+            dia_arc[entry, l * K] = phone_ids[l - 1] * n_arcs + exit_arc
+    return n_unique, phone_ids[L - 1] * n_arcs + exit_arc
+
+
+@njit(cache=True, nogil=True)
+def log_table(x):
+    """``log x`` of a flat probability table (``-inf`` for zeros), for :func:`fill_sentence`:
+    one log per table entry, not one per arc of every sentence."""
+    out = np.empty(x.size)
+    for i in range(x.size):
+        out[i] = math.log(x[i]) if x[i] != 0.0 else -np.inf
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def fill_sentence(flat, log_flat, dia_arc, final_arc, self_loops, dia_p, dia_lp, start_p,
+                  start_lp, final_p, final_lp):
+    """The arrays of :func:`sentence_arrays` and their logs (``-inf`` for zeros): ``dia_p[m, s] =
+    flat[dia_arc[m, s]]`` (0 where ``dia_arc < 0``), all entry mass on state 0, the final
+    weight ``flat[final_arc]`` on the last state (ones everywhere and the last state's self
+    loop 1 with a free end: ``final_arc < 0``, ``self_loops`` its diagonal).  ``log_flat``:
+    :func:`log_table` of ``flat``."""
+    M, S = dia_arc.shape
+    for m in range(M):
+        for s in range(S):
+            k = dia_arc[m, s]
+            p = flat[k] if k >= 0 else 0.0
+            lp = log_flat[k] if k >= 0 else -np.inf
+            if m == self_loops and s == S - 1:
+                p = 1.0
+                lp = 0.0
+            dia_p[m, s] = p
+            dia_lp[m, s] = lp
+    for s in range(S):
+        start_p[s] = 0.0
+        start_lp[s] = -np.inf
+        f = 1.0 if final_arc < 0 else 0.0
+        final_p[s] = f
+        final_lp[s] = 0.0 if f == 1.0 else -np.inf
+    start_p[0] = 1.0
+    start_lp[0] = 0.0
+    if final_arc >= 0:
+        final_p[S - 1] = flat[final_arc]
+        final_lp[S - 1] = log_flat[final_arc]
+
+
+@njit(cache=True, nogil=True)
+def augment_into(X, out):
+    # One pass (numpy's two strided half-width writes cost 8 us for 300 x 15 frames), which
+    # also counts the finite entries (|x| < inf is false for NaN and both infinities).
+    # Unsigned indices: no wraparound tests (1.5x faster).
+    T, D = X.shape
+    uD = np.uint64(D)
+    n = 0
+    for t in range(np.uint64(T)):
+        for d in range(uD):
+            x = X[t, d]
+            out[t, d] = x * x
+            out[t, uD + d] = x
+            n += abs(x) < np.inf
+    return n == T * D
+
+
+@njit(cache=True, nogil=True)
+def table_into(x, W, const, weight, table):
+    """``table = weight * (x @ W + const)``: ``x`` (T, 2D) the augmented stream, ``W`` (2D, S)
+    C-contiguous, ``const`` (S,), ``table`` (T, S); one compiled call (the training E-step
+    calls it inside its own per-item call)."""
+    np.dot(x, W, table)
+    _add_row(table, const)
+    if weight != 1.0:
+        table *= weight
+
+
+@njit(cache=True, nogil=True)
+def _add_row(table, row):
+    # table += row, the same additions; numpy's broadcast add over (300, 64) took 7.5 us, as
+    # much as half the product before it.
+    S = np.uint64(row.size)
+    for t in range(np.uint64(table.shape[0])):
+        for j in range(S):
+            table[t, j] += row[j]
+
+
+@njit(cache=True, nogil=True)
+def gather_columns_into(W, c, states, out_w, out_c):
+    for j in range(states.size):
+        k = states[j]
+        out_c[j] = c[k]
+        for i in range(W.shape[0]):
+            out_w[i, j] = W[i, k]
+
+
+@njit(cache=True, nogil=True)
+def item_pool_sizes(T, L, K, M, Na, Nv, Da, Dv):
+    """Float and int scratch an item of ``T`` frames and ``L`` phones needs in
+    :func:`scaled_item` (both grow with T and L, so the largest item's fit every item)."""
+    S = L * K
+    nf = (2 * M * S + 4 * S + (2 * Da + 1) * L * Na + (2 * Dv + 1) * L * Nv
+          + T * (2 * Da + 2 * Dv + L * Na + L * Nv) + 3 * T * S + 2 * T)
+    ni = M * S + 4 * S + 2 * L * (Na + Nv) + T * S + 3 * T + 1
+    return nf, ni
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _carve(pool, start, n):
+    return pool[start:start + n], start + n
+
+
+@njit(cache=True, nogil=True)
+def _stream_table(x, W, c, weight, states, table, fpool, j):
+    """One stream's table ``weight * ([x*x, x] @ W[:, states] + c[states])`` into ``table``
+    (T, S) (:func:`table_into`), with ``[x*x, x]``
+    carved from ``fpool`` at ``j`` and returned for the moments (zero width and a zero table
+    for a stream of weight 0).  Returns ``(augmented, next j)``."""
+    if weight == 0.0:
+        table[:] = 0.0
+        return np.empty((0, 0)), j
+    T, D = x.shape
+    n = states.size
+    cols, j = _carve(fpool, j, 2 * D * n)
+    cols = cols.reshape(2 * D, n)
+    const, j = _carve(fpool, j, n)
+    gather_columns_into(W, c, states, cols, const)
+    aug, j = _carve(fpool, j, T * 2 * D)
+    aug = aug.reshape(T, 2 * D)
+    augment_into(x, aug)
+    table_into(aug, cols, const, weight, table)
+    return aug, j
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def scaled_item(audio, visual, phone_ids, tdia, entry, exit_arc, n_arcs, states, offsets, Na,
+                 Nv, flat, log_flat, Wa, ca, Wv, cv, wa, wv, fpool, ipool,
+                 occ_ga, sxx_ga, sx_ga, occ_gv, sxx_gv, sx_gv, arc_counts):
+    """One item's Baum-Welch statistics in one compiled call, what the Python per utterance
+    cost as much as the kernel's backward pass: its sentence structure
+    (:func:`tile_sentence`) and arrays
+    (:func:`fill_sentence`), the columns of its chain states, ``[x*x,
+    x]`` and the tables (:func:`~talkface.dbn.emissions.chain_tables`' products), then the
+    checked scaled kernel :func:`scaled_fb`, which adds the item's
+    occupancies, moments and arc counts to the chunk totals only if it passes its checks.
+
+    ``audio`` (T, Da), ``visual`` (T, Dv) (or (0, Dv) with ``wv == 0``), ``phone_ids`` (L,);
+    scratch in ``fpool`` / ``ipool`` (:func:`item_pool_sizes`).  Returns the kernel's
+    ``(status, log_prob)``.
+    """
+    T = audio.shape[0]
+    L = phone_ids.size
+    M, K = tdia.shape
+    S = L * K
+    i = 0
+    dia_arc, i = _carve(ipool, i, M * S)
+    dia_arc = dia_arc.reshape(M, S)
+    acol, i = _carve(ipool, i, S)
+    vcol, i = _carve(ipool, i, S)
+    apos, i = _carve(ipool, i, S)
+    vpos, i = _carve(ipool, i, S)
+    a_states, i = _carve(ipool, i, L * Na)
+    v_states, i = _carve(ipool, i, L * Nv)
+    apcol, i = _carve(ipool, i, L * Na)
+    vpcol, i = _carve(ipool, i, L * Nv)
+    ev_s, i = _carve(ipool, i, T * S)
+    ev_ptr, i = _carve(ipool, i, T + 1)
+    lo, i = _carve(ipool, i, T)
+    hi, i = _carve(ipool, i, T)
+    n_unique, final_arc = tile_sentence(phone_ids, tdia, entry, exit_arc, n_arcs, states, Na, Nv,
+                                        dia_arc, acol, vcol, a_states, v_states, apos, vpos,
+                                        apcol, vpcol)
+    Sa, Sv = n_unique * Na, n_unique * Nv
+    j = 0
+    dia_p, j = _carve(fpool, j, M * S)
+    dia_lp, j = _carve(fpool, j, M * S)
+    dia_p = dia_p.reshape(M, S)
+    dia_lp = dia_lp.reshape(M, S)
+    start_p, j = _carve(fpool, j, S)
+    start_lp, j = _carve(fpool, j, S)
+    final_p, j = _carve(fpool, j, S)
+    final_lp, j = _carve(fpool, j, S)
+    fill_sentence(flat, log_flat, dia_arc, final_arc, -1, dia_p, dia_lp, start_p,
+                           start_lp, final_p, final_lp)
+    la, j = _carve(fpool, j, T * Sa)
+    la = la.reshape(T, Sa)
+    lv, j = _carve(fpool, j, T * Sv)
+    lv = lv.reshape(T, Sv)
+    xa, j = _stream_table(audio, Wa, ca, wa, a_states[:Sa], la, fpool, j)
+    xv, j = _stream_table(visual, Wv, cv, wv, v_states[:Sv], lv, fpool, j)
+    alpha, j = _carve(fpool, j, T * S)
+    B, j = _carve(fpool, j, T * S)
+    ev_share, j = _carve(fpool, j, T * S)
+    c_t, j = _carve(fpool, j, T)
+    shift, j = _carve(fpool, j, T)
+    no_table = np.empty((0, 0))  # no joint-state posteriors or occupancy tables kept
+    return scaled_fb(
+        la, lv, xa, xv, acol, vcol, apos, vpos, apcol, vpcol, offsets, dia_p, dia_lp, start_p,
+        start_lp, final_p, final_lp, dia_arc, final_arc, alpha.reshape(T, S), B.reshape(T, S),
+        ev_s, ev_share, ev_ptr, c_t, shift, lo, hi, no_table, no_table, no_table,
+        a_states[:Sa], v_states[:Sv], occ_ga, sxx_ga, sx_ga, occ_gv, sxx_gv, sx_gv, arc_counts,
+        True, True, False, False, True)
 
 
 @njit(cache=True, nogil=True)

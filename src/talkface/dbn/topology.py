@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from numba import njit
 
+from talkface.dbn.kernels import tile_sentence
 from talkface.errors import ParameterError
 
 WIDTH = 4  # predecessors per joint state: self, audio step, visual step, both
@@ -359,58 +359,3 @@ def build_sentence(
     )
 
 
-@njit(cache=True, nogil=True)
-def tile_sentence(phone_ids, tdia, entry, exit_arc, n_arcs, states, n_audio, n_visual,
-                  dia_arc, audio_col, visual_col, audio_states, visual_states,
-                  audio_pos, visual_pos, audio_pos_col, visual_pos_col):
-    """The sentence structure of :func:`build_sentence` from the phone template, compiled
-    (the training E-step builds one per utterance and iteration).
-
-    ``phone_ids`` (L,); ``tdia``, ``entry``, ``exit_arc``: :attr:`Topology.diagonal_template`;
-    ``states`` (K, 2) the phone's joint states.  Writes, with ``S = L * K``: ``dia_arc``
-    (M, S) (``phone * n_arcs + arc`` of each phone's arcs, and the exit arc of phone ``l - 1``
-    on the entry diagonal of phone ``l``'s first state); the tied emission columns
-    ``audio_col``, ``visual_col`` (S,) (distinct phones in increasing order, ``N`` columns
-    each) and the flat chain states behind them, ``audio_states`` (first ``n_unique * Na``
-    entries of an (L * Na,) buffer), ``visual_states``; the untied chain positions
-    ``audio_pos``, ``visual_pos`` (S,) and their columns ``audio_pos_col`` (L * Na,),
-    ``visual_pos_col`` (:attr:`SentenceModel.chain_positions`).
-
-    Returns ``(n_unique, final_arc)``: the number of distinct phones and the flat index of the
-    last phone's exit arc (the final weight).
-    """
-    L = phone_ids.size
-    M, K = tdia.shape
-    rank = np.full(max(phone_ids.max() + 1, 1), -1, dtype=np.int64)
-    for p in phone_ids:
-        rank[p] = 0
-    n_unique = 0
-    for p in range(rank.size):
-        if rank[p] == 0:
-            rank[p] = n_unique
-            for i in range(n_audio):
-                audio_states[n_unique * n_audio + i] = p * n_audio + i
-            for i in range(n_visual):
-                visual_states[n_unique * n_visual + i] = p * n_visual + i
-            n_unique += 1
-    for l in range(L):
-        p = phone_ids[l]
-        r = rank[p]
-        for k in range(K):
-            s = l * K + k
-            for m in range(M):
-                a = tdia[m, k]
-                dia_arc[m, s] = p * n_arcs + a if a >= 0 else -1
-            ia = states[k, 0]
-            iv = states[k, 1]
-            audio_col[s] = r * n_audio + ia
-            visual_col[s] = r * n_visual + iv
-            audio_pos[s] = l * n_audio + ia
-            visual_pos[s] = l * n_visual + iv
-        for i in range(n_audio):
-            audio_pos_col[l * n_audio + i] = r * n_audio + i
-        for i in range(n_visual):
-            visual_pos_col[l * n_visual + i] = r * n_visual + i
-        if l > 0:
-            dia_arc[entry, l * K] = phone_ids[l - 1] * n_arcs + exit_arc
-    return n_unique, phone_ids[L - 1] * n_arcs + exit_arc

@@ -50,16 +50,13 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from talkface.dbn import decoding, kernels
 from talkface.dbn.emissions import (
-    _augment_into,
     augment,
     chain_tables,
     gaussian_mstep,
     gaussian_table,
-    table_into,
 )
 from talkface.dbn.models import (
     DBNConfig,
@@ -70,7 +67,7 @@ from talkface.dbn.models import (
     free_arc_probs,
     kron_step_probs,
 )
-from talkface.dbn.topology import Topology, build_sentence, tile_sentence
+from talkface.dbn.topology import Topology, build_sentence
 from talkface.errors import DataError, ParameterError
 from talkface.parallel import Pool, as_pool, one_blas_thread
 
@@ -211,17 +208,8 @@ def _gather_columns(W, c, states):
     gathers per utterance cost the E-step 3.8 ms of its 0.12 s)."""
     out_w = np.empty((W.shape[0], states.size))
     out_c = np.empty(states.size)
-    _gather_into(W, c, states, out_w, out_c)
+    kernels.gather_columns_into(W, c, states, out_w, out_c)
     return out_w, out_c
-
-
-@njit(cache=True, nogil=True)
-def _gather_into(W, c, states, out_w, out_c):
-    for j in range(states.size):
-        k = states[j]
-        out_c[j] = c[k]
-        for i in range(W.shape[0]):
-            out_w[i, j] = W[i, k]
 
 
 def _moments(occ, x):
@@ -326,28 +314,29 @@ def _add_item(st: _Stats, sen, lp: float, counts, occ_a, occ_v, xa, xv) -> None:
 
 def _baum_welch_items(job: _Job, items: Sequence[tuple], st: _Stats) -> None:
     """Baum-Welch statistics of ``items`` added to ``st``: one compiled call per item
-    (:func:`_scaled_item`: sentence structure, tables and the checked scaled kernel fused with
-    the moments), the log domain for the items it refuses, in item order."""
+    (:func:`~talkface.dbn.kernels.scaled_item`: sentence structure, tables and the checked
+    scaled kernel fused with the moments), the log domain for the items it refuses, in item
+    order."""
     topo, (Wa, ca, Wv, cv), (wa, wv) = job.topology, job.tables, job.weights
     flat = np.ascontiguousarray(job.arc_p, dtype=np.float64).reshape(-1)
     tdia, entry, exit_arc = topo.diagonal_template
     T_max = max(it[1].shape[0] for it in items) if items else 0
     L_max = max(len(it[3]) for it in items) if items else 0
     Da, Dv = Wa.shape[0] // 2, Wv.shape[0] // 2
-    nf, ni = _pool_sizes(T_max, L_max, topo.n_states, topo.offsets.size, topo.n_audio,
+    nf, ni = kernels.item_pool_sizes(T_max, L_max, topo.n_states, topo.offsets.size, topo.n_audio,
                          topo.n_visual, Da, Dv)
     fpool = job.ws.get("item_f", (nf,))
     ipool = job.ws.get("item_i", (ni,), dtype=np.int64)
     no_frames = np.empty((0, Dv))  # the visual stream of an item without one (weight 0)
     fixed = (tdia, entry, exit_arc, job.arc_p.shape[1], topo.states, topo.offsets,
-             topo.n_audio, topo.n_visual, flat, decoding.log_table(flat), Wa, ca, Wv, cv, wa, wv,
+             topo.n_audio, topo.n_visual, flat, kernels.log_table(flat), Wa, ca, Wv, cv, wa, wv,
              fpool, ipool, st.occ_a, st.sxx_a, st.sx_a, st.occ_v, st.sxx_v, st.sx_v, st.arcs)
     for item in items:
         idx, audio, visual, ids = item[:4]
         audio = np.asarray(audio, dtype=np.float64)
         visual = no_frames if visual is None else np.asarray(visual, dtype=np.float64)
         phone_ids = np.asarray(ids, dtype=np.int64)
-        status, lp = _scaled_item(audio, visual, phone_ids, *fixed)
+        status, lp = kernels.scaled_item(audio, visual, phone_ids, *fixed)
         if status == kernels.OK:
             st.log_prob += lp
             st.n_frames += audio.shape[0]
@@ -363,114 +352,6 @@ def _baum_welch_items(job: _Job, items: Sequence[tuple], st: _Stats) -> None:
             st.failed.append(idx)
             continue
         _add_item(st, sa.sentence, res.log_prob, res.arc_counts, res.occ_a, res.occ_v, xa, xv)
-
-
-@njit(cache=True, nogil=True)
-def _pool_sizes(T, L, K, M, Na, Nv, Da, Dv):
-    """Float and int scratch an item of ``T`` frames and ``L`` phones needs in
-    :func:`_scaled_item` (both grow with T and L, so the largest item's fit every item)."""
-    S = L * K
-    nf = (2 * M * S + 4 * S + (2 * Da + 1) * L * Na + (2 * Dv + 1) * L * Nv
-          + T * (2 * Da + 2 * Dv + L * Na + L * Nv) + 3 * T * S + 2 * T)
-    ni = M * S + 4 * S + 2 * L * (Na + Nv) + T * S + 3 * T + 1
-    return nf, ni
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _carve(pool, start, n):
-    return pool[start:start + n], start + n
-
-
-@njit(cache=True, nogil=True)
-def _stream_table(x, W, c, weight, states, table, fpool, j):
-    """One stream's table ``weight * ([x*x, x] @ W[:, states] + c[states])`` into ``table``
-    (T, S) (:func:`~talkface.dbn.emissions.table_into`), with ``[x*x, x]``
-    carved from ``fpool`` at ``j`` and returned for the moments (zero width and a zero table
-    for a stream of weight 0).  Returns ``(augmented, next j)``."""
-    if weight == 0.0:
-        table[:] = 0.0
-        return np.empty((0, 0)), j
-    T, D = x.shape
-    n = states.size
-    cols, j = _carve(fpool, j, 2 * D * n)
-    cols = cols.reshape(2 * D, n)
-    const, j = _carve(fpool, j, n)
-    _gather_into(W, c, states, cols, const)
-    aug, j = _carve(fpool, j, T * 2 * D)
-    aug = aug.reshape(T, 2 * D)
-    _augment_into(x, aug)
-    table_into(aug, cols, const, weight, table)
-    return aug, j
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _scaled_item(audio, visual, phone_ids, tdia, entry, exit_arc, n_arcs, states, offsets, Na,
-                 Nv, flat, log_flat, Wa, ca, Wv, cv, wa, wv, fpool, ipool,
-                 occ_ga, sxx_ga, sx_ga, occ_gv, sxx_gv, sx_gv, arc_counts):
-    """One item's Baum-Welch statistics in one compiled call, what the Python per utterance
-    cost as much as the kernel's backward pass: its sentence structure
-    (:func:`~talkface.dbn.topology.tile_sentence`) and arrays
-    (:func:`~talkface.dbn.decoding.fill_sentence`), the columns of its chain states, ``[x*x,
-    x]`` and the tables (:func:`~talkface.dbn.emissions.chain_tables`' products), then the
-    checked scaled kernel :func:`~talkface.dbn.kernels.scaled_fb`, which adds the item's
-    occupancies, moments and arc counts to the chunk totals only if it passes its checks.
-
-    ``audio`` (T, Da), ``visual`` (T, Dv) (or (0, Dv) with ``wv == 0``), ``phone_ids`` (L,);
-    scratch in ``fpool`` / ``ipool`` (:func:`_pool_sizes`).  Returns the kernel's
-    ``(status, log_prob)``.
-    """
-    T = audio.shape[0]
-    L = phone_ids.size
-    M, K = tdia.shape
-    S = L * K
-    i = 0
-    dia_arc, i = _carve(ipool, i, M * S)
-    dia_arc = dia_arc.reshape(M, S)
-    acol, i = _carve(ipool, i, S)
-    vcol, i = _carve(ipool, i, S)
-    apos, i = _carve(ipool, i, S)
-    vpos, i = _carve(ipool, i, S)
-    a_states, i = _carve(ipool, i, L * Na)
-    v_states, i = _carve(ipool, i, L * Nv)
-    apcol, i = _carve(ipool, i, L * Na)
-    vpcol, i = _carve(ipool, i, L * Nv)
-    ev_s, i = _carve(ipool, i, T * S)
-    ev_ptr, i = _carve(ipool, i, T + 1)
-    lo, i = _carve(ipool, i, T)
-    hi, i = _carve(ipool, i, T)
-    n_unique, final_arc = tile_sentence(phone_ids, tdia, entry, exit_arc, n_arcs, states, Na, Nv,
-                                        dia_arc, acol, vcol, a_states, v_states, apos, vpos,
-                                        apcol, vpcol)
-    Sa, Sv = n_unique * Na, n_unique * Nv
-    j = 0
-    dia_p, j = _carve(fpool, j, M * S)
-    dia_lp, j = _carve(fpool, j, M * S)
-    dia_p = dia_p.reshape(M, S)
-    dia_lp = dia_lp.reshape(M, S)
-    start_p, j = _carve(fpool, j, S)
-    start_lp, j = _carve(fpool, j, S)
-    final_p, j = _carve(fpool, j, S)
-    final_lp, j = _carve(fpool, j, S)
-    decoding.fill_sentence(flat, log_flat, dia_arc, final_arc, -1, dia_p, dia_lp, start_p,
-                           start_lp, final_p, final_lp)
-    la, j = _carve(fpool, j, T * Sa)
-    la = la.reshape(T, Sa)
-    lv, j = _carve(fpool, j, T * Sv)
-    lv = lv.reshape(T, Sv)
-    xa, j = _stream_table(audio, Wa, ca, wa, a_states[:Sa], la, fpool, j)
-    xv, j = _stream_table(visual, Wv, cv, wv, v_states[:Sv], lv, fpool, j)
-    alpha, j = _carve(fpool, j, T * S)
-    B, j = _carve(fpool, j, T * S)
-    ev_share, j = _carve(fpool, j, T * S)
-    c_t, j = _carve(fpool, j, T)
-    shift, j = _carve(fpool, j, T)
-    no_table = np.empty((0, 0))  # no joint-state posteriors or occupancy tables kept
-    return kernels.scaled_fb(
-        la, lv, xa, xv, acol, vcol, apos, vpos, apcol, vpcol, offsets, dia_p, dia_lp, start_p,
-        start_lp, final_p, final_lp, dia_arc, final_arc, alpha.reshape(T, S), B.reshape(T, S),
-        ev_s, ev_share, ev_ptr, c_t, shift, lo, hi, no_table, no_table, no_table,
-        a_states[:Sa], v_states[:Sv], occ_ga, sxx_ga, sx_ga, occ_gv, sxx_gv, sx_gv, arc_counts,
-        True, True, False, False, True)
 
 
 # ---------------------------------------------------------------------------------------------
