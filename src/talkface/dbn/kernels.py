@@ -636,8 +636,6 @@ def scaled_fb(
     Sa = la.shape[1]
     Sv = lv.shape[1]
     accumulate = occ_tables or moments
-    stamp_a = np.full(Sa, -1)
-    stamp_v = np.full(Sv, -1)
     # The range of chain positions a window lo..hi spans: [first_a[lo], last_a[hi]] (a suffix
     # minimum and a prefix maximum of apos; apos rises with s in the lexicographic joint order,
     # so the range is exact for audio and at most a phone's states wider for visual).
@@ -747,7 +745,7 @@ def scaled_fb(
                     alpha[t, s] = 0.0
             sh = mx
         inv = 1.0 / tot
-        ltot = math.log(tot)
+        ltot = np.nan  # log tot, taken at the frame's first event in log form (rare)
         nlo = S
         nhi = -1
         for s in range(wlo, whi + 1):
@@ -773,6 +771,8 @@ def scaled_fb(
                 if xl > _LINEAR_SHARE_MIN and bb < 1e300:
                     ev_share[n_ev] = xl * inv * _SHARE_ROUNDING
                 else:
+                    if ltot != ltot:
+                        ltot = math.log(tot)
                     ev_share[n_ev] = _record_log_share(math.log(pre[us] + _PRE_FLOOR)
                                                        + la[t, acol[s]] + lv[t, vcol[s]]
                                                        - sh - ltot)
@@ -823,10 +823,6 @@ def scaled_fb(
     counts = np.zeros(arc_counts.size if accumulate else 0)
     Wa = np.uint64(xa.shape[1])  # widths of [x*x, x]
     Wv = np.uint64(xv.shape[1])
-    touched_a = np.empty(Sa if moments else 0, dtype=np.int64)
-    touched_v = np.empty(Sv if moments else 0, dtype=np.int64)
-    stamp_a[:] = -1
-    stamp_v[:] = -1
 
     # Beta is carried only over its *support* [blo, bhi] inside the forward window: half of
     # a window's states have no path to the end that survives the flush (beta exactly 0), and
@@ -866,38 +862,32 @@ def scaled_fb(
                 occ_a[t, acol[s]] += gm
                 occ_v[t, vcol[s]] += gm
                 tot += gm
-        if moments:
-            na = 0
-            nv = 0
+        if moments and blo <= bhi:
+            # Each column's posterior summed over its states, then one moment update per
+            # column, found by the chain positions the support spans (a contiguous range:
+            # no per-state bookkeeping of which columns were touched; a column a repeated
+            # phone visits twice is cleared at its first position and skipped at the next).
             tot = 0.0
             for s in range(blo, bhi + 1):
                 gm = alpha[t, s] * beta[s]
-                if gm == 0.0:
-                    continue
-                ka = acol[s]
-                kv = vcol[s]
-                if stamp_a[ka] != t:
-                    stamp_a[ka] = t
-                    touched_a[na] = ka
-                    na += 1
-                if stamp_v[kv] != t:
-                    stamp_v[kv] = t
-                    touched_v[nv] = kv
-                    nv += 1
-                oa[ka] += gm
-                ov[kv] += gm
+                oa[acol[s]] += gm
+                ov[vcol[s]] += gm
                 tot += gm
-            for i in range(na):
-                k = touched_a[i]
+            for p in range(first_a[blo], last_a[bhi] + 1):
+                k = apcol[p]
                 o = oa[k]
+                if o == 0.0:
+                    continue
                 oa[k] = 0.0
                 sum_a[k] += o
                 uk = np.uint64(k)
                 for d in range(Wa):
                     mom_a[uk, d] += o * xa[ut, d]
-            for i in range(nv):
-                k = touched_v[i]
+            for p in range(first_v[blo], last_v[bhi] + 1):
+                k = vpcol[p]
                 o = ov[k]
+                if o == 0.0:
+                    continue
                 ov[k] = 0.0
                 sum_v[k] += o
                 uk = np.uint64(k)
