@@ -148,6 +148,25 @@ class Workspace:
             out.fill(0.0)
         return out
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the buffers (the whole allocation behind each)."""
+        return sum((buf if buf.base is None else buf.base).nbytes
+                   for buf in self._buffers.values())
+
+    def release(self, max_bytes: int) -> None:
+        """Drop buffers, largest first, until at most ``max_bytes`` are held.  Views handed
+        out earlier stay valid (numpy keeps their memory alive); the next request of a
+        dropped name allocates afresh."""
+        held = {name: (buf if buf.base is None else buf.base).nbytes
+                for name, buf in self._buffers.items()}
+        total = sum(held.values())
+        for name in sorted(held, key=held.__getitem__, reverse=True):
+            if total <= max_bytes:
+                break
+            del self._buffers[name]
+            total -= held[name]
+
 
 # Placeholders for outputs a call does not want (the kernels never write to them).
 _EMPTY1 = np.zeros(0)

@@ -642,33 +642,10 @@ DECODE_BUFFERS_KEPT_BYTES = 16 << 20
 _DECODE_BUFFERS = threading.local()
 
 
-class _DecodeWorkspace(decoding.Workspace):
-    """A :class:`~talkface.dbn.decoding.Workspace` that can give back its largest buffers."""
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes held by the buffers (the whole allocation behind each)."""
-        return sum((buf if buf.base is None else buf.base).nbytes
-                   for buf in self._buffers.values())
-
-    def release(self, max_bytes: int) -> None:
-        """Drop buffers, largest first, until at most ``max_bytes`` are held.  Views handed
-        out earlier stay valid (numpy keeps their memory alive); the next request of a
-        dropped name allocates afresh."""
-        held = {name: (buf if buf.base is None else buf.base).nbytes
-                for name, buf in self._buffers.items()}
-        total = sum(held.values())
-        for name in sorted(held, key=held.__getitem__, reverse=True):
-            if total <= max_bytes:
-                break
-            del self._buffers[name]
-            total -= held[name]
-
-
-def _decode_workspace() -> _DecodeWorkspace:
+def _decode_workspace() -> decoding.Workspace:
     ws = getattr(_DECODE_BUFFERS, "workspace", None)
     if ws is None:
-        ws = _DECODE_BUFFERS.workspace = _DecodeWorkspace()
+        ws = _DECODE_BUFFERS.workspace = decoding.Workspace()
     return ws
 
 

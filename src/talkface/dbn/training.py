@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import threading
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -236,10 +237,34 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
     Da, Dv = ma.shape[-1], mv.shape[-1]
     st = _Stats.zeros(P, Na, Nv, Da, Dv, n_arcs)
     job = _Job(_topology(Na, Nv, K_async), payload["arc_p"], (*gaussian_table(ma, va),
-               *gaussian_table(mv, vv)), payload["weights"], decoding.Workspace())
-    if mode == "bw":
-        _baum_welch_items(job, items, st)
-        return st
+               *gaussian_table(mv, vv)), payload["weights"], _estep_workspace())
+    try:
+        if mode == "bw":
+            _baum_welch_items(job, items, st)
+        else:
+            _hard_items(job, items, st, mode == "uniform")
+    finally:  # a long item's buffers are not kept for the thread's lifetime
+        job.ws.release(ESTEP_BUFFERS_KEPT_BYTES)
+    return st
+
+
+#: Up to this size the E-step's scratch buffers are kept for the next chunk in the same
+#: thread (fresh ones cost page faults: about 1 ms per chunk of the built-in corpus).
+ESTEP_BUFFERS_KEPT_BYTES = 64 << 20
+_ESTEP_BUFFERS = threading.local()
+
+
+def _estep_workspace() -> decoding.Workspace:
+    ws = getattr(_ESTEP_BUFFERS, "workspace", None)
+    if ws is None:
+        ws = _ESTEP_BUFFERS.workspace = decoding.Workspace()
+    return ws
+
+
+def _hard_items(job: _Job, items: Sequence[tuple], st: _Stats, uniform: bool) -> None:
+    """Hard-alignment statistics (HInit) of ``items`` added to ``st``: the uniform split of
+    each one-phone item (``uniform``) or its Viterbi path."""
+    P, n_arcs = job.arc_p.shape
     arrays_cache: dict[tuple[int, ...], tuple[decoding.SentenceArrays, tuple]] = {}
     for item in items:
         idx, audio, visual, ids = item[:4]
@@ -251,7 +276,7 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
                 arrays_cache[key] = cached
         sa, columns = cached
         xa, xv = job.augmented(audio, visual)
-        if mode == "uniform":
+        if uniform:
             path = _uniform_path(job.topology, audio.shape[0])
             lp = 0.0
         else:
@@ -262,7 +287,6 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
                 continue
         counts, occ_a, occ_v = _hard_counts(sa.sentence, sa, path, P * n_arcs)
         _add_item(st, sa.sentence, lp, counts, occ_a, occ_v, xa, xv)
-    return st
 
 
 @dataclass
