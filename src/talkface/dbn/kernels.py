@@ -84,9 +84,11 @@ _ETA_STORE = 4_000_000  # up to this many (32 MB) the shadow bound keeps all of 
 # Per-frame posterior sums: exactly 1 in exact arithmetic; what the backward pass drops shows
 # here (the rounding of a scaled recursion over thousands of frames stays below 1e-12).
 _POSTERIOR_TOL = 1e-9
-# The backward pass drops a state of a frame whose posterior is at most this: what the dropped
-# paths weigh is the sum of those posteriors, at most (states x frames) x 1e-40 of p(O).
-_POSTERIOR_DROP = 1e-40
+# The backward pass drops a state of a frame whose posterior is at most this share divided by
+# the utterance's (frames x states): the paths through a dropped state weigh its posterior, so
+# all the dropped paths together weigh at most this share of p(O), one rounding of a double
+# (1e-40 per state before: a third wider support, the same statistics to 2e-16).
+_POSTERIOR_DROP_TOTAL = 1e-16
 
 
 # exp by range reduction, x = k ln 2 + r with |r| <= ln 2 / 2 (ln 2 in two parts, Cody-Waite,
@@ -604,9 +606,10 @@ def scaled_fb(
     share of p(O) the drop events could have carried (an upper bound, pruning nothing); the
     answer is accepted only if that share is at most 1e-12.  What the backward pass drops
     cannot weigh: the paths through a state it drops weigh its posterior, at most
-    ``_POSTERIOR_DROP`` (1e-40) of p(O), and where it flushes a scaled suffix below 1e-290 (no
-    denormals) the paths have a kept prefix of mass at most 1.  Posteriors of every frame must
-    still sum to one within 1e-9 (a consistency check).
+    ``_POSTERIOR_DROP_TOTAL / (T S)`` of p(O) (all of them together at most 1e-16, one
+    rounding), and where it flushes a scaled suffix below 1e-290 (no denormals) the paths have a
+    kept prefix of mass at most 1.  Posteriors of every frame must still sum to one within 1e-9
+    (a consistency check).
 
     **Backward** (``backward``): the scaled backward recursion over the same windows, fused with
     the statistics: ``gamma`` (T, S) if ``store_gamma`` (zeroed by the caller); chain-state
@@ -669,6 +672,7 @@ def scaled_fb(
             phi = max(phi, s)
     phi0 = phi
     n_ev = 0
+    log_pre_floor = math.log(_PRE_FLOOR)
     ev_ptr[0] = 0
     for t in range(T):
         if t == 0:
@@ -773,8 +777,11 @@ def scaled_fb(
                 else:
                     if ltot != ltot:
                         ltot = math.log(tot)
-                    ev_share[n_ev] = _record_log_share(math.log(pre[us] + _PRE_FLOOR)
-                                                       + la[t, acol[s]] + lv[t, vcol[s]]
+                    # Nearly all of these have pre == 0 (states no kept predecessor reaches):
+                    # their floor's log is a constant.
+                    p = pre[us]
+                    lp = log_pre_floor if p == 0.0 else math.log(p + _PRE_FLOOR)
+                    ev_share[n_ev] = _record_log_share(lp + la[t, acol[s]] + lv[t, vcol[s]]
                                                        - sh - ltot)
                 n_ev += 1
         if nhi < 0:  # nothing kept: a non-finite or overflowing normaliser
@@ -809,6 +816,7 @@ def scaled_fb(
     if not backward:
         return OK, log_prob
     check_post = check and (store_gamma or accumulate)
+    post_drop = _POSTERIOR_DROP_TOTAL / (T * S)
     beta = np.zeros(S)
     nb = np.zeros(S)
     g = np.zeros(S)
@@ -837,13 +845,13 @@ def scaled_fb(
             bhi = s
     for t in range(T - 1, -1, -1):
         ut = np.uint64(t)
-        # Drop the states whose posterior is at most _POSTERIOR_DROP: every path through
+        # Drop the states whose posterior is at most post_drop: every path through
         # (t, s) then leaves the backward pass, and together they weigh gamma_t(s) of p(O).
         nlo = S
         nhi = -1
         for s in range(blo, bhi + 1):
             b = beta[s]
-            if alpha[ut, s] * b > _POSTERIOR_DROP:
+            if alpha[ut, s] * b > post_drop:
                 nlo = min(nlo, s)
                 nhi = s
             elif b != 0.0:
