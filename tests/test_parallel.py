@@ -72,3 +72,30 @@ def test_open_pool_rejects_bad_arguments():
         open_pool(0)
     with pytest.raises(ParameterError, match="n_jobs"):
         open_pool(True)
+
+
+def test_one_blas_thread_limits_a_blas_loaded_after_its_first_use():
+    """In a fresh process (BLAS free to use both cores): the limit holds inside the block for
+    numpy's BLAS and for scipy's, loaded only after a first use, and is lifted after it."""
+    import json
+    import subprocess
+    import sys
+
+    code = (
+        "import json, numpy, threadpoolctl\n"
+        "from talkface.parallel import one_blas_thread\n"
+        "def n(): return sorted(d['num_threads'] for d in threadpoolctl.threadpool_info()"
+        " if d['user_api'] == 'blas')\n"
+        "with one_blas_thread(): first = n()\n"
+        "import scipy.linalg\n"
+        "with one_blas_thread(): inside = n()\n"
+        "print(json.dumps([first, inside, n()]))\n")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stdout
+    first, inside, after = json.loads(out.strip().splitlines()[-1])
+    assert first == [1]
+    assert inside == [1, 1]  # numpy's and scipy's
+    if (os.cpu_count() or 1) > 1:
+        assert max(after) > 1  # lifted again

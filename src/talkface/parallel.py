@@ -39,6 +39,7 @@ import contextlib
 import itertools
 import multiprocessing as mp
 import os
+import sys
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -59,11 +60,20 @@ def one_blas_thread() -> contextlib.AbstractContextManager[Any]:
     on a loaded 2-core machine: 250 us instead of 4 us per E-step product; marker cleaning 6x
     slower), and pool workers that each start a BLAS thread per core oversubscribe the cores.
     """
+    global _BLAS_CONTROLLER
     try:
-        from threadpoolctl import threadpool_limits
+        from threadpoolctl import ThreadpoolController
     except ImportError:  # pragma: no cover - optional
         return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
+    # Finding the loaded BLAS libraries costs 0.3 ms (each E-step chunk paid it): done again
+    # only when a module was imported since (a new native library comes with an import).
+    n_modules = len(sys.modules)
+    if _BLAS_CONTROLLER is None or _BLAS_CONTROLLER[0] != n_modules:
+        _BLAS_CONTROLLER = (n_modules, ThreadpoolController())
+    return _BLAS_CONTROLLER[1].limit(limits=1, user_api="blas")
+
+
+_BLAS_CONTROLLER: tuple[int, Any] | None = None
 
 
 def progress_bar(total: int, desc: str, *, enabled: bool, initial: int = 0, unit: str = "task",
