@@ -355,6 +355,20 @@ MUTANTS = [
        "        if status != kernels.NOT_FINITE:\n            st.log_prob += lp",
        "training E-step: an item the kernel refused counted without its log-domain statistics",
        "estep", "stability"),
+    _m("M104", "dbn/kernels.py",
+       "            if check and not keep and (pre[us] != 0.0 or not exact_products):",
+       "            if check and not keep and (pre[us] != 0.0):",
+       "checks: unreached states skipped even where an arc times a share can underflow",
+       "stability::test_drop_events_are_the_dropped_states_that_can_carry_mass", "stability"),
+    _m("M105", "dbn/kernels.py",
+       "            if check and not keep and (pre[us] != 0.0 or not exact_products):",
+       "            if check and not keep:",
+       "checks: unreached states (no mass) recorded as events (slower, not wrong)",
+       "stability::test_drop_events_are_the_dropped_states_that_can_carry_mass"),
+    _m("M106", "dbn/kernels.py", "                if p != 0.0 and not p >= _EXACT_ARC_MIN:",
+       "                if p != 0.0 and not p >= 1e-200:",
+       "checks: arcs far above the underflow limit taken for ones that can underflow",
+       "stability::test_drop_events_are_the_dropped_states_that_can_carry_mass"),
 ]
 
 

@@ -362,3 +362,47 @@ def test_an_outlier_far_from_the_end_of_a_long_utterance_gives_the_log_domain_an
     assert unchecked.log_prob < exact.log_prob - 0.1  # the scaled pass alone is short
     assert fast.log_domain
     np.testing.assert_allclose(fast.log_prob, exact.log_prob, rtol=1e-12)
+
+
+@pytest.mark.parametrize("tiny_arc", [False, True])
+def test_drop_events_are_the_dropped_states_that_can_carry_mass(tiny_arc):
+    """The events a checked forward pass records, against their definition recomputed from its
+    own output: the states of each frame's window it dropped (share at most 1e-240, written as
+    0), except, when no product summed into ``pre`` can underflow (every arc 0 or at least
+    ``_EXACT_ARC_MIN``), those no kept predecessor reaches (``pre == 0``: no mass at all).  An
+    arc of 1e-100 makes such products possible: then every dropped state is an event."""
+    rng = np.random.default_rng(11)
+    model = random_model("chmm", ("a", "b", "c"), (3, 3), 2, rng=rng)
+    phones = list(rng.choice(model.phones, size=8))
+    audio, visual, _, _ = sample_utterance(model, phones, rng)
+    sen = model.sentence(phones)
+    arc_p = model.arc_p.copy()
+    if tiny_arc:
+        arc_p.reshape(-1)[sen.dia_arc[1, 1]] = 1e-100  # an arc of the first phone
+    sa = decoding.sentence_arrays(sen, arc_p)
+    assert (sa.dia_p[sa.dia_p > 0].min() < kernels._EXACT_ARC_MIN) == tiny_arc
+    la, lv = model.emission_tables(sen, audio, visual)
+    ws = decoding.Workspace()
+    status, _ = decoding.run_scaled(sa, ws, la, lv, check=True, backward=False)
+    assert status == kernels.OK
+    T, S = la.shape[0], sa.n_states
+    alpha = ws.get("alpha", (T, S)).copy()
+    lo, hi = ws.get("lo", (T,), dtype=np.int64).copy(), ws.get("hi", (T,), dtype=np.int64).copy()
+    ev_s = ws.get("ev_s", (T * S,), dtype=np.int64).copy()
+    ev_ptr = ws.get("ev_ptr", (T + 1,), dtype=np.int64).copy()
+    offsets, dmax = sen.offsets, sen.offsets[-1]
+    n_unreached = 0
+    for t in range(1, T):
+        prev = np.zeros(S)
+        prev[lo[t - 1]:hi[t - 1] + 1] = alpha[t - 1, lo[t - 1]:hi[t - 1] + 1]
+        pre = np.zeros(S)
+        for m, d in enumerate(offsets):
+            pre[d:] += sa.dia_p[m, d:] * prev[:S - d]
+        window = np.arange(lo[t - 1], min(S - 1, hi[t - 1] + dmax) + 1)
+        dropped = window[alpha[t, window] == 0.0]
+        unreached = dropped[pre[dropped] == 0.0]
+        n_unreached += unreached.size
+        want = set(dropped.tolist()) - (set() if tiny_arc else set(unreached.tolist()))
+        assert set(ev_s[ev_ptr[t]:ev_ptr[t + 1]].tolist()) == want, t
+        assert ev_ptr[t + 1] - ev_ptr[t] == len(want)
+    assert n_unreached > 10  # the case the rule is about occurs

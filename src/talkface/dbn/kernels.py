@@ -71,6 +71,9 @@ _FORWARD_DROP = 1e-240
 # What the products summed into a frame's ``pre`` can lose to underflow (the terms are
 # normalised, so each lost one is below the smallest normal double; at most 8 diagonals).
 _PRE_FLOOR = 8 * 2.3e-308
+# An arc at least this times a kept share (> _FORWARD_DROP) is a normal double (2.2251e-308
+# the smallest): a model whose arcs are all 0 or above it sums ``pre`` without underflow.
+_EXACT_ARC_MIN = 2.2250738585072014e-308 / _FORWARD_DROP
 _DROPPED_TOL = 1e-12  # the dropped forward mass may be at most this share of p(O)
 # A drop event's share is recorded as the share itself where its factors are normal doubles
 # (the product of the emission and ``pre`` above this, the emission not capped), times this
@@ -673,6 +676,15 @@ def scaled_fb(
     phi0 = phi
     n_ev = 0
     log_pre_floor = math.log(_PRE_FLOOR)
+    # Whether every product in ``pre`` (an arc times a kept share, > _FORWARD_DROP) is a normal
+    # double: then ``pre`` loses nothing to underflow, and pre == 0 means no mass at all.
+    exact_products = True
+    if check:
+        for m in range(M):
+            for s in range(S):
+                p = dia_p[m, s]
+                if p != 0.0 and not p >= _EXACT_ARC_MIN:
+                    exact_products = False
     ev_ptr[0] = 0
     for t in range(T):
         if t == 0:
@@ -763,7 +775,9 @@ def scaled_fb(
             alpha[ut, us] = x if keep else 0.0
             nlo = min(nlo, s) if keep else nlo
             nhi = s if keep else nhi
-            if check and not keep:
+            if check and not keep and (pre[us] != 0.0 or not exact_products):
+                # (A state no kept predecessor reaches, pre == 0, carries nothing when no
+                # product in pre can underflow: no event.  About half the events were those.)
                 # An upper bound of the dropped share of the frame's mass, by the floor on
                 # what ``pre`` can have lost: ``(pre + floor) b / c``.  Linear where the
                 # emission b is an exact normal double (not underflowed, not capped in a
@@ -777,8 +791,8 @@ def scaled_fb(
                 else:
                     if ltot != ltot:
                         ltot = math.log(tot)
-                    # Nearly all of these have pre == 0 (states no kept predecessor reaches):
-                    # their floor's log is a constant.
+                    # pre == 0 here only for models with arcs below _EXACT_ARC_MIN: its floor's
+                    # log is a constant.
                     p = pre[us]
                     lp = log_pre_floor if p == 0.0 else math.log(p + _PRE_FLOOR)
                     ev_share[n_ev] = _record_log_share(lp + la[t, acol[s]] + lv[t, vcol[s]]
