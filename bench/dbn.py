@@ -336,14 +336,15 @@ def active_fraction(model: PhoneDBNSet, utts) -> float:
 def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
     """CPU seconds of the E-step's parts over ``utts`` (best of REPEATS each, interleaved).
 
-    The kernel (``kernels.scaled_fb``, called directly with its arguments built beforehand,
-    so no Python around it is timed) runs with its flags switched: forward alone, forward +
-    the check (the bound of the dropped forward mass: its records and, where needed, a
-    max-plus sweep over the reachable joint states), forward + backward (beta only), forward +
-    backward + statistics (arc counts, Gaussian moments), everything.  The emission tables
-    are ``kernels.table_into`` (product, constants) on the augmented features and gathered
-    columns, also built beforehand.  ``estep_chunk`` minus both is the rest: per item, its
-    sentence structure and arrays, the column gathers, ``[x*x, x]`` and the one compiled call.
+    The emission tables are ``[x*x, x]`` and ``kernels.table_into`` (product, constants) on
+    the sentence's columns gathered beforehand.  The kernel (``kernels.scaled_fb``, called
+    directly with its arguments built beforehand, so no Python around it is timed, each item
+    right after its tables as in the E-step: tables plus kernel, minus tables) runs with its
+    flags switched: forward alone, forward + the check (the bound of the dropped forward mass:
+    its records and, where needed, a max-plus sweep over the reachable joint states), forward
+    + backward (beta only), forward + backward + statistics (arc counts, Gaussian moments),
+    everything.  ``estep_chunk`` minus both is the rest: per item, its sentence structure and
+    arrays, the column gathers and the one compiled call.
     """
     from talkface.dbn import kernels
     from talkface.dbn.emissions import augment, gaussian_table
@@ -353,13 +354,17 @@ def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
     Wa, ca = gaussian_table(model.means_a, model.vars_a)
     Wv, cv = gaussian_table(model.means_v, model.vars_v)
     sas = [model.sentence_arrays(ph) for _, _, ph, _ in utts]
-    xs = [(augment(a), augment(v)) for a, v, _, _ in utts]
     cols = [_columns(Wa, ca, Wv, cv, sa.sentence) for sa in sas]
-    tabs = [(np.empty((xa.shape[0], c[1].size)), np.empty((xa.shape[0], c[3].size)))
-            for (xa, _), c in zip(xs, cols, strict=True)]
-    for (xa, xv), (Wa_s, ca_s, Wv_s, cv_s), (la, lv) in zip(xs, cols, tabs, strict=True):
-        table_into(xa, Wa_s, ca_s, 1.0, la)
-        table_into(xv, Wv_s, cv_s, 1.0, lv)
+    # One set of buffers for every item, as the E-step's workspace (per-item arrays would be
+    # timed out of cache).
+    T_max = max(a.shape[0] for a, _, _, _ in utts)
+    S_max = max(max(c[1].size, c[3].size) for c in cols)
+    base = [np.empty(T_max * n) for n in (2 * D_A, 2 * D_V, S_max, S_max)]
+    xs = [(base[0][:a.shape[0] * 2 * D_A].reshape(-1, 2 * D_A),
+           base[1][:a.shape[0] * 2 * D_V].reshape(-1, 2 * D_V)) for a, _, _, _ in utts]
+    tabs = [(base[2][:a.shape[0] * c[1].size].reshape(-1, c[1].size),
+             base[3][:a.shape[0] * c[3].size].reshape(-1, c[3].size))
+            for (a, _, _, _), c in zip(utts, cols, strict=True)]
     n_flat = model.arc_p.size
     ws = decoding.Workspace()
     P, Na, Nv = model.arc_p.shape[0], model.topology.n_audio, model.topology.n_visual
@@ -372,15 +377,21 @@ def estep_parts(model: PhoneDBNSet, utts) -> dict[str, float]:
                                          arc_counts=np.zeros(n_flat))
                  for sa, (xa, xv), (la, lv) in zip(sas, xs, tabs, strict=True)]
 
-        def run() -> None:
-            for args in calls:
+        def run() -> None:  # each item's tables just before its kernel, as in the E-step
+            for u, (xa, xv), c, (la, lv), args in zip(utts, xs, cols, tabs, calls, strict=True):
+                item_tables(u, xa, xv, c, la, lv)
                 kernels.scaled_fb(*args)
         return run
 
+    def item_tables(u, xa, xv, c, la, lv) -> None:
+        augment(u[0], xa)
+        augment(u[1], xv)
+        table_into(xa, c[0], c[1], 1.0, la)
+        table_into(xv, c[2], c[3], 1.0, lv)
+
     def tables() -> None:
-        for (xa, xv), (Wa_s, ca_s, Wv_s, cv_s), (la, lv) in zip(xs, cols, tabs, strict=True):
-            table_into(xa, Wa_s, ca_s, 1.0, la)
-            table_into(xv, Wv_s, cv_s, 1.0, lv)
+        for u, (xa, xv), c, (la, lv) in zip(utts, xs, cols, tabs, strict=True):
+            item_tables(u, xa, xv, c, la, lv)
 
     items = [(i, a, v, ids) for i, (a, v, _, ids) in enumerate(utts)]
     pl = payload(model)
@@ -494,6 +505,9 @@ def main(argv: list[str] | None = None) -> int:
           f"above 1e-240 (the recursion skips the rest)")
     if args.parts:
         p = {k: v * scale_full for k, v in estep_parts(model, utts).items()}
+        for k in ("forward", "forward+check", "forward+backward", "forward+backward+stats",
+                  "kernel"):
+            p[k] -= p["tables"]  # timed with each item's tables just before it
         py = p["estep"] - p["tables"] - p["kernel"]
         check = p["forward+check"] - p["forward"]
         rest = p["kernel"] - p["forward+backward+stats"] - check  # the checks in the backward
@@ -501,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{p['kernel']:.3f} = forward {p['forward']:.3f} + exact check "
               f"{check:.3f} + backward {p['forward+backward'] - p['forward']:.3f} + statistics "
               f"{p['forward+backward+stats'] - p['forward+backward']:.3f} + posterior checks "
-              f"{rest:.3f}; the rest (sentence arrays, columns, [x*x, x], one call per item) "
+              f"{rest:.3f}; the rest (sentence arrays, columns, one call per item) "
               f"{py:.3f} (estep_chunk {p['estep']:.3f})")
         rate = table_rate(model, utts)
         print(f"emission-table products run at {rate / 1e9:.1f} GFLOP/s, "
