@@ -213,7 +213,8 @@ MUTANTS = [
     _m("M97", "dbn/kernels.py", "            if m == self_loops and s == S - 1:", "            if m == self_loops and s == S - 2:",
        "sentence arrays: the free end's absorbing self loop on the wrong state", "topology", "hmmlearn"),
     _m("M76", "dbn/kernels.py", "        j0 = max(plo, glo - dmax)", "        j0 = max(plo, glo - dmax + 1)",
-       "backward: beta support misses the predecessors at the largest offset", "oracle", "estep"),
+       "backward: beta support misses the predecessors at the largest offset", "oracle", "estep",
+       "stability::test_the_backward_pass_keeps_the_predecessor_on_the_widest_diagonal"),
     _m("M77", "dbn/kernels.py", "                sum_a[k] += o\n", "                sum_a[k] += o * o\n",
        "E-step: audio occupancy sums squared posteriors", "estep", TR + "test_em_never_lowers_the_training_likelihood"),
     _m("M78", "dbn/kernels.py", "                o = ov[k]\n                if o == 0.0:\n                    continue\n                ov[k] = 0.0\n", "                ov[k] = 0.0\n                o = ov[k]\n                if o == 0.0:\n                    continue\n",
@@ -369,6 +370,13 @@ MUTANTS = [
        "                if p != 0.0 and not p >= 1e-200:",
        "checks: arcs far above the underflow limit taken for ones that can underflow",
        "stability::test_drop_events_are_the_dropped_states_that_can_carry_mass"),
+    _m("M107", "dbn/kernels.py",
+       "                    if e > _MAX_EXP:\n", "                    if e > 1e300:\n",
+       "recomputed frame: an emission factor beyond e^700 not sent to the log domain",
+       "stability::test_a_frame_recomputed_around_a_tiny_pre_is_not_understated"),
+    _m("M108", "dbn/kernels.py", "_TINY = _NORMAL_MIN / _FORWARD_DROP", "_TINY = 1e-200",
+       "forward: a frame kept unrecomputed down to a normaliser of 1e-200 (subnormal shares)",
+       "stability::test_a_kept_share_has_all_its_bits"),
 ]
 
 

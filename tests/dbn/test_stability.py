@@ -406,3 +406,59 @@ def test_drop_events_are_the_dropped_states_that_can_carry_mass(tiny_arc):
         assert set(ev_s[ev_ptr[t]:ev_ptr[t + 1]].tolist()) == want, t
         assert ev_ptr[t + 1] - ev_ptr[t] == len(want)
     assert n_unreached > 10  # the case the rule is about occurs
+
+
+def _one_phone(arcs):
+    """A [2, 2] / 1 phone (joint states (0,0), (0,1), (1,0), (1,1); diagonals 0, 1, 2, 3)
+    with the arcs ``{(m, s): p}`` set in its sentence arrays."""
+    model = random_model("chmm", ("a",), (2, 2), 1, rng=np.random.default_rng(1))
+    sen = model.sentence(["a"])
+    arc_p = model.arc_p.copy().reshape(-1)
+    for (m, s), p in arcs.items():
+        arc_p[sen.dia_arc[m, s]] = p
+    return decoding.sentence_arrays(sen, arc_p.reshape(model.arc_p.shape))
+
+
+def test_a_frame_recomputed_around_a_tiny_pre_is_not_understated():
+    """Kept shares of e^-548 through arcs of 3e-68 give a pre of e^-703 at the frame's best
+    state: a recomputed frame would cap its emission factor at e^700 and return 3 nats too
+    little as exact.  (Every arc is above the underflow limit, so this is the exact-products
+    case.)  The answer must be the enumeration's, from whichever kernel."""
+    sa = _one_phone({(3, 3): 0.0, (2, 3): 3e-68, (1, 3): 3e-68})
+    assert sa.dia_p[sa.dia_p > 0].min() >= kernels._EXACT_ARC_MIN
+    la, lv = np.zeros((3, 2)), np.zeros((3, 2))
+    la[1, 1] = lv[1, 1] = -548.0
+    la[2, 0] = lv[2, 0] = -710.0
+    exact = brute_force(sa, la, lv)
+    fb = decoding.forward_backward(sa, la, lv)
+    assert fb.log_prob == pytest.approx(exact["log_prob"], rel=1e-12)
+    np.testing.assert_allclose(fb.gamma, exact["gamma"], atol=1e-9)
+    assert decoding.log_likelihood(sa, la, lv) == pytest.approx(exact["log_prob"], rel=1e-12)
+
+
+@pytest.mark.parametrize("depth", [362.0, 366.0, 370.0, 371.5])
+def test_a_kept_share_has_all_its_bits(depth):
+    """A frame whose normaliser is e^-2 depth (one path, through an arc of 1/2): at a
+    normaliser of 1e-200 or so the kept share was a subnormal product with a few bits left
+    (log p off by up to 0.05 nats, the posterior check blind to it).  Now such a frame is
+    recomputed: log p equals the enumeration's."""
+    sa = _one_phone({(0, 0): 0.0, (1, 1): 0.25, (2, 2): 0.25, (3, 3): 0.5})
+    la, lv = np.zeros((2, 2)), np.zeros((2, 2))
+    la[1, 1] = lv[1, 1] = -depth
+    exact = brute_force(sa, la, lv)["log_prob"]
+    assert decoding.log_likelihood(sa, la, lv) == pytest.approx(exact, rel=1e-13)
+    assert decoding.forward_backward(sa, la, lv).log_prob == pytest.approx(exact, rel=1e-13)
+
+
+def test_the_backward_pass_keeps_the_predecessor_on_the_widest_diagonal():
+    """Nearly all the mass on (0,0) (0,0) (1,1): at the last frame beta's support is the exit
+    state, whose predecessor at the frame before sits on the widest diagonal (both chains
+    step): its posterior is ~1 and must survive the backward pass."""
+    sa = _one_phone({(1, 1): 0.0, (2, 2): 0.0})  # no single-chain steps out of (0,0)
+    la, lv = np.zeros((3, 2)), np.zeros((3, 2))
+    la[1, 1] = lv[1, 1] = -30.0  # (1,1) unlikely at the middle frame
+    exact = brute_force(sa, la, lv)
+    fb = decoding.forward_backward(sa, la, lv)
+    assert not fb.log_domain
+    np.testing.assert_allclose(fb.gamma, exact["gamma"], atol=1e-12)
+    assert exact["gamma"][1, 0] > 0.999

@@ -57,8 +57,8 @@ import numpy as np
 import scipy.linalg.cython_blas  # noqa: F401
 from numba import njit
 
-_TINY = 1e-200  # below this a frame's normaliser is recomputed from the log values
-_MAX_EXP = 700.0  # exp() argument cap in recomputed frames (exp(709) overflows)
+_NORMAL_MIN = 2.2250738585072014e-308  # the smallest normal double
+_MAX_EXP = 700.0  # largest exp() argument in a recomputed frame (exp(709.8) overflows)
 _FLUSH = 1e-290  # scaled quantities below this are set to zero (no denormal arithmetic)
 # A state whose share of its frame's forward mass is at most this leaves the forward pass's
 # window (a drop event the check bounds).  A speed setting, not an accuracy one: any value is
@@ -71,9 +71,14 @@ _FORWARD_DROP = 1e-240
 # What the products summed into a frame's ``pre`` can lose to underflow (the terms are
 # normalised, so each lost one is below the smallest normal double; at most 8 diagonals).
 _PRE_FLOOR = 8 * 2.3e-308
-# An arc at least this times a kept share (> _FORWARD_DROP) is a normal double (2.2251e-308
-# the smallest): a model whose arcs are all 0 or above it sums ``pre`` without underflow.
-_EXACT_ARC_MIN = 2.2250738585072014e-308 / _FORWARD_DROP
+# An arc at least this times a kept share (> _FORWARD_DROP) is a normal double: a model whose
+# arcs are all 0 or above it sums ``pre`` without underflow.
+_EXACT_ARC_MIN = _NORMAL_MIN / _FORWARD_DROP
+# Below this a frame's normaliser is recomputed from the log values (shifted by its best
+# state, so that it is at least 1): above it, every share the frame keeps (> _FORWARD_DROP of
+# the normaliser) and the emission factor behind it are normal doubles, with all their bits
+# (at 1e-200, kept shares could be subnormal: log p off by up to 0.05 nats).
+_TINY = _NORMAL_MIN / _FORWARD_DROP
 _DROPPED_TOL = 1e-12  # the dropped forward mass may be at most this share of p(O)
 # A drop event's share is recorded as the share itself where its factors are normal doubles
 # (the product of the emission and ``pre`` above this, the emission not capped), times this
@@ -81,6 +86,7 @@ _DROPPED_TOL = 1e-12  # the dropped forward mass may be at most this share of p(
 # value; the log form has the same), else as its log, from the log values.
 _LINEAR_SHARE_MIN = 1e-290
 _SHARE_ROUNDING = 1.0 + 1e-9
+_LOG_SHARE_ROUNDING = 1e-9  # the same in the log form (above log(1 + 1e-9))
 _COARSE_ENOUGH = -40.0  # log of an event's share below which the coarse bound is used
 _ETA_SEGMENT = 64  # frames per segment of the shadow bound's suffix bounds
 _ETA_STORE = 4_000_000  # up to this many (32 MB) the shadow bound keeps all of them
@@ -673,6 +679,8 @@ def scaled_fb(
         if start_p[s] > 0.0:
             plo = min(plo, s)
             phi = max(phi, s)
+    if phi < 0:  # no entry state
+        return UNDERFLOW, -np.inf
     phi0 = phi
     n_ev = 0
     log_pre_floor = math.log(_PRE_FLOOR)
@@ -751,7 +759,12 @@ def scaled_fb(
             for s in range(wlo, whi + 1):
                 if pre[s] > 0.0:
                     e = la[t, acol[s]] + lv[t, vcol[s]] - mx
-                    bb = math.exp(min(e, _MAX_EXP))
+                    if e > _MAX_EXP:
+                        # A tiny pre with the frame's best emission: its factor would be
+                        # capped and its mass understated (3 nats on a model with arcs of
+                        # 3e-68, answered as exact): the log domain takes the item.
+                        return UNDERFLOW, -np.inf
+                    bb = math.exp(e)
                     B[t, s] = bb
                     x = bb * pre[s]
                     alpha[t, s] = x
@@ -796,7 +809,7 @@ def scaled_fb(
                     p = pre[us]
                     lp = log_pre_floor if p == 0.0 else math.log(p + _PRE_FLOOR)
                     ev_share[n_ev] = _record_log_share(lp + la[t, acol[s]] + lv[t, vcol[s]]
-                                                       - sh - ltot)
+                                                       - sh - ltot + _LOG_SHARE_ROUNDING)
                 n_ev += 1
         if nhi < 0:  # nothing kept: a non-finite or overflowing normaliser
             return UNDERFLOW, -np.inf
