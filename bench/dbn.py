@@ -49,24 +49,24 @@ joint state, plus the emission tables as a matrix product, at the same peak rate
 What the bounds leave out, and why the ratios stay well above 1 (docs/performance.md has the
 measured parts): the kernel only visits each frame's *active window* of the forward pass (the
 joint states whose share of the frame's forward mass is above 1e-240; a few phones wide, the
-script prints the share) and the states of beta's support whose posterior is above 1e-40
-inside it, so the recursion itself does far fewer flops than
-the bound counts; but the safe kernel's check (the bound of the forward mass it dropped)
-needs every frame's largest chain-state log-likelihood and, where that coarse bound is not
-enough, a max-plus recursion over every reachable joint state (it may prune nothing), so the
-emission tables must be full, and those are (T, 2D) x (2D, ~70) products with D = 15-20,
-which a BLAS runs at a fraction of the 1024 x 1024 peak.  What remains is latency- and
+script prints the share) and the states of beta's support whose posterior is above
+1e-16 / (T S) inside it, so the recursion itself does far fewer flops than the bound counts;
+but the safe kernel's check (the bound of the forward mass it dropped) needs every frame's
+largest chain-state log-likelihood and, where that coarse bound is not enough, a max-plus
+recursion over every reachable joint state (it may prune nothing), so the emission tables
+must be full, and those are (T, 2D) x (2D, ~70) products with D = 15-20 (on data just read
+from memory a BLAS runs them at about half the 1024 x 1024 peak).  What remains is latency- and
 gather-bound (per-state gathers of the tied emissions, the exps of the window's chain
 positions, vectorised but a dozen values per frame and stream, loops a few dozen states
 long), far from FMA speed.
 
 Output ends with exactly the five lines the team's checks read (numbers measured)::
 
-    E-step speedup vs hmmlearn: 801.5x
-    Viterbi speedup vs hmmlearn: 194.6x
-    E-step seconds for the full job: 0.10
-    E-step ratio to the arithmetic bound: 3.0x
-    Viterbi ratio to the arithmetic bound: 4.7x
+    E-step speedup vs hmmlearn: 1014.4x
+    Viterbi speedup vs hmmlearn: 200.2x
+    E-step seconds for the full job: 0.08
+    E-step ratio to the arithmetic bound: 2.3x
+    Viterbi ratio to the arithmetic bound: 4.5x
 """
 
 from __future__ import annotations
