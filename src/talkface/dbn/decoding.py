@@ -23,8 +23,10 @@ FBResult             the output of forward_backward
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -168,6 +170,21 @@ class Workspace:
             total -= held[name]
 
 
+_THREAD_WORKSPACES = threading.local()
+
+
+def thread_workspace(purpose: str) -> Workspace:
+    """This thread's :class:`Workspace` for ``purpose`` (``"decode"``, ``"estep"``): reused by
+    the next call in the same thread (threads that share a model set get their own)."""
+    spaces = getattr(_THREAD_WORKSPACES, "spaces", None)
+    if spaces is None:
+        spaces = _THREAD_WORKSPACES.spaces = {}
+    ws = spaces.get(purpose)
+    if ws is None:
+        ws = spaces[purpose] = Workspace()
+    return ws
+
+
 # Placeholders for outputs a call does not want (the kernels never write to them).
 _EMPTY1 = np.zeros(0)
 _EMPTY2 = np.zeros((0, 0))
@@ -200,21 +217,11 @@ class FBResult:
     log_domain: bool = False
 
 
-def run_scaled(
-    sa: SentenceArrays,
-    ws: Workspace,
-    la: np.ndarray,
-    lv: np.ndarray,
-    *,
-    check: bool = True,
-    backward: bool = True,
-    gamma: np.ndarray = _EMPTY2,
-    occ_a: np.ndarray = _EMPTY2,
-    occ_v: np.ndarray = _EMPTY2,
-    moments: tuple[np.ndarray, ...] | None = None,
-    arc_counts: np.ndarray = _EMPTY1,
-) -> tuple[int, float]:
-    """One call of :func:`talkface.dbn.kernels.scaled_fb` with workspace buffers.
+def run_scaled(sa: SentenceArrays, ws: Workspace, la: np.ndarray, lv: np.ndarray,
+               **options: Any) -> tuple[int, float]:
+    """One call of :func:`talkface.dbn.kernels.scaled_fb` with workspace buffers; ``options``
+    are :func:`scaled_fb_args`' (``check``, ``backward``, ``gamma``, ``occ_a``, ``occ_v``,
+    ``moments``, ``arc_counts``).
 
     ``moments`` = ``(xa, xv, occ_a, sxx_a, sx_a, occ_v, sxx_v, sx_v)``: the augmented features
     ``[x*x, x]`` (T, 2D) (zero width: no moments of that stream) and the chunk totals over the
@@ -223,9 +230,7 @@ def run_scaled(
     kernel's ``(status, log_prob)``; its forward output stays in the workspace buffers
     ``alpha``, ``lo``, ``hi``.
     """
-    status, log_prob = kernels.scaled_fb(*scaled_fb_args(
-        sa, ws, la, lv, check=check, backward=backward, gamma=gamma, occ_a=occ_a, occ_v=occ_v,
-        moments=moments, arc_counts=arc_counts))
+    status, log_prob = kernels.scaled_fb(*scaled_fb_args(sa, ws, la, lv, **options))
     return int(status), float(log_prob)
 
 

@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
-import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -637,23 +636,16 @@ def _owned_bytes(value: Any) -> int:
 #: comparable to the recursion); beyond it the largest are released when the decode returns.
 DECODE_BUFFERS_KEPT_BYTES = 16 << 20
 
-#: Scratch buffers of :meth:`PhoneDBNSet.decode` (augmented features, emission tables,
-#: back-pointers), one set per thread: decodes may run in threads that share a model set.
-_DECODE_BUFFERS = threading.local()
-
-
 def _decode_workspace() -> decoding.Workspace:
-    ws = getattr(_DECODE_BUFFERS, "workspace", None)
-    if ws is None:
-        ws = _DECODE_BUFFERS.workspace = decoding.Workspace()
-    return ws
+    """Scratch buffers of :meth:`PhoneDBNSet.decode` (augmented features, emission tables,
+    back-pointers), one set per thread: decodes may run in threads that share a model set."""
+    return decoding.thread_workspace("decode")
 
 
 def decode_buffer_bytes() -> int:
     """Bytes of decode buffers the calling thread holds (at most
     :data:`DECODE_BUFFERS_KEPT_BYTES` between decodes)."""
-    ws = getattr(_DECODE_BUFFERS, "workspace", None)
-    return 0 if ws is None else ws.nbytes
+    return decoding.thread_workspace("decode").nbytes
 
 
 def _fingerprint(*arrays: np.ndarray) -> tuple:

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import threading
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -237,7 +236,8 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
     Da, Dv = ma.shape[-1], mv.shape[-1]
     st = _Stats.zeros(P, Na, Nv, Da, Dv, n_arcs)
     job = _Job(_topology(Na, Nv, K_async), payload["arc_p"], (*gaussian_table(ma, va),
-               *gaussian_table(mv, vv)), payload["weights"], _estep_workspace())
+               *gaussian_table(mv, vv)), payload["weights"],
+               decoding.thread_workspace("estep"))
     try:
         if mode == "bw":
             _baum_welch_items(job, items, st)
@@ -251,14 +251,6 @@ def _estep_chunk(payload: dict[str, Any], items: Sequence[tuple], mode: str) -> 
 #: Up to this size the E-step's scratch buffers are kept for the next chunk in the same
 #: thread (fresh ones cost page faults: about 1 ms per chunk of the built-in corpus).
 ESTEP_BUFFERS_KEPT_BYTES = 64 << 20
-_ESTEP_BUFFERS = threading.local()
-
-
-def _estep_workspace() -> decoding.Workspace:
-    ws = getattr(_ESTEP_BUFFERS, "workspace", None)
-    if ws is None:
-        ws = _ESTEP_BUFFERS.workspace = decoding.Workspace()
-    return ws
 
 
 def _hard_items(job: _Job, items: Sequence[tuple], st: _Stats, uniform: bool) -> None:
