@@ -1170,9 +1170,9 @@ def _carve(pool, start, n):
 @njit(cache=True, nogil=True)
 def _stream_table(x, W, c, weight, states, table, fpool, j):
     """One stream's table ``weight * ([x*x, x] @ W[:, states] + c[states])`` into ``table``
-    (T, S) (:func:`table_into`), with ``[x*x, x]``
-    carved from ``fpool`` at ``j`` and returned for the moments (zero width and a zero table
-    for a stream of weight 0).  Returns ``(augmented, next j)``."""
+    (T, S) (:func:`table_into`), with ``[x*x, x]`` carved from ``fpool`` at ``j`` and returned
+    for the moments (zero width and a zero table for a stream of weight 0).  Returns
+    ``(augmented, next j)``."""
     if weight == 0.0:
         table[:] = 0.0
         return np.empty((0, 0)), j
@@ -1193,12 +1193,11 @@ def _stream_table(x, W, c, weight, states, table, fpool, j):
 def scaled_item(audio, visual, phone_ids, tdia, entry, exit_arc, n_arcs, states, offsets, Na,
                  Nv, flat, log_flat, Wa, ca, Wv, cv, wa, wv, fpool, ipool,
                  occ_ga, sxx_ga, sx_ga, occ_gv, sxx_gv, sx_gv, arc_counts):
-    """One item's Baum-Welch statistics in one compiled call, what the Python per utterance
-    cost as much as the kernel's backward pass: its sentence structure
-    (:func:`tile_sentence`) and arrays
-    (:func:`fill_sentence`), the columns of its chain states, ``[x*x,
-    x]`` and the tables (:func:`~talkface.dbn.emissions.chain_tables`' products), then the
-    checked scaled kernel :func:`scaled_fb`, which adds the item's
+    """One item's Baum-Welch statistics in one compiled call (the Python steps per utterance it
+    replaces cost as much as the kernel's backward pass): its sentence structure
+    (:func:`tile_sentence`) and arrays (:func:`fill_sentence`), the columns of its chain
+    states, ``[x*x, x]`` and the tables (:func:`~talkface.dbn.emissions.chain_tables`'
+    products), then the checked scaled kernel :func:`scaled_fb`, which adds the item's
     occupancies, moments and arc counts to the chunk totals only if it passes its checks.
 
     ``audio`` (T, Da), ``visual`` (T, Dv) (or (0, Dv) with ``wv == 0``), ``phone_ids`` (L,);
@@ -1237,8 +1236,8 @@ def scaled_item(audio, visual, phone_ids, tdia, entry, exit_arc, n_arcs, states,
     start_lp, j = _carve(fpool, j, S)
     final_p, j = _carve(fpool, j, S)
     final_lp, j = _carve(fpool, j, S)
-    fill_sentence(flat, log_flat, dia_arc, final_arc, -1, dia_p, dia_lp, start_p,
-                           start_lp, final_p, final_lp)
+    fill_sentence(flat, log_flat, dia_arc, final_arc, -1, dia_p, dia_lp, start_p, start_lp,
+                  final_p, final_lp)
     la, j = _carve(fpool, j, T * Sa)
     la = la.reshape(T, Sa)
     lv, j = _carve(fpool, j, T * Sv)

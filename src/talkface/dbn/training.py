@@ -52,12 +52,7 @@ from typing import Any
 import numpy as np
 
 from talkface.dbn import decoding, kernels
-from talkface.dbn.emissions import (
-    augment,
-    chain_tables,
-    gaussian_mstep,
-    gaussian_table,
-)
+from talkface.dbn.emissions import augment, chain_tables, gaussian_mstep, gaussian_table
 from talkface.dbn.models import (
     DBNConfig,
     PhoneDBNSet,
@@ -339,8 +334,8 @@ def _baum_welch_items(job: _Job, items: Sequence[tuple], st: _Stats) -> None:
     T_max = max(it[1].shape[0] for it in items) if items else 0
     L_max = max(len(it[3]) for it in items) if items else 0
     Da, Dv = Wa.shape[0] // 2, Wv.shape[0] // 2
-    nf, ni = kernels.item_pool_sizes(T_max, L_max, topo.n_states, topo.offsets.size, topo.n_audio,
-                         topo.n_visual, Da, Dv)
+    nf, ni = kernels.item_pool_sizes(T_max, L_max, topo.n_states, topo.offsets.size,
+                                     topo.n_audio, topo.n_visual, Da, Dv)
     fpool = job.ws.get("item_f", (nf,))
     ipool = job.ws.get("item_i", (ni,), dtype=np.int64)
     no_frames = np.empty((0, Dv))  # the visual stream of an item without one (weight 0)
