@@ -182,7 +182,7 @@ MUTANTS = [
     # --- the fused scaled kernel (scaled_fb: checks, beta support, moments) ----------------
     _m("M74", "dbn/kernels.py", "                n_ev += 1\n", "",
        "scaled kernel: drop events not recorded (the dropped-mass check sees nothing)", "stability", "estep"),
-    _m("M75", "dbn/kernels.py", "        nxt[j] = eta[j] + la[t1, acol[j]] + lv[t1, vcol[j]]", "        nxt[j] = eta[j]",
+    _m("M75", "dbn/kernels.py", "        nxt[j] = eta[j] + la[ut, acol[j]] + lv[ut, vcol[j]]", "        nxt[j] = eta[j]",
        "dropped-mass bounds: the emission-only suffix recursion (both bounds use it) leaves out the emissions", "stability", "estep"),
     _m("M85", "dbn/kernels.py", "        g += _row_max(la, t) + _row_max(lv, t)", "        g += 0.0",
        "dropped-mass bound: the coarse suffix bound leaves out the emissions", "stability", "estep"),
@@ -377,6 +377,9 @@ MUTANTS = [
     _m("M108", "dbn/kernels.py", "_TINY = _NORMAL_MIN / _FORWARD_DROP", "_TINY = 1e-200",
        "forward: a frame kept unrecomputed down to a normaliser of 1e-200 (subnormal shares)",
        "stability::test_a_kept_share_has_all_its_bits"),
+    _m("M109", "dbn/kernels.py", "            eta[i] = x if x > e else e\n", "            eta[i] = e\n",
+       "checks' suffix bound: only the self loop's successor counted",
+       "stability::test_the_dropped_mass_bound_is_an_upper_bound", "stability"),
 ]
 
 
