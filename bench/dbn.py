@@ -62,11 +62,11 @@ long), far from FMA speed.
 
 Output ends with exactly the five lines the team's checks read (numbers measured)::
 
-    E-step speedup vs hmmlearn: 1014.4x
-    Viterbi speedup vs hmmlearn: 200.2x
+    E-step speedup vs hmmlearn: 1012.9x
+    Viterbi speedup vs hmmlearn: 208.9x
     E-step seconds for the full job: 0.08
     E-step ratio to the arithmetic bound: 2.3x
-    Viterbi ratio to the arithmetic bound: 4.5x
+    Viterbi ratio to the arithmetic bound: 4.4x
 """
 
 from __future__ import annotations
